@@ -1,0 +1,39 @@
+"""Koi's wire contract: key expressions, message types and the msgpack codec.
+
+`proto/README.md` is the one place where a message's fields, units and frames are defined;
+this package implements exactly that document.
+"""
+
+from proto.codec import MAX_PAYLOAD_BYTES, DecodeError, decode, decode_any, encode
+from proto.keys import Keys
+from proto.messages import (
+    MESSAGE_TYPES,
+    POSE_SOURCES,
+    REASONS,
+    SCHEMA_VERSION,
+    Action,
+    Info,
+    Obs,
+    Path,
+    Pose,
+    Reset,
+)
+
+__all__ = [
+    "MAX_PAYLOAD_BYTES",
+    "MESSAGE_TYPES",
+    "POSE_SOURCES",
+    "REASONS",
+    "SCHEMA_VERSION",
+    "Action",
+    "DecodeError",
+    "Info",
+    "Keys",
+    "Obs",
+    "Path",
+    "Pose",
+    "Reset",
+    "decode",
+    "decode_any",
+    "encode",
+]

@@ -1,0 +1,182 @@
+"""msgpack codec for the message types in `proto.messages`.
+
+A payload is a msgpack map with string keys and an integer `schema` field. Decoding ignores
+unknown fields and rejects a missing or mistyped required field with a `DecodeError` that names
+the field, so a service can count and drop a bad message instead of crashing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from typing import Any
+
+import msgpack
+
+from proto.messages import MESSAGE_TYPES, POSE_SOURCES, REASONS, SCHEMA_VERSION, Path
+
+MAX_PAYLOAD_BYTES = 1 << 20
+"""Largest payload the decoder accepts (1 MiB); anything larger is rejected unread."""
+
+N_ACTIONS = 7
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid message of the expected type; the text names the problem."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _FieldSpec:
+    name: str
+    base: type
+    nullable: bool
+    required: bool
+
+
+def _specs(cls: type) -> tuple[_FieldSpec, ...]:
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        nullable = False
+        base = hint
+        if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+            args = [a for a in typing.get_args(hint) if a is not type(None)]
+            nullable = len(args) < len(typing.get_args(hint))
+            (base,) = args
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        out.append(_FieldSpec(f.name, base, nullable, required))
+    return tuple(out)
+
+
+_SPECS = {name: _specs(cls) for name, cls in MESSAGE_TYPES.items()}
+_NAME_OF = {cls: name for name, cls in MESSAGE_TYPES.items()}
+
+
+def encode(msg: Any) -> bytes:
+    """Serialise a message dataclass to msgpack bytes (adds `schema`)."""
+    try:
+        name = _NAME_OF[type(msg)]
+    except KeyError:
+        raise TypeError(f"not a proto message: {type(msg).__name__}") from None
+    body = {"schema": SCHEMA_VERSION}
+    for spec in _SPECS[name]:
+        value = getattr(msg, spec.name)
+        if spec.base is float and value is not None:
+            value = float(value)
+        elif spec.base is int and value is not None and not isinstance(value, bool):
+            value = int(value)
+        body[spec.name] = value
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _check_value(type_name: str, spec: _FieldSpec, value: Any) -> Any:
+    where = f"{type_name}.{spec.name}"
+    if value is None:
+        if spec.nullable:
+            return None
+        raise DecodeError(f"{where}: must not be nil")
+    if spec.base is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise DecodeError(f"{where}: expected a number, got {type(value).__name__}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise DecodeError(f"{where}: must be finite, got {value}")
+        return value
+    if spec.base is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise DecodeError(f"{where}: expected an integer, got {type(value).__name__}")
+        return value
+    if spec.base is bool:
+        if not isinstance(value, bool):
+            raise DecodeError(f"{where}: expected a boolean, got {type(value).__name__}")
+        return value
+    if spec.base is str:
+        if not isinstance(value, str):
+            raise DecodeError(f"{where}: expected a string, got {type(value).__name__}")
+        return value
+    if spec.base is list:
+        if not isinstance(value, (list, tuple)):
+            raise DecodeError(f"{where}: expected an array, got {type(value).__name__}")
+        return list(value)
+    if spec.base is dict:
+        if not isinstance(value, dict):
+            raise DecodeError(f"{where}: expected a map, got {type(value).__name__}")
+        return value
+    raise AssertionError(f"unsupported field type {spec.base}")  # pragma: no cover
+
+
+def _check_semantics(type_name: str, msg: Any) -> None:
+    if type_name == "pose" and msg.source not in POSE_SOURCES:
+        raise DecodeError(f"pose.source: {msg.source!r} is not one of {', '.join(POSE_SOURCES)}")
+    if type_name == "obs":
+        if msg.t_a not in (0, 1):
+            raise DecodeError(f"obs.t_a: must be 0 or 1, got {msg.t_a}")
+        if msg.reason is not None and msg.reason not in REASONS:
+            raise DecodeError(f"obs.reason: {msg.reason!r} is not one of {', '.join(REASONS)}")
+    if type_name == "action" and not 0 <= msg.m < N_ACTIONS:
+        raise DecodeError(f"action.m: must be in 0..{N_ACTIONS - 1}, got {msg.m}")
+    if type_name == "path":
+        msg.control_points = _control_points(msg)
+
+
+def _control_points(msg: Path) -> list[list[float]]:
+    pts = msg.control_points
+    if len(pts) < 2:
+        raise DecodeError(f"path.control_points: need at least 2 points, got {len(pts)}")
+    out = []
+    for i, p in enumerate(pts):
+        ok = isinstance(p, (list, tuple)) and len(p) == 2
+        ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in p)
+        if not ok or not all(math.isfinite(c) for c in p):
+            raise DecodeError(f"path.control_points[{i}]: expected [x, y] with finite numbers")
+        out.append([float(p[0]), float(p[1])])
+    return out
+
+
+def decode(type_name: str, payload: bytes) -> Any:
+    """Decode msgpack bytes into the message dataclass called `type_name` ("pose", "obs", ...).
+
+    Raises DecodeError naming the problem: oversize payload, not msgpack, not a map, wrong or
+    missing schema, a missing or mistyped field, or a value outside its documented set.
+    """
+    if type_name not in _SPECS:
+        raise DecodeError(f"unknown message type {type_name!r}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError(f"{type_name}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated exception types
+        raise DecodeError(f"{type_name}: not msgpack ({type(exc).__name__}: {exc})") from None
+    if not isinstance(body, dict):
+        raise DecodeError(f"{type_name}: expected a msgpack map, got {type(body).__name__}")
+    schema = body.get("schema")
+    if isinstance(schema, bool) or not isinstance(schema, int):
+        raise DecodeError(f"{type_name}.schema: missing or not an integer")
+    if schema != SCHEMA_VERSION:
+        raise DecodeError(f"{type_name}.schema: version {schema} is not supported (expected {SCHEMA_VERSION})")
+    values = {}
+    for spec in _SPECS[type_name]:
+        if spec.name not in body:
+            if spec.required:
+                raise DecodeError(f"{type_name}.{spec.name}: missing")
+            continue
+        values[spec.name] = _check_value(type_name, spec, body[spec.name])
+    msg = MESSAGE_TYPES[type_name](**values)
+    _check_semantics(type_name, msg)
+    return msg
+
+
+def decode_any(payload: bytes) -> dict:
+    """Decode msgpack bytes into a plain dict without checking a type (for `koi echo`)."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception as exc:
+        raise DecodeError(f"not msgpack ({type(exc).__name__}: {exc})") from None
+    if not isinstance(body, dict):
+        raise DecodeError(f"expected a msgpack map, got {type(body).__name__}")
+    return body

@@ -1,0 +1,119 @@
+"""Message types of the wire contract, one dataclass each.
+
+Units are SI, angles in radians counter-clockwise from the tank's +x axis, positions in the
+tank frame (origin at a corner, x along the 3 m side, y along the 2 m side). `stamp` is Unix
+time in seconds when the content was true. `proto/README.md` documents every field.
+
+A field with no default is required on the wire; a field whose type admits None may be sent as
+nil. The codec (`proto.codec`) checks every field against these annotations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+SCHEMA_VERSION = 1
+"""Version of every message defined here; sent as the `schema` field."""
+
+POSE_SOURCES = ("sim", "camera-sim", "tracker", "replay")
+"""Who produced a pose: the simulator's own truth, a simulated camera, the real tracker, a replay."""
+
+REASONS = ("off_path", "end_of_path", "time_limit")
+"""Why a run ended (`Obs.reason`); None while the run goes on."""
+
+
+@dataclass
+class Pose:
+    """The fish's pose: centre of gravity (x, y) in metres and heading yaw in radians."""
+
+    fish: str
+    seq: int
+    stamp: float
+    x: float
+    y: float
+    yaw: float
+    source: str
+    k: int | None = None
+    """Step index when this pose starts step k of run `run`; None for poses between steps."""
+    run: int | None = None
+    t: float | None = None
+    """Simulated seconds since the reset (simulated poses only)."""
+
+
+@dataclass
+class Obs:
+    """Observation s_k = [t_a, v, d, alpha, beta] computed from the pose that starts step k."""
+
+    fish: str
+    run: int
+    k: int
+    stamp: float
+    t_a: int
+    v: float
+    d: float
+    alpha: float
+    beta: float
+    reward: float
+    done: bool
+    reason: str | None
+    path_id: str
+    seq: int | None = None
+
+
+@dataclass
+class Action:
+    """The command for step k: action index m (0..6) into X^1..X^7 and u = X^(m+1) in radians."""
+
+    fish: str
+    run: int
+    k: int
+    stamp: float
+    m: int
+    u: float
+    policy: str
+    seq: int | None = None
+
+
+@dataclass
+class Path:
+    """The desired path: a Bezier curve given by its control points [[x, y], ...] in metres."""
+
+    fish: str
+    id: str
+    control_points: list
+    seq: int | None = None
+
+
+@dataclass
+class Reset:
+    """Place the fish at rest at (x, y, yaw) and start run `run` at k = 0."""
+
+    fish: str
+    run: int
+    x: float
+    y: float
+    yaw: float
+    seq: int | None = None
+
+
+@dataclass
+class Info:
+    """Reply of a service's info queryable: what it is, how it is configured, what it counted."""
+
+    service: str
+    instance: str
+    version: str
+    config: dict
+    counters: dict = field(default_factory=dict)
+    state: dict = field(default_factory=dict)
+
+
+MESSAGE_TYPES: dict[str, type] = {
+    "pose": Pose,
+    "obs": Obs,
+    "action": Action,
+    "path": Path,
+    "reset": Reset,
+    "info": Info,
+}
+"""Message type by its name; the name is also the last chunk of its per-fish key expression."""

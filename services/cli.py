@@ -1,0 +1,48 @@
+"""`koi`: one command for every service and tool. `koi <command> --help` for each."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS = {
+    "up": ("services.up.main", "start the router and services and run episodes (koi up --sim)"),
+    "router": ("services.router.service", "run a Zenoh router"),
+    "sim": ("services.sim.service", "the simulated fish: reset + action in, pose out"),
+    "guidance": ("services.guidance.service", "path + pose in, observation out"),
+    "policy": ("services.policy.service", "observation in, action out"),
+    "status": ("services.tools.status", "list the services alive on the bus"),
+    "echo": ("services.tools.echo", "print decoded messages on a key expression"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: koi <command> [options]", "", "commands:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Run `koi <command> --help` for a command's options."]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0
+    if argv[0] == "--version":
+        import services
+
+        print(f"koi {services.__version__}")
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"koi: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    try:
+        return int(module.main(rest) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

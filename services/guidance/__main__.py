@@ -1,0 +1,5 @@
+import sys
+
+from services.guidance.service import main
+
+sys.exit(main())

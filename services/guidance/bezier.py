@@ -1,0 +1,68 @@
+"""Bezier curves of any degree (eq. 3, with the paper's `(1-t)` read as `(1-w)`).
+
+B(w) = sum_i P_i C(n, i) (1-w)^(n-i) w^i, w in [0, 1]. Written against an array namespace and
+batched: control points P shaped [..., n+1, 2], parameters w shaped [...]. Positions in metres.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from array_api_compat import array_namespace
+
+
+def _bernstein(w, n: int, xp):
+    """Bernstein basis b_{i,n}(w), shaped [..., n+1]."""
+    i = xp.arange(n + 1, dtype=w.dtype)
+    coeff = xp.asarray([math.comb(n, j) for j in range(n + 1)], dtype=w.dtype)
+    w_ = w[..., None]
+    return coeff * w_**i * (1.0 - w_) ** (n - i)
+
+
+def evaluate(P, w, derivatives: int = 0):
+    """B(w) and, on request, B'(w) and B''(w) (per unit of w), each shaped [..., 2].
+
+    P: [..., n+1, 2]; w: [...] in [0, 1]. Returns a tuple of 1 + derivatives arrays.
+    """
+    xp = array_namespace(P, w)
+    n = P.shape[-2] - 1
+    out = [xp.sum(_bernstein(w, n, xp)[..., None] * P, axis=-2)]
+    if derivatives >= 1:
+        if n >= 1:
+            dP = n * (P[..., 1:, :] - P[..., :-1, :])
+            out.append(xp.sum(_bernstein(w, n - 1, xp)[..., None] * dP, axis=-2))
+        else:
+            out.append(xp.zeros_like(out[0]))
+    if derivatives >= 2:
+        if n >= 2:
+            ddP = n * (n - 1) * (P[..., 2:, :] - 2.0 * P[..., 1:-1, :] + P[..., :-2, :])
+            out.append(xp.sum(_bernstein(w, n - 2, xp)[..., None] * ddP, axis=-2))
+        else:
+            out.append(xp.zeros_like(out[0]))
+    return tuple(out)
+
+
+def elevate(P: np.ndarray, degree: int) -> np.ndarray:
+    """The same curve with control points of a higher degree (exact degree elevation).
+
+    Lets curves of different degrees share one batch array. P: [n+1, 2] numpy.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    n = P.shape[0] - 1
+    if degree < n:
+        raise ValueError(f"cannot lower a degree-{n} curve to degree {degree}")
+    while n < degree:
+        i = np.arange(1, n + 1)[:, None] / (n + 1)
+        inner = i * P[:-1] + (1 - i) * P[1:]
+        P = np.concatenate([P[:1], inner, P[-1:]], axis=0)
+        n += 1
+    return P
+
+
+def curvature(P: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Signed curvature kappa(w) in 1/m (positive turning left, i.e. counter-clockwise)."""
+    _, d1, d2 = evaluate(np.asarray(P, dtype=np.float64), np.asarray(w, dtype=np.float64), 2)
+    cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
+    speed = np.hypot(d1[..., 0], d1[..., 1])
+    return cross / np.maximum(speed, 1e-12) ** 3

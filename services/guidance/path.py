@@ -1,0 +1,102 @@
+"""A batch of paths sampled at uniform arc length, the form projection works on.
+
+Curves of different degrees share one array by exact degree elevation; paths of different
+lengths share one sample count by repeating their end point. Built once per path with numpy
+(`build`), then moved to any array namespace or device (`to`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from services.guidance.bezier import elevate, evaluate
+
+DS = 0.01
+"""Spacing of the path samples along the arc, metres. The sample polygon sags by at most
+ds^2 / (8 R), 0.025 mm at R = 0.5 m; projection then refines on the exact curve."""
+
+
+@dataclass(frozen=True)
+class PathTable:
+    """N paths. P: [N, n+1, 2] control points (m); px, py: [N, S] sample positions (m) at arc
+    length j * ds (the last valid sample is the exact end point, padding repeats it); w: [N, S]
+    Bezier parameters of the samples; n_valid: [N] valid samples; length: [N] arc length (m)."""
+
+    P: object
+    px: object
+    py: object
+    w: object
+    n_valid: object
+    length: object
+    ds: float = DS
+
+    @property
+    def n_paths(self) -> int:
+        return int(self.P.shape[0])
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.px.shape[1])
+
+    def to(self, xp, device=None) -> "PathTable":
+        """The same table as arrays of namespace xp (numpy or array_api_compat.torch)."""
+        kw = {} if device is None else {"device": device}
+        return replace(
+            self,
+            P=xp.asarray(self.P, dtype=xp.float64, **kw),
+            px=xp.asarray(self.px, dtype=xp.float64, **kw),
+            py=xp.asarray(self.py, dtype=xp.float64, **kw),
+            w=xp.asarray(self.w, dtype=xp.float64, **kw),
+            n_valid=xp.asarray(self.n_valid, dtype=xp.int64, **kw),
+            length=xp.asarray(self.length, dtype=xp.float64, **kw),
+        )
+
+
+def arc_length_table(P: np.ndarray, n_fine: int) -> tuple[np.ndarray, np.ndarray]:
+    """(w, cumulative arc length in m) on n_fine uniform w samples, by the chord polygon."""
+    w = np.linspace(0.0, 1.0, n_fine)
+    (B,) = evaluate(P, w)
+    seg = np.hypot(np.diff(B[:, 0]), np.diff(B[:, 1]))
+    return w, np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def build(control_points: list, ds: float = DS, n_samples: int | None = None) -> PathTable:
+    """Sample each path of `control_points` (a list of [n_i+1, 2] arrays, metres) at arc length
+    spacing ds (m). n_samples pads every path to that many samples (default: the longest)."""
+    if not control_points:
+        raise ValueError("no paths given")
+    curves = [np.asarray(c, dtype=np.float64) for c in control_points]
+    for c in curves:
+        if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 2 or not np.all(np.isfinite(c)):
+            raise ValueError("a path needs at least 2 finite control points [x, y]")
+    degree = max(c.shape[0] - 1 for c in curves)
+    P = np.stack([elevate(c, degree) for c in curves])
+    tables = []
+    for c in curves:
+        poly = np.sum(np.hypot(*np.diff(c, axis=0).T))  # control polygon bounds the arc length
+        w_f, s_f = arc_length_table(c, max(2001, int(40 * poly / ds)))
+        L = s_f[-1]
+        if L < 2 * ds:
+            raise ValueError(f"path too short ({L:.4f} m)")
+        n = int(math.ceil(L / ds)) + 1
+        s = np.minimum(np.arange(n) * ds, L)
+        w = np.interp(s, s_f, w_f)
+        w[-1] = 1.0
+        (B,) = evaluate(c, w)
+        tables.append((B, w, L))
+    S = max(len(t[1]) for t in tables) if n_samples is None else n_samples
+    if S < max(len(t[1]) for t in tables):
+        raise ValueError(f"n_samples={S} is too few for the longest path")
+    px = np.empty((len(curves), S))
+    py = np.empty((len(curves), S))
+    ws = np.ones((len(curves), S))
+    for i, (B, w, _) in enumerate(tables):
+        n = len(w)
+        px[i, :n], py[i, :n], ws[i, :n] = B[:, 0], B[:, 1], w
+        px[i, n:], py[i, n:] = B[-1, 0], B[-1, 1]
+    n_valid = np.array([len(t[1]) for t in tables], dtype=np.int64)
+    length = np.array([t[2] for t in tables])
+    return PathTable(P, px, py, ws, n_valid, length, ds)

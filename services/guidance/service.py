@@ -1,0 +1,115 @@
+"""`koi guidance`: turns poses into observations on the current path.
+
+Subscribes `<prefix>/<fish>/path` and `<prefix>/<fish>/pose`, publishes `<prefix>/<fish>/obs`.
+Each pose that starts a step (it carries `k` and `run`) becomes observation k of that run, with
+the reward of pose k and termination. With `--step-clock` (for pose sources that do not number
+steps, such as a tracker), guidance numbers the steps itself: a `reset` starts run `run` at
+k = 0 on the next pose, and every h seconds after it the latest pose becomes observation k+1.
+
+A pose of a run that has already ended, or one that arrives before any path, is ignored and
+counted (`ignored.pose`, `nopath.pose`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from proto import Obs
+from services.guidance.task import K_MAX
+from services.guidance.tracker import Tracker
+from services.runtime import Node, add_zenoh_flags
+
+
+class GuidanceService:
+    def __init__(self, node: Node, h: float, k_max: int, step_clock: bool):
+        self.node, self.h, self.k_max = node, h, k_max
+        self.tracker: Tracker | None = None
+        self.path_id: str | None = None
+        self.ended: set[int] = set()
+        self.last: tuple[int, int] | None = None  # (run, k) of the last observation
+        self.seq = 0
+        node.subscribe("path", self.on_path)
+        node.subscribe("pose", self.on_pose)
+        self.step_clock = step_clock
+        self.clock_run: int | None = None
+        self.clock_t0 = 0.0
+        self.clock_k = -1
+        self.latest_pose = None
+        if step_clock:
+            node.subscribe("reset", self.on_reset)
+            node.every(0.01, self.on_tick)
+
+    def state(self) -> dict:
+        return {"path_id": self.path_id, "run": self.last[0] if self.last else None,
+                "k": self.last[1] if self.last else None}
+
+    def on_path(self, msg, _key) -> None:
+        try:
+            tracker = Tracker(msg.control_points, h=self.h, k_max=self.k_max)
+        except ValueError as exc:
+            self.node.counters["dropped.path"] += 1
+            self.node.log.warning("rejected path %s: %s", msg.id, exc)
+            return
+        self.tracker, self.path_id = tracker, msg.id
+        self.node.log.info("path %s: degree %d, %.2f m", msg.id, len(msg.control_points) - 1,
+                           float(tracker.table.length[0]))
+
+    def on_pose(self, msg, _key) -> None:
+        if self.step_clock:
+            self.latest_pose = msg
+            return
+        if msg.k is None or msg.run is None:
+            return  # a pose between steps: nothing to observe
+        self.observe(msg.run, msg.k, msg)
+
+    def observe(self, run: int, k: int, pose) -> None:
+        if self.tracker is None:
+            self.node.counters["nopath.pose"] += 1
+            return
+        if run in self.ended or (self.last is not None and self.last[0] == run and k <= self.last[1]):
+            self.node.counters["ignored.pose"] += 1
+            return
+        o = self.tracker.observe(run, k, pose.x, pose.y, pose.yaw)
+        self.last = (run, k)
+        if o.done:
+            self.ended.add(run)
+        self.seq += 1
+        self.node.publish("obs", Obs(self.node.fish, run, k, time.time(), o.t_a, o.v, o.d, o.alpha, o.beta,
+                                     o.reward, o.done, o.reason, self.path_id, seq=self.seq))
+
+    # --- step clock ---------------------------------------------------------------------------
+    def on_reset(self, msg, _key) -> None:
+        self.clock_run, self.clock_t0, self.clock_k = msg.run, time.time(), -1
+        self.latest_pose = None
+
+    def on_tick(self, now: float) -> None:
+        if self.clock_run is None or self.latest_pose is None:
+            return
+        k_due = int((now - self.clock_t0) // self.h)
+        if k_due > self.clock_k and (self.latest_pose.stamp >= self.clock_t0 or self.clock_k >= 0):
+            self.clock_k = k_due if self.clock_k >= 0 else 0
+            self.observe(self.clock_run, self.clock_k, self.latest_pose)
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="koi guidance", description="Guidance: path + poses in, observations "
+                                 "[t_a, v, d, alpha, beta] with reward and termination out.")
+    ap.add_argument("--h", type=float, default=0.5, help="control step h, seconds (default 0.5)")
+    ap.add_argument("--k-max", type=int, default=K_MAX, help=f"time limit in steps (default {K_MAX})")
+    ap.add_argument("--step-clock", action="store_true",
+                    help="number steps by a clock from the reset instead of the poses' k")
+    add_zenoh_flags(ap)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    if args.h <= 0 or args.k_max <= 0:
+        parser().error("--h and --k-max must be positive")
+    config = {"h": args.h, "k_max": args.k_max, "step_clock": args.step_clock, "fish": args.fish,
+              "prefix": args.prefix}
+    node = Node("guidance", args, config)
+    svc = GuidanceService(node, args.h, args.k_max, args.step_clock)
+    node.state = svc.state
+    return node.run()

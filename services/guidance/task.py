@@ -1,0 +1,95 @@
+"""The path-following task of sections 3.1, 3.5 and 3.6: observation, reward and termination.
+
+Indexing (NOTES.md): pose k starts step k (pose 0 is the start); observation k is computed from
+pose k; action k is decided on observation k and moves the fish to pose k+1; the reward of pose
+k+1 is r_k. v(k) is measured: |p(k) - p(k-1)| / h, 0 at k = 0.
+
+`observe` is the one implementation of s_k = [t_a, v, d, alpha, beta] and the reward and
+termination of a pose; the guidance service and the batched trainer both call it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from array_api_compat import array_namespace
+
+from services.guidance import geometry
+from services.guidance.geometry import R_E
+from services.guidance.path import PathTable
+
+R_B = R_E
+"""Reward boundary of eq. 9, metres (the paper uses R_B and R_E for the same boundary)."""
+K_MAX = 100
+"""Time limit: a run ends at pose K_MAX, after K_MAX actions."""
+
+NOT_DONE, OFF_PATH, END_OF_PATH, TIME_LIMIT = 0, 1, 2, 3
+REASON_NAMES = {NOT_DONE: None, OFF_PATH: "off_path", END_OF_PATH: "end_of_path", TIME_LIMIT: "time_limit"}
+OBS_ORDER = ("t_a", "v", "d", "alpha", "beta")
+"""Order of the observation vector s_k."""
+
+
+def reward(d, R_B: float = R_B):
+    """Eq. 9: 1 - |d| / R_B while |d| < R_B, else -1 (d in m)."""
+    xp = array_namespace(d)
+    e = xp.abs(d)
+    return xp.where(e < R_B, 1.0 - e / R_B, -xp.ones_like(e))
+
+
+def termination(d, k, at_end, k_max: int = K_MAX, R_E: float = R_E, end_counts=True):
+    """Why the run ends at pose k: OFF_PATH (|d| >= R_E) before END_OF_PATH (the projection
+    reached the path's end point) before TIME_LIMIT (k >= k_max); NOT_DONE otherwise. Integer
+    codes shaped like d. end_counts=False ignores the end (an open-water line in training)."""
+    xp = array_namespace(d)
+    code = xp.where(k >= k_max, TIME_LIMIT, NOT_DONE)
+    if end_counts:
+        code = xp.where(at_end, END_OF_PATH, code)
+    return xp.where(xp.abs(d) >= R_E, OFF_PATH, code)
+
+
+@dataclass
+class StepObs:
+    """Everything guidance derives from the pose that starts step k, each field shaped [N]."""
+
+    t_a: object
+    v: object
+    d: object
+    alpha: object
+    beta: object
+    reward: object  # reward of this pose (0 at k = 0)
+    done: object  # termination code (NOT_DONE, OFF_PATH, ...)
+    proj: geometry.Projection
+
+    def vector(self):
+        """s_k as an [N, 5] array in OBS_ORDER."""
+        xp = array_namespace(self.d)
+        return xp.stack([xp.astype(self.t_a, self.d.dtype), self.v, self.d, self.alpha, self.beta], axis=-1)
+
+
+def observe(table: PathTable, x, y, yaw, k, x_prev, y_prev, i_prev, h: float = 0.5,
+            k_max: int = K_MAX, end_counts=True, first=None) -> StepObs:
+    """Observation, reward and termination of pose k = (x, y, yaw) (m, rad), all shaped [N].
+
+    x_prev, y_prev: the pose that started step k-1 (ignored where k == 0); i_prev: the sample
+    index of the previous projection (ignored where first). first: where to search the whole
+    path instead of the window (default: where k == 0).
+    """
+    xp = array_namespace(x, table.px)
+    if first is None:
+        first = k == 0
+    if bool(xp.all(first)):
+        proj = geometry.locate(table, x, y)
+    elif not bool(xp.any(first)):
+        proj = geometry.project(table, x, y, i_prev)
+    else:
+        windowed, whole = geometry.project(table, x, y, i_prev), geometry.locate(table, x, y)
+        proj = geometry.Projection(*(xp.where(first, getattr(whole, f), getattr(windowed, f))
+                                     for f in ("px", "py", "w", "tx", "ty", "i", "at_end")))
+    d = geometry.signed_distance(x, y, proj)
+    qx, qy = geometry.lookahead(table, x, y, proj)
+    alpha, beta = geometry.angles(x, y, yaw, qx, qy, proj)
+    zero = k == 0
+    v = xp.where(zero, xp.zeros_like(x), xp.sqrt((x - x_prev) ** 2 + (y - y_prev) ** 2) / h)
+    r = xp.where(zero, xp.zeros_like(x), reward(d))
+    done = termination(d, k, proj.at_end, k_max, end_counts=end_counts)
+    return StepObs(k % 2, v, d, alpha, beta, r, done, proj)

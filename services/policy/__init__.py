@@ -1,0 +1,1 @@
+"""Policies (observation in, action out), the classical LOS baseline and the policy service."""

@@ -1,0 +1,5 @@
+import sys
+
+from services.policy.service import main
+
+sys.exit(main())

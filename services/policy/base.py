@@ -1,0 +1,18 @@
+"""What a policy is to the rest of Koi: observation s_k in, action index m (0..6) out."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+
+class Policy(Protocol):
+    """A policy decides action m (0..6, index into X^1..X^7) from s_k = [t_a, v, d, alpha, beta]."""
+
+    name: str
+    """Which policy and version, sent in every action's `policy` field."""
+
+    def reset(self) -> None:
+        """Forget per-run state (called at k = 0)."""
+
+    def act(self, t_a: int, v: float, d: float, alpha: float, beta: float) -> int:
+        """Action index for observation s_k (units: -, m/s, m, rad, rad)."""

@@ -1,0 +1,1 @@
+"""`koi router`: a Zenoh router from zenoh-python, so a fresh machine needs no other binary."""

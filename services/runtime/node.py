@@ -1,0 +1,162 @@
+"""A service's shell: session, liveliness token, info queryable, typed pub/sub, one event loop.
+
+Zenoh delivers samples on its own threads; the node decodes them there (a bad payload is counted
+and dropped, with one log line) and queues the message. All handlers, timers included, run one
+at a time on the node's loop, so service code needs no locks. SIGINT and SIGTERM stop the loop;
+the node then undeclares everything and closes the session.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from collections import Counter
+from typing import Any, Callable
+
+import zenoh
+
+import services
+from proto import DecodeError, Info, Keys, decode, encode
+from services.runtime.flags import default_instance, open_session, setup_logging
+
+_STOP = object()
+_DROP_LOG_EVERY = 100  # after the first, log every 100th drop of a key
+
+
+class Node:
+    """One running service instance. `config` is its effective configuration (for info)."""
+
+    def __init__(self, service: str, args, config: dict | None = None, state: Callable[[], dict] | None = None):
+        self.service = service
+        self.args = args
+        self.keys = Keys(args.prefix)
+        self.fish = getattr(args, "fish", None)
+        self.instance = args.instance or default_instance()
+        self.log = setup_logging(f"koi-{service}", args.log_level)
+        self.config = dict(config or {})
+        self.counters: Counter[str] = Counter()
+        self.state = state or (lambda: {})
+        self._events: queue.Queue = queue.Queue()
+        self._stopped = threading.Event()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list[Any] = []
+        self._timers: list[threading.Thread] = []
+        self.session = open_session(args)
+        token_key = self.keys.token(service, self.instance)
+        self._declared.append(self.session.liveliness().declare_token(token_key))
+        self._info_key = self.keys.info(service, self.instance)
+        self._declared.append(self.session.declare_queryable(self._info_key, self._on_info))
+        self.log.info("up as %s (zenoh %s, id %s)", token_key, args.mode, self.session.info.zid())
+
+    # --- info -------------------------------------------------------------------------------
+    def info(self) -> Info:
+        return Info(self.service, self.instance, services.__version__, self.config,
+                    dict(self.counters), self.state())
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(self._info_key, encode(self.info()))
+        except Exception as exc:  # a reply to a vanished querier must not kill the thread
+            self.log.warning("info reply failed: %s", exc)
+
+    # --- pub/sub ----------------------------------------------------------------------------
+    def subscribe(self, topic: str, handler: Callable[[Any, str], None], key: str | None = None) -> None:
+        """Call handler(msg, key) on the loop for each valid `topic` message on `key` (default: this
+        fish's key for the topic). Invalid payloads are counted as `dropped.<topic>` and logged."""
+        key = key or self.keys.fish(self.fish, topic)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(topic, sample.payload.to_bytes())
+            except DecodeError as exc:
+                self.counters[f"dropped.{topic}"] += 1
+                n = self.counters[f"dropped.{topic}"]
+                if n == 1 or n % _DROP_LOG_EVERY == 0:
+                    self.log.warning("dropped bad %s on %s (%d so far): %s", topic, sample.key_expr, n, exc)
+                return
+            self.counters[f"rx.{topic}"] += 1
+            self._events.put((handler, (msg, str(sample.key_expr))))
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def publish(self, topic: str, msg: Any, key: str | None = None) -> None:
+        """Publish a message on `key` (default: this fish's key for the topic), reliably and
+        blocking under congestion (nothing is dropped), without batching delay."""
+        key = key or self.keys.fish(self.fish, topic)
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                 reliability=zenoh.Reliability.RELIABLE, express=True)
+            self._publishers[key] = pub
+        pub.put(encode(msg))
+        self.counters[f"tx.{topic}"] += 1
+
+    # --- loop -------------------------------------------------------------------------------
+    def call_soon(self, fn: Callable, *args) -> None:
+        """Run fn(*args) on the loop."""
+        self._events.put((fn, args))
+
+    def every(self, period: float, fn: Callable[[float], None]) -> None:
+        """Call fn(t) on the loop every `period` seconds (t: the scheduled Unix time)."""
+
+        def tick() -> None:
+            t = time.time()
+            while not self._stopped.is_set():
+                t += period
+                delay = t - time.time()
+                if delay > 0 and self._stopped.wait(delay):
+                    return
+                self._events.put((fn, (t,)))
+
+        th = threading.Thread(target=tick, daemon=True, name=f"{self.service}-timer")
+        self._timers.append(th)
+        th.start()
+
+    def stop(self, *_: Any) -> None:
+        self._stopped.set()
+        self._events.put(_STOP)
+
+    def run(self) -> int:
+        """Handle events until SIGINT/SIGTERM or stop(); then close. Returns the exit status."""
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self.stop)
+            signal.signal(signal.SIGTERM, self.stop)
+        status = 0
+        try:
+            while True:
+                item = self._events.get()
+                if item is _STOP:
+                    break
+                fn, fargs = item
+                try:
+                    fn(*fargs)
+                except Exception:
+                    self.counters["errors"] += 1
+                    self.log.exception("handler %s failed", getattr(fn, "__name__", fn))
+        finally:
+            self.close()
+        return status
+
+    def close(self) -> None:
+        self._stopped.set()
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        for p in self._publishers.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        try:
+            self.session.close()
+        except Exception:
+            pass
+        self.log.info("stopped (%s)", ", ".join(f"{k}={v}" for k, v in sorted(self.counters.items())) or "no traffic")
+
+
+logging.getLogger("zenoh").setLevel(logging.WARNING)

@@ -1,0 +1,5 @@
+import sys
+
+from services.sim.service import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Bus tools: `koi status` (who is alive) and `koi echo` (what passes)."""

@@ -1,0 +1,63 @@
+"""`koi status`: the services alive on the bus (from liveliness), with version and counters."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from proto import DecodeError, decode
+from services.runtime import add_zenoh_flags, open_session
+
+
+def collect(session, keys, timeout: float = 2.0) -> list[dict]:
+    """One dict per live token: service, instance, and its info reply (or an error)."""
+    rows = []
+    for reply in session.liveliness().get(keys.all_tokens, timeout=timeout):
+        if reply.ok is None:
+            continue
+        parts = str(reply.ok.key_expr).split("/")
+        service, instance = parts[-2], parts[-1]
+        row = {"service": service, "instance": instance}
+        try:
+            answers = [r for r in session.get(keys.info(service, instance), timeout=timeout) if r.ok is not None]
+            if not answers:
+                row["error"] = "no info reply"
+            else:
+                info = decode("info", answers[0].ok.payload.to_bytes())
+                row.update(version=info.version, counters=info.counters, state=info.state, config=info.config)
+        except (DecodeError, Exception) as exc:
+            row["error"] = str(exc)
+        rows.append(row)
+    rows.sort(key=lambda r: (r["service"], r["instance"]))
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="koi status", description="List the Koi services alive on the bus.")
+    ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    ap.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies (default 2)")
+    add_zenoh_flags(ap, fish=False)
+    args = ap.parse_args(argv)
+    from proto import Keys
+
+    session = open_session(args)
+    try:
+        rows = collect(session, Keys(args.prefix), args.timeout)
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps(rows, indent=1))
+    elif not rows:
+        print(f"no Koi services alive under {args.prefix}/svc")
+    else:
+        print(f"{'service':<10} {'instance':<28} {'version':<8} counters")
+        for r in rows:
+            counters = r.get("counters") or {}
+            text = " ".join(f"{k}={v}" for k, v in sorted(counters.items())) or r.get("error", "")
+            print(f"{r['service']:<10} {r['instance']:<28} {r.get('version', '?'):<8} {text}")
+    return 0 if rows else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

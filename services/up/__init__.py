@@ -1,0 +1,1 @@
+"""`koi up`: the whole loop as separate processes over Zenoh, and what it writes."""

@@ -1,0 +1,5 @@
+import sys
+
+from services.up.main import main
+
+sys.exit(main())

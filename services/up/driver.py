@@ -1,0 +1,140 @@
+"""A bus client that drives episodes: publishes path and reset, collects pose, obs and action.
+
+It is what `koi up` and the loop benchmark use, and what anyone replacing a service can copy:
+publish `path`, wait until guidance reports the path's id in its info state, publish `reset`,
+then read `obs` until one is `done`.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import zenoh
+
+from proto import DecodeError, Keys, Path, Reset, decode, encode
+from services.up.procs import UpError
+
+
+@dataclass
+class RunLog:
+    """Messages of one run by step index, with their receive times (time.time())."""
+
+    poses: dict = field(default_factory=dict)
+    obs: dict = field(default_factory=dict)
+    actions: dict = field(default_factory=dict)
+    received: dict = field(default_factory=lambda: defaultdict(dict))  # topic -> k -> recv time
+    done: object = None
+
+
+class Driver:
+    def __init__(self, session: zenoh.Session, keys: Keys, fish: str):
+        self.session, self.keys, self.fish = session, keys, fish
+        self.runs: dict[int, RunLog] = defaultdict(RunLog)
+        self.events: queue.Queue = queue.Queue()
+        self.dropped = 0
+        self._subs = [session.declare_subscriber(keys.fish(fish, t), self._on(t)) for t in ("pose", "obs", "action")]
+        opts = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE, express=True)
+        self._pub = {t: session.declare_publisher(keys.fish(fish, t), **opts) for t in ("path", "reset")}
+        self.seq = 0
+
+    def _on(self, topic: str):
+        def cb(sample: zenoh.Sample) -> None:
+            t = time.time()
+            try:
+                msg = decode(topic, sample.payload.to_bytes())
+            except DecodeError:
+                self.dropped += 1
+                return
+            self.events.put((topic, msg, t))
+
+        return cb
+
+    def _drain(self, timeout: float) -> bool:
+        """Move queued messages into the run logs; False if nothing arrived within timeout."""
+        try:
+            topic, msg, t = self.events.get(timeout=timeout)
+        except queue.Empty:
+            return False
+        while True:
+            self._store(topic, msg, t)
+            try:
+                topic, msg, t = self.events.get_nowait()
+            except queue.Empty:
+                return True
+
+    def _store(self, topic: str, msg, t: float) -> None:
+        if topic == "pose" and (msg.k is None or msg.run is None):
+            return
+        log = self.runs[msg.run]
+        getattr(log, {"pose": "poses", "obs": "obs", "action": "actions"}[topic])[msg.k] = msg
+        log.received[topic][msg.k] = t
+        if topic == "obs" and msg.done:
+            log.done = msg
+
+    def guidance_path_id(self, timeout: float = 1.0) -> set:
+        """The path ids the guidance instances for this fish report."""
+        ids = set()
+        for reply in self.session.get(f"{self.keys.prefix}/svc/guidance/*/info", timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                info = decode("info", reply.ok.payload.to_bytes())
+            except DecodeError:
+                continue
+            if info.config.get("fish") == self.fish:
+                ids.add(info.state.get("path_id"))
+        return ids
+
+    def send_path(self, path_id: str, control_points, timeout: float = 10.0) -> None:
+        """Publish the path and wait until guidance holds it."""
+        self.seq += 1
+        pts = [[float(x), float(y)] for x, y in control_points]
+        self._pub["path"].put(encode(Path(self.fish, path_id, pts, seq=self.seq)))
+        deadline = time.monotonic() + timeout
+        while path_id not in self.guidance_path_id():
+            if time.monotonic() > deadline:
+                raise UpError(f"guidance did not take path {path_id} within {timeout:.0f} s")
+            time.sleep(0.01)
+
+    def run_episode(self, run: int, start, progress_timeout: float, check=lambda: None) -> RunLog:
+        """Reset the fish to `start` = (x, y, yaw) as run `run` and collect until the run is done.
+
+        Fails if no message arrives for progress_timeout seconds; check() is called regularly
+        (to raise if a service died)."""
+        self.seq += 1
+        self._pub["reset"].put(encode(Reset(self.fish, run, float(start[0]), float(start[1]), float(start[2]), seq=self.seq)))
+        last = time.monotonic()
+        log = self.runs[run]
+        while log.done is None:
+            check()
+            if self._drain(0.2):
+                last = time.monotonic()
+            elif time.monotonic() - last > progress_timeout:
+                k = max(log.poses) if log.poses else None
+                raise UpError(f"no progress in run {run} for {progress_timeout:.0f} s (last pose k={k})")
+        # the action for the last observation never comes: done obs end the run
+        return log
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        for p in self._pub.values():
+            p.undeclare()
+
+
+def steps_of(log: RunLog) -> list[dict]:
+    """metrics.json steps (one per pose 0..K) from a run's messages."""
+    K = log.done.k
+    steps = []
+    for k in range(K + 1):
+        if k not in log.poses or k not in log.obs:
+            raise UpError(f"run {log.done.run}: pose or obs {k} missing")
+        p, o, a = log.poses[k], log.obs[k], log.actions.get(k)
+        if a is None and k < K:
+            raise UpError(f"run {log.done.run}: action {k} missing")
+        steps.append({"k": k, "x": p.x, "y": p.y, "yaw": p.yaw, "v": o.v, "d": o.d, "alpha": o.alpha,
+                      "beta": o.beta, "reward": o.reward, "m": a.m if k < K else None, "u": a.u if k < K else None})
+    return steps

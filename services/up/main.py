@@ -1,0 +1,217 @@
+"""`koi up --sim`: a Zenoh router and the sim, guidance and policy services as separate OS
+processes, episodes on seeded random curves, and the paper's Table 2 at the end.
+
+Writes to --out (default `runs/<timestamp>/`): metrics.json (deterministic: the same seed gives
+the same file), run.json (effective config, versions, seed, timing), one PNG per episode,
+table.txt (the printed table) and logs/ (one log per process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+import services
+from proto import DecodeError, Keys, decode
+from services.guidance import metrics
+from services.guidance.curves import CURVE_KINDS, CurveError, episode_curve, start_near
+from services.guidance.pathfile import PathFileError
+from services.guidance.pathfile import load as load_path
+from services.loop import episode_record
+from services.runtime.flags import FlagError, zenoh_config
+from services.up import procs
+from services.up.driver import Driver, steps_of
+from services.up.plots import plot_episode
+from services.up.procs import UpError
+
+SERVICES = ("sim", "guidance", "policy")
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="koi up", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sim", action="store_true", help="everything in simulation (the surrogate fish)")
+    ap.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
+    ap.add_argument("--curve", choices=CURVE_KINDS, default="paper",
+                    help="curve of each episode; paper = degrees 6, 10, 8 in turn as in Table 2 (default)")
+    ap.add_argument("--path", metavar="FILE", help="follow this path file in every episode instead")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the curves and starts (default 0)")
+    ap.add_argument("--policy", choices=("los",), default="los", help="policy to serve (default: los)")
+    ap.add_argument("--model", metavar="FILE", help="surrogate table for the sim and the policy (default: Table 1)")
+    ap.add_argument("--out", metavar="DIR", help="output folder (default: runs/<timestamp>/)")
+    ap.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
+    ap.add_argument("--realtime", action="store_true", help="run the sim in real time (h = 0.5 s a step)")
+    ap.add_argument("--timeout", type=float, default=15.0,
+                    help="seconds without progress before giving up (default 15)")
+    ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    return ap
+
+
+def git_revision() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def plan(args) -> list[tuple[np.ndarray, tuple]]:
+    """(control points, start) for each episode."""
+    if args.path:
+        P = load_path(args.path)
+        return [(P, start_near(np.random.default_rng([args.seed, i]), P)) for i in range(args.episodes)]
+    return [episode_curve(args.curve, args.seed, i) for i in range(args.episodes)]
+
+
+def table(episodes: list[dict]) -> str:
+    """The printed table: one row per episode, then Table 2's means per curve degree."""
+    lines = [f"{'ep':>3} {'degree':>6} {'K':>4} {'e_bar (m)':>10} {'e_max (m)':>10} {'k_o':>4}  reason"]
+    for i, e in enumerate(episodes):
+        lines.append(f"{i:>3} {e['curve']['degree']:>6} {len(e['steps']) - 1:>4} {e['e_bar']:>10.3f} "
+                     f"{e['e_max']:>10.3f} {e['k_o']:>4}  {e['reason']}")
+    lines += ["", "Table 2 (mean over the episodes of each degree): e_bar / e_max / k_o"]
+    for deg, s in summary(episodes)["by_degree"].items():
+        lines.append(f"  degree {deg:>2}: {s['e_bar']:.3f} / {s['e_max']:.3f} / {s['k_o']:.1f}"
+                     f"   ({s['episodes']} episodes, {s['completion']:.0%} reached the end)")
+    return "\n".join(lines)
+
+
+def summary(episodes: list[dict]) -> dict:
+    def agg(es):
+        return {"episodes": len(es), "e_bar": float(np.mean([e["e_bar"] for e in es])),
+                "e_max": float(np.mean([e["e_max"] for e in es])), "k_o": float(np.mean([e["k_o"] for e in es])),
+                "completion": float(np.mean([e["reached_end"] for e in es]))}
+
+    degrees = []
+    for e in episodes:
+        if e["curve"]["degree"] not in degrees:
+            degrees.append(e["curve"]["degree"])
+    return {"by_degree": {str(d): agg([e for e in episodes if e["curve"]["degree"] == d]) for d in degrees},
+            "all": agg(episodes)}
+
+
+def service_infos(session, keys: Keys) -> dict:
+    out = {}
+    for reply in session.get(f"{keys.prefix}/svc/*/*/info", timeout=2.0):
+        if reply.ok is None:
+            continue
+        try:
+            info = decode("info", reply.ok.payload.to_bytes())
+        except DecodeError:
+            continue
+        out[info.service] = {"instance": info.instance, "version": info.version, "config": info.config,
+                             "counters": info.counters}
+    return out
+
+
+def wait_alive(session, keys: Keys, children, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        for c in children:
+            if not c.alive():
+                raise UpError(f"{c.name} exited with status {c.proc.returncode} at start-up:\n{c.log_tail()}")
+        alive = {str(r.ok.key_expr).split("/")[-2] for r in session.liveliness().get(keys.all_tokens, timeout=1.0)
+                 if r.ok is not None}
+        if set(SERVICES) <= alive:
+            return
+        if time.monotonic() > deadline:
+            raise UpError(f"services not alive within {timeout:.0f} s: {', '.join(sorted(set(SERVICES) - alive))}")
+        time.sleep(0.1)
+
+
+def main(argv=None) -> int:
+    ap = parser()
+    args = ap.parse_args(argv)
+    if not args.sim:
+        ap.error("only --sim is available: the tank services (tracker, radio) are not part of this build")
+    if args.episodes < 1:
+        ap.error("--episodes must be at least 1")
+    try:
+        episodes_plan = plan(args)
+    except (PathFileError, CurveError) as exc:
+        print(f"koi up: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    port = args.port or procs.free_port()
+    if procs.port_in_use(port):
+        print(f"koi up: error: port {port} on 127.0.0.1 is in use (choose another with --port, or 0 for a free one)",
+              file=sys.stderr)
+        return 2
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--connect", endpoint, "--mode", "client"]
+    extra = ["--model", args.model] if args.model else []
+    children = []
+    t_start = time.time()
+    try:
+        router = procs.start("router", "services.router", ["--listen", endpoint, "--instance", "up"], out / "logs")
+        children.append(router)
+        procs.wait_port(router, port, 10.0)
+        sim_flags = [] if args.realtime else ["--lockstep"]
+        children.append(procs.start("sim", "services.sim", common + sim_flags + extra, out / "logs"))
+        children.append(procs.start("guidance", "services.guidance", common, out / "logs"))
+        children.append(procs.start("policy", "services.policy", common + ["--policy", args.policy] + extra, out / "logs"))
+        ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])
+        import zenoh
+
+        session = zenoh.open(zenoh_config(ns))
+        keys = Keys("koi")
+        try:
+            wait_alive(session, keys, children, 20.0)
+            driver = Driver(session, keys, "fish1")
+
+            def check():
+                for c in children:
+                    if not c.alive():
+                        raise UpError(f"{c.name} died with status {c.proc.returncode}:\n{c.log_tail()}")
+
+            records = []
+            t_loop = time.perf_counter()
+            n_steps = 0
+            for i, (P, start) in enumerate(episodes_plan):
+                driver.send_path(f"ep{i}", P)
+                log = driver.run_episode(i, start, args.timeout, check)
+                rec = episode_record(P, start, steps_of(log), log.done.reason)
+                records.append(rec)
+                n_steps += len(rec["steps"]) - 1
+                print(f"episode {i}: degree {rec['curve']['degree']}, {len(rec['steps']) - 1} steps, "
+                      f"e_bar {rec['e_bar']:.3f} m, {rec['reason']}", flush=True)
+            loop_s = time.perf_counter() - t_loop
+            infos = service_infos(session, keys)
+            driver.close()
+        finally:
+            session.close()
+    except UpError as exc:
+        print(f"koi up: error: {exc}", file=sys.stderr)
+        return 1
+    except FlagError:
+        return 2
+    finally:
+        procs.stop_all(children)
+
+    metrics_doc = {"episodes": records, "summary": summary(records)}
+    (out / "metrics.json").write_text(json.dumps(metrics_doc, indent=1))
+    run_doc = {
+        "koi_version": services.__version__, "git_revision": git_revision(), "seed": args.seed,
+        "args": vars(args), "router": endpoint, "services": infos, "python": platform.python_version(),
+        "host": platform.node(), "started": t_start, "wall_s": time.time() - t_start,
+        "loop_s": loop_s, "steps": n_steps, "steps_per_s": n_steps / loop_s if loop_s > 0 else None,
+    }
+    (out / "run.json").write_text(json.dumps(run_doc, indent=1, default=str))
+    if not args.no_plots:
+        for i, rec in enumerate(records):
+            plot_episode(rec, out / f"episode_{i:03d}.png")
+    text = table(records)
+    (out / "table.txt").write_text(text + "\n")
+    print()
+    print(text)
+    print(f"\n{n_steps} steps in {loop_s:.2f} s over Zenoh; outputs in {out}/")
+    return 0

@@ -1,0 +1,82 @@
+"""Child processes of `koi up`: started with the same Python, logged to files, stopped cleanly."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class UpError(RuntimeError):
+    """Something `koi up` cannot go on from; the text says what and where to look."""
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def port_in_use(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log_tail(self, lines: int = 8) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + line for line in text[-lines:])
+
+
+def start(name: str, module: str, args: list[str], log_dir: Path) -> Child:
+    """Start `python -m module args...` with stdout and stderr to log_dir/name.log."""
+    log_path = log_dir / f"{name}.log"
+    log = open(log_path, "w")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+    log.close()
+    return Child(name, proc, log_path)
+
+
+def wait_port(child: Child, port: int, timeout: float) -> None:
+    """Wait until something listens on 127.0.0.1:port, or fail if the child dies or time runs out."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not child.alive():
+            raise UpError(f"{child.name} exited with status {child.proc.returncode}:\n{child.log_tail()}")
+        if port_in_use(port):
+            return
+        time.sleep(0.05)
+    raise UpError(f"{child.name} did not listen on port {port} within {timeout:.0f} s:\n{child.log_tail()}")
+
+
+def stop_all(children: list[Child], timeout: float = 5.0) -> None:
+    """SIGTERM every child, then SIGKILL those still running after `timeout` seconds."""
+    for c in children:
+        if c.alive():
+            c.proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for c in children:
+        try:
+            c.proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
