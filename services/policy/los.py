@@ -29,8 +29,8 @@ class LOSGains:
     """Delta: look-ahead distance (m); K: fraction of the heading error turned per step (-);
     sigma: integral gain (-), 0 for plain LOS."""
 
-    Delta: float = 0.5
-    K: float = 0.75
+    Delta: float = 0.1
+    K: float = 1.5
     sigma: float = 0.0
 
 

@@ -7,9 +7,22 @@ a run that leaves the path as e_bar = R_E. Prints the table; `--json FILE` write
 
     python -m services.policy.los_sweep
 
-Result on the shipped Table 1 (12 curves, 2026-12-13), best first:
+Result on the shipped Table 1 (4 curves of each degree, 84 gain sets, 2026-12-13), best first
+and a few others (score = mean e_bar with off-path runs counted as R_E; every run of every gain
+set here reached the end):
 
-    (filled in from the sweep's output, see LOSGains defaults)
+    Delta     K sigma   score   e_bar   e_max   k_o  done
+     0.10  1.50  0.00  0.0206  0.0206  0.0991  1.33  1.00   <- the default (LOSGains)
+     0.10  1.25  0.00  0.0214  0.0214  0.0930  1.42  1.00
+     0.10  1.00  0.00  0.0222  0.0222  0.1000  1.33  1.00
+     0.15  2.00  0.00  0.0230  0.0230  0.1069  1.42  1.00
+     0.05  0.50  0.00  0.0539  0.0539  0.1340  3.92  1.00   (look-ahead too short: chatter)
+     0.50  0.50  0.00  0.0764  0.0764  0.1539  8.00  1.00
+     1.00  0.50  0.00  0.1068  0.1068  0.1913 13.08  1.00   (too lazy: lags on bends)
+
+The optimum is inside the grid in both Delta and K. The integral term (sigma = 0.2) made every
+gain set worse on these short curves, so the default is plain LOS (sigma = 0); it stays
+available for currents and biased fish.
 """
 
 from __future__ import annotations
