@@ -31,7 +31,7 @@ class ModelError(ValueError):
     """A surrogate table file that cannot be used; the text names the file and the problem."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SurrogateModel:
     """A surrogate table: inputs X^m, per-step arc lengths D and heading changes A, the ramp.
 
@@ -47,7 +47,7 @@ class SurrogateModel:
     V_max: float = 0.3
     ramp_base: float = 1.15
     source: str = ""
-    extra: dict = field(default_factory=dict, compare=False)
+    extra: dict = field(default_factory=dict)
 
     @classmethod
     def default(cls) -> "SurrogateModel":

@@ -1,0 +1,111 @@
+"""The codec: round trips, unknown fields, missing and mistyped fields, garbage, oversize."""
+
+import math
+
+import msgpack
+import pytest
+
+from proto import MAX_PAYLOAD_BYTES, Action, DecodeError, Info, Obs, Path, Pose, Reset, decode, decode_any, encode
+
+SAMPLES = {
+    "pose": Pose("fish1", 7, 1.7e9, 1.25, 0.5, -3.0, "sim", k=3, run=2, t=1.5),
+    "obs": Obs("fish1", 2, 3, 1.7e9, 1, 0.29, -0.05, 0.1, -0.2, 0.92, False, None, "p1", seq=4),
+    "action": Action("fish1", 2, 3, 1.7e9, 6, 0.35, "los/1", seq=9),
+    "path": Path("fish1", "p1", [[0.3, 1.0], [1.5, 1.8], [2.7, 1.0]]),
+    "reset": Reset("fish1", 2, 0.3, 0.9, 0.1),
+    "info": Info("sim", "h-1", "0.1.0", {"lockstep": True}, {"rx.action": 3}, {"k": 3}),
+}
+
+
+def raw(name):
+    return msgpack.unpackb(encode(SAMPLES[name]))
+
+
+@pytest.mark.parametrize("name", SAMPLES)
+def test_round_trip(name):
+    """Every message type decodes to exactly what was encoded, with schema 1 on the wire."""
+    payload = encode(SAMPLES[name])
+    assert msgpack.unpackb(payload)["schema"] == 1
+    assert decode(name, payload) == SAMPLES[name]
+
+
+def test_optional_fields_may_be_absent_or_nil():
+    body = raw("pose")
+    del body["k"]
+    body["run"] = None
+    msg = decode("pose", msgpack.packb(body))
+    assert msg.k is None and msg.run is None and msg.t == 1.5
+
+
+def test_unknown_fields_are_ignored():
+    body = raw("action")
+    body["future_field"] = {"nested": [1, 2]}
+    assert decode("action", msgpack.packb(body)) == SAMPLES["action"]
+
+
+def test_int_accepted_where_a_real_is_expected():
+    body = raw("reset")
+    body["x"] = 1
+    msg = decode("reset", msgpack.packb(body))
+    assert msg.x == 1.0 and isinstance(msg.x, float)
+
+
+@pytest.mark.parametrize("name,field", [("pose", "x"), ("obs", "done"), ("action", "m"), ("path", "control_points"),
+                                        ("reset", "run"), ("obs", "reason")])
+def test_missing_required_field_is_named(name, field):
+    body = raw(name)
+    del body[field]
+    with pytest.raises(DecodeError, match=rf"{name}\.{field}: missing"):
+        decode(name, msgpack.packb(body))
+
+
+@pytest.mark.parametrize("name,field,value,words", [
+    ("pose", "x", "1.0", "expected a number"),
+    ("pose", "seq", 1.5, "expected an integer"),
+    ("pose", "seq", True, "expected an integer"),
+    ("obs", "done", 1, "expected a boolean"),
+    ("obs", "path_id", 3, "expected a string"),
+    ("pose", "yaw", math.nan, "must be finite"),
+    ("pose", "x", None, "must not be nil"),
+    ("pose", "source", "webcam", "not one of"),
+    ("obs", "reason", "bored", "not one of"),
+    ("obs", "t_a", 2, "must be 0 or 1"),
+    ("action", "m", 7, r"must be in 0\.\.6"),
+    ("path", "control_points", [[0, 0]], "at least 2 points"),
+    ("path", "control_points", [[0, 0], [1, "a"]], r"\[1\]: expected \[x, y\]"),
+])
+def test_mistyped_field_is_named(name, field, value, words):
+    body = raw(name)
+    body[field] = value
+    with pytest.raises(DecodeError, match=rf"{name}\.{field}.*{words}"):
+        decode(name, msgpack.packb(body))
+
+
+@pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x93\x01\x02", b"not msgpack at all", msgpack.packb([1, 2]),
+                                     msgpack.packb({1: 2}), msgpack.packb({"schema": "1"})])
+def test_garbage_is_rejected(payload):
+    with pytest.raises(DecodeError):
+        decode("pose", payload)
+
+
+def test_other_schema_version_is_rejected():
+    body = raw("pose")
+    body["schema"] = 2
+    with pytest.raises(DecodeError, match="version 2 is not supported"):
+        decode("pose", msgpack.packb(body))
+
+
+def test_oversize_payload_is_rejected_unread():
+    body = raw("path")
+    body["control_points"] = [[0.0, 0.0]] * (MAX_PAYLOAD_BYTES // 9 + 10)
+    payload = msgpack.packb(body)
+    assert len(payload) > MAX_PAYLOAD_BYTES
+    with pytest.raises(DecodeError, match="exceeds"):
+        decode("path", payload)
+    with pytest.raises(DecodeError, match="exceeds"):
+        decode_any(payload)
+
+
+def test_encode_rejects_non_messages():
+    with pytest.raises(TypeError):
+        encode({"schema": 1})

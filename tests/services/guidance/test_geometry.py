@@ -1,0 +1,135 @@
+"""Projection, signed distance, alpha and beta: closed forms on lines and circles, brute force on
+random Bezier curves, and progress tracking on a path that passes near itself."""
+
+import math
+
+import numpy as np
+import pytest
+
+from services.guidance import geometry, path, task
+from services.guidance.bezier import elevate, evaluate
+from services.guidance.curves import random_curve
+from services.guidance.geometry import R_E
+
+
+def circle_bezier(c, rc, theta0, span, degree=14):
+    """A Bezier curve through a circular arc (CCW), interpolated at Chebyshev nodes: radial error
+    below a micrometre for these spans."""
+    w = 0.5 - 0.5 * np.cos(np.pi * (2 * np.arange(degree + 1) + 1) / (2 * degree + 2))
+    w = (w - w.min()) / (w.max() - w.min())
+    M = np.array([[math.comb(degree, i) * wi**i * (1 - wi) ** (degree - i) for i in range(degree + 1)] for wi in w])
+    pts = np.stack([c[0] + rc * np.cos(theta0 + span * w), c[1] + rc * np.sin(theta0 + span * w)], axis=1)
+    return np.linalg.solve(M, pts)
+
+
+def obs_of(table, x, y, yaw):
+    x, y, yaw = (np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (x, y, yaw))
+    n = len(x)
+    return task.observe(table, x, y, yaw, np.zeros(n, dtype=np.int64), x, y, np.zeros(n, dtype=np.int64))
+
+
+def test_line_closed_form():
+    table = path.build([np.array([[0.0, 1.0], [3.0, 1.0]])])
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        x, y, yaw = rng.uniform(0.5, 2.0), rng.uniform(0.5, 1.5), rng.uniform(-3, 3)
+        o = obs_of(path.build([np.array([[0.0, 1.0], [3.0, 1.0]])]), x, y, yaw)
+        assert o.d[0] == pytest.approx(1.0 - y, abs=1e-12)  # right of a +x path is below it
+        assert o.alpha[0] == pytest.approx(yaw, abs=1e-12)
+        expected_beta = math.atan2(1.0 - y, math.sqrt(R_E**2 - (1.0 - y) ** 2))
+        assert o.beta[0] == pytest.approx(expected_beta, abs=1e-9)
+        assert o.proj.px[0] == pytest.approx(x, abs=1e-12)
+    assert table.length[0] == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize("rc", [0.7, 1.0])
+def test_circle_closed_form(rc):
+    c = np.array([1.5, 1.0])
+    P = circle_bezier(c, rc, -math.pi / 2, 1.5 * math.pi)
+    w = np.linspace(0, 1, 1001)
+    (B,) = evaluate(P, w)
+    assert np.max(np.abs(np.hypot(*(B - c).T) - rc)) < 1e-6
+    table = path.build([P])
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        phi = rng.uniform(-math.pi / 2 + 0.3, 0.4 * math.pi)  # well before the end, so q is on the arc
+        rho = rc + rng.uniform(-0.4, 0.4)
+        x, y = c[0] + rho * math.cos(phi), c[1] + rho * math.sin(phi)
+        yaw = rng.uniform(-3, 3)
+        o = obs_of(table, x, y, yaw)
+        tangent = phi + math.pi / 2
+        assert o.d[0] == pytest.approx(rho - rc, abs=1e-6)  # CCW circle: its right side is outside
+        wrap = lambda a: (a + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
+        assert wrap(o.alpha[0] - (yaw - tangent)) == pytest.approx(0.0, abs=1e-6)
+        delta = math.acos((rc**2 + rho**2 - R_E**2) / (2 * rc * rho))
+        q = c + rc * np.array([math.cos(phi + delta), math.sin(phi + delta)])
+        beta = math.atan2(q[1] - y, q[0] - x) - tangent
+        assert wrap(o.beta[0] - beta) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_random_bezier_against_brute_force():
+    """|d| equals the distance to the nearest of 400 001 curve points to within 10 micrometres."""
+    rng = np.random.default_rng(2)
+    worst = 0.0
+    for deg in (6, 8, 10):
+        P = random_curve(rng, deg)
+        table = path.build([P])
+        (dense,) = evaluate(P, np.linspace(0, 1, 400001))
+        for w0 in rng.uniform(0.05, 0.95, 8):
+            (b,) = evaluate(P, np.array(w0))
+            x, y = b + rng.uniform(-0.3, 0.3, 2)
+            o = obs_of(table, x, y, 0.0)
+            brute = np.min(np.hypot(dense[:, 0] - x, dense[:, 1] - y))
+            worst = max(worst, abs(abs(o.d[0]) - brute))
+            (on_curve,) = evaluate(P, np.array(o.proj.w[0]))
+            assert np.allclose(on_curve, [o.proj.px[0], o.proj.py[0]], atol=1e-12)
+    assert worst < 1e-5
+
+
+def test_progress_tracking_does_not_jump_to_a_nearby_part():
+    """A hairpin whose legs are about 0.3 m apart: a fish walking along the first leg, drifting
+    0.2 m toward the second, keeps its projection on the first leg, although the globally nearest
+    point is on the second."""
+    P = np.array([[0.3, 0.5], [3.9, 0.5], [3.9, 0.8], [0.3, 0.8]])
+    table = path.build([P])
+    jumped_globally = 0
+    i = None
+    for step, w_true in enumerate(np.linspace(0.0, 0.25, 10)):
+        b, db = evaluate(P, np.array(w_true), 1)
+        n_left = np.array([-db[1], db[0]]) / np.hypot(*db)
+        offset = 0.02 if step == 0 else 0.2
+        x, y = np.array([b[0] + offset * n_left[0]]), np.array([b[1] + offset * n_left[1]])
+        proj = geometry.locate(table, x, y) if i is None else geometry.project(table, x, y, i)
+        i = proj.i
+        assert proj.w[0] == pytest.approx(w_true, abs=1e-6), f"projection jumped at step {step}"
+        assert geometry.signed_distance(x, y, proj)[0] == pytest.approx(-offset, abs=1e-6)
+        jumped_globally += geometry.locate(table, x, y).w[0] > 0.5
+    assert jumped_globally >= 5  # the test means something: a global search would have jumped
+
+
+def test_q_is_the_end_point_near_the_end():
+    table = path.build([np.array([[0.0, 1.0], [3.0, 1.0]])])
+    o = obs_of(table, 2.8, 0.9, 0.0)
+    assert o.beta[0] == pytest.approx(math.atan2(0.1, 0.2), abs=1e-9)
+
+
+def test_torch_batch_equals_numpy():
+    torch = pytest.importorskip("torch")
+    import array_api_compat.torch as xt
+
+    rng = np.random.default_rng(4)
+    curves = [random_curve(rng, d) for d in (6, 8, 10, 6)]
+    table = path.build(curves)
+    n = len(curves)
+    w = rng.uniform(0.1, 0.9, n)
+    pts = np.stack([evaluate(c, np.array(wi))[0] for c, wi in zip(curves, w)]) + rng.uniform(-0.2, 0.2, (n, 2))
+    yaw = rng.uniform(-3, 3, n)
+    k = np.array([0, 3, 5, 0])
+    prev = pts - 0.1
+    i0 = geometry.locate(table, pts[:, 0], pts[:, 1]).i
+    a = task.observe(table, pts[:, 0], pts[:, 1], yaw, k, prev[:, 0], prev[:, 1], i0)
+    tt = table.to(xt)
+    b = task.observe(tt, *(torch.tensor(v) for v in (pts[:, 0], pts[:, 1], yaw, k, prev[:, 0], prev[:, 1], i0)))
+    np.testing.assert_allclose(b.vector().numpy(), a.vector(), atol=1e-12)
+    np.testing.assert_allclose(b.reward.numpy(), a.reward, atol=1e-12)
+    np.testing.assert_array_equal(b.done.numpy(), a.done)

@@ -1,0 +1,63 @@
+"""Reward, termination and the indexing rules at their boundaries (NOTES.md)."""
+
+import numpy as np
+import pytest
+
+from services.guidance import metrics, task
+from services.guidance.task import END_OF_PATH, NOT_DONE, OFF_PATH, R_B, TIME_LIMIT
+from services.guidance.tracker import Tracker
+
+LINE = np.array([[0.0, 1.0], [3.0, 1.0]])
+
+
+def test_reward_eq_9_at_its_boundaries():
+    d = np.array([0.0, 0.1, -0.3, R_B - 1e-9, R_B, -R_B, 2.0])
+    np.testing.assert_allclose(task.reward(d), [1.0, 1 - 0.1 / R_B, 1 - 0.3 / R_B, 1e-9 / R_B, -1, -1, -1], atol=1e-12)
+
+
+def test_termination_codes_and_their_order():
+    d = np.array([0.0, 0.643, -0.7, 0.1, 0.1, 0.7])
+    k = np.array([5, 5, 5, 100, 99, 100])
+    at_end = np.array([True, False, False, False, False, True])
+    np.testing.assert_array_equal(task.termination(d, k, at_end),
+                                  [END_OF_PATH, OFF_PATH, OFF_PATH, TIME_LIMIT, NOT_DONE, OFF_PATH])
+    assert task.termination(np.array([0.0]), np.array([3]), np.array([True]), end_counts=False)[0] == NOT_DONE
+
+
+def test_indexing_v_and_reward_of_the_first_poses():
+    """Obs 0 has v = 0 and reward 0; obs 1 has v = |p1 - p0| / h and the reward of pose 1."""
+    tr = Tracker(LINE)
+    o0 = tr.observe(7, 0, 0.5, 0.8, 0.0)
+    assert (o0.k, o0.t_a, o0.v, o0.reward, o0.done) == (0, 0, 0.0, 0.0, False)
+    assert o0.d == pytest.approx(0.2)
+    o1 = tr.observe(7, 1, 0.6, 0.85, 0.1)
+    assert o1.t_a == 1
+    assert o1.v == pytest.approx(np.hypot(0.1, 0.05) / 0.5)
+    assert o1.reward == pytest.approx(1 - 0.15 / R_B)
+    o2 = tr.observe(7, 3, 0.8, 0.85, 0.1)  # pose 2 lost: v over the two steps
+    assert o2.v == pytest.approx(0.2 / 1.0)
+    with pytest.raises(ValueError):
+        tr.observe(7, 3, 0.8, 0.85, 0.1)
+    again = tr.observe(8, 0, 1.0, 1.0, 0.0)  # a new run restarts the measurement
+    assert again.v == 0.0 and again.reward == 0.0
+
+
+def test_off_path_and_end_and_time_limit_through_the_tracker():
+    tr = Tracker(LINE, k_max=10)
+    assert tr.observe(1, 0, 0.5, 1.0, 0.0).reason is None
+    off = tr.observe(1, 1, 0.6, 1.0 - 0.643, 0.0)
+    assert (off.done, off.reason, off.reward) == (True, "off_path", -1.0)
+    tr.observe(2, 0, 2.5, 1.0, 0.0)
+    end = tr.observe(2, 1, 3.05, 1.01, 0.0)
+    assert (end.done, end.reason, end.at_end) == (True, "end_of_path", True)
+    tr.observe(3, 0, 0.5, 1.0, 0.0)
+    assert tr.observe(3, 9, 0.6, 1.0, 0.0).reason is None
+    assert tr.observe(3, 10, 0.7, 1.0, 0.0).reason == "time_limit"
+
+
+def test_metrics_of_table_2():
+    d = [0.05, -0.12, 0.2, 0.0, -0.1]
+    assert metrics.e_bar(d) == pytest.approx(0.094)
+    assert metrics.e_max(d) == pytest.approx(0.2)
+    assert metrics.k_o(d) == 2  # |d| > 0.1 strictly
+    assert metrics.summary(d) == {"e_bar": pytest.approx(0.094), "e_max": 0.2, "k_o": 2}
