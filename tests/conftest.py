@@ -1,0 +1,75 @@
+"""Shared fixtures: real processes and Zenoh sessions on loopback, a free port per test,
+multicast scouting off, nothing beyond this machine."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import pytest
+import zenoh
+
+from services.runtime.flags import zenoh_config
+from services.up import procs
+
+
+class Bus:
+    """A router on a free loopback port plus helpers to start services and open clients."""
+
+    def __init__(self, tmp_path):
+        self.port = procs.free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.log_dir = tmp_path
+        self.children: list[procs.Child] = []
+        self.sessions: list[zenoh.Session] = []
+        router = self.start("router", "services.router", ["--listen", self.endpoint])
+        procs.wait_port(router, self.port, 10.0)
+
+    def start(self, name: str, module: str, args: list[str] | None = None) -> procs.Child:
+        flags = [] if module == "services.router" else ["--connect", self.endpoint]
+        child = procs.start(name, module, flags + (args or []), self.log_dir)
+        self.children.append(child)
+        return child
+
+    def client(self) -> zenoh.Session:
+        ns = argparse.Namespace(config=None, mode="client", connect=[self.endpoint], listen=None, cfg=[])
+        s = zenoh.open(zenoh_config(ns))
+        self.sessions.append(s)
+        return s
+
+    def wait_alive(self, session, services: set[str], timeout: float = 15.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            alive = {str(r.ok.key_expr).split("/")[-2] for r in session.liveliness().get("koi/svc/*/*", timeout=1.0)
+                     if r.ok is not None}
+            if services <= alive:
+                return
+            for c in self.children:
+                assert c.alive(), f"{c.name} died:\n{c.log_tail()}"
+            time.sleep(0.1)
+        raise AssertionError(f"not alive: {services - alive}")
+
+    def close(self) -> None:
+        for s in self.sessions:
+            s.close()
+        procs.stop_all(self.children)
+
+
+@pytest.fixture
+def bus(tmp_path):
+    b = Bus(tmp_path)
+    yield b
+    b.close()
+
+
+@pytest.fixture
+def koi():
+    """Run `koi ...` as a real process; returns the CompletedProcess."""
+    import subprocess
+
+    def run(*args, timeout=120):
+        return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                              timeout=timeout)
+
+    return run

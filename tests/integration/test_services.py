@@ -1,0 +1,189 @@
+"""Services as real processes: a test's own client replacing the policy, garbage on every key,
+`koi status` and `koi echo`, and the sim's real-time mode."""
+
+import json
+import threading
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from proto import Action, Keys, Path, Reset, decode, encode
+from services.guidance.curves import episode_curve
+from services.loop import run_episode
+from services.policy.los import LOSPolicy
+from services.sim.surrogate import SurrogateModel
+from services.tools.status import collect
+
+KEYS = Keys()
+
+
+def info_of(session, service):
+    for reply in session.get(f"koi/svc/{service}/*/info", timeout=2.0):
+        if reply.ok is not None:
+            return decode("info", reply.ok.payload.to_bytes())
+    raise AssertionError(f"no info from {service}")
+
+
+def wait_for(pred, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_own_client_replaces_the_policy(bus):
+    """Router, sim and guidance by hand; the test is the policy (LOS, in its own code) and the
+    task setter. The poses match the in-process loop exactly."""
+    bus.start("sim", "services.sim", ["--lockstep"])
+    bus.start("guidance", "services.guidance")
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "guidance"})
+    P, start = episode_curve("bezier6", 21, 0)
+    policy = LOSPolicy()
+    model = SurrogateModel.default()
+    poses, done = {}, threading.Event()
+    act_pub = s.declare_publisher(KEYS.fish("fish1", "action"))
+
+    def on_obs(sample):
+        o = decode("obs", sample.payload.to_bytes())
+        if o.done:
+            done.set()
+            return
+        if o.k == 0:
+            policy.reset()
+        m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
+        act_pub.put(encode(Action("fish1", o.run, o.k, time.time(), m, float(model.X[m]), "test/1")))
+
+    def on_pose(sample):
+        p = decode("pose", sample.payload.to_bytes())
+        poses[p.k] = (p.x, p.y, p.yaw)
+
+    subs = [s.declare_subscriber(KEYS.fish("fish1", "obs"), on_obs), s.declare_subscriber(KEYS.fish("fish1", "pose"), on_pose)]
+    s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "mine", P.tolist())))
+    assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "mine")
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, *start)))
+    assert done.wait(20), "run did not finish"
+    ref = run_episode(model, P, start, LOSPolicy())
+    assert [poses[k] for k in range(len(ref["steps"]))] == [(st["x"], st["y"], st["yaw"]) for st in ref["steps"]]
+    for sub in subs:
+        sub.undeclare()
+
+
+GARBAGE = [b"", b"\xc1\xc1", b"garbage", msgpack.packb([1, 2, 3]), msgpack.packb({"schema": 1}),
+           msgpack.packb({"schema": 1, "fish": "fish1", "run": "one", "x": 0, "y": 0, "yaw": 0})]
+
+
+def test_garbage_is_counted_and_dropped(bus):
+    for name in ("sim", "guidance", "policy"):
+        bus.start(name, f"services.{name}", ["--lockstep"] if name == "sim" else [])
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "guidance", "policy"})
+    for topic in ("pose", "obs", "action", "path", "reset"):
+        for g in GARBAGE:
+            s.put(KEYS.fish("fish1", topic), g)
+    expected = {"sim": ("reset", "action"), "guidance": ("path", "pose"), "policy": ("obs",)}
+    for service, topics in expected.items():
+        assert wait_for(lambda: all(info_of(s, service).counters.get(f"dropped.{t}", 0) == len(GARBAGE) for t in topics)), \
+            info_of(s, service).counters
+    for c in bus.children:
+        assert c.alive(), c.log_tail()
+    # and they still work: a valid reset gives pose 0
+    got = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "pose"), lambda smp: got.append(decode("pose", smp.payload.to_bytes())))
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 3, 1.0, 1.0, 0.0)))
+    assert wait_for(lambda: got and got[0].k == 0 and got[0].run == 3)
+    sub.undeclare()
+    log = (bus.log_dir / "guidance.log").read_text()
+    assert "dropped bad pose" in log and "Traceback" not in log
+
+
+def test_status_and_echo(bus, koi):
+    bus.start("sim", "services.sim", ["--lockstep"])
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "router"})
+    rows = collect(s, KEYS)
+    assert {r["service"] for r in rows} >= {"sim", "router"}
+    p = koi("status", "--connect", bus.endpoint)
+    assert p.returncode == 0 and "sim" in p.stdout and "router" in p.stdout, p.stderr
+    p = koi("status", "--connect", bus.endpoint, "--json")
+    assert {r["service"] for r in json.loads(p.stdout)} >= {"sim", "router"}
+
+    import subprocess
+    import sys
+
+    echo = subprocess.Popen([sys.executable, "-m", "services.cli", "echo", "koi/fish1/pose", "--count", "1",
+                             "--timeout", "20", "--connect", bus.endpoint], stdout=subprocess.PIPE, text=True)
+
+    def reset_until_echoed():
+        while echo.poll() is None:
+            s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 4, 1.0, 1.0, 0.5)))
+            time.sleep(0.2)
+
+    threading.Thread(target=reset_until_echoed, daemon=True).start()
+    out, _ = echo.communicate(timeout=30)
+    line = json.loads(out.splitlines()[0])
+    assert line["key"] == "koi/fish1/pose" and line["type"] == "pose"
+    assert line["msg"]["run"] == 4 and line["msg"]["k"] == 0 and line["msg"]["yaw"] == 0.5
+
+
+def test_no_router_is_a_clear_error(koi):
+    from services.up.procs import free_port
+
+    p = koi("status", "--connect", f"tcp/127.0.0.1:{free_port()}", timeout=60)
+    assert p.returncode == 2 and "cannot open a zenoh session" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_realtime_sim_publishes_25_hz_and_steps_every_h(bus):
+    bus.start("sim", "services.sim")
+    s = bus.client()
+    bus.wait_alive(s, {"sim"})
+    poses = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "pose"), lambda smp: poses.append(decode("pose", smp.payload.to_bytes())))
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 9, 1.0, 1.0, 0.0)))
+    time.sleep(2.2)
+    sub.undeclare()
+    ks = [p for p in poses if p.k is not None]
+    assert [p.k for p in ks][:5] == [0, 1, 2, 3, 4]
+    assert all(p.t == pytest.approx(p.k * 0.5) for p in ks)
+    between = [p for p in poses if p.k is None and p.t < 2.0]
+    assert 44 <= len(between) <= 48  # 25 Hz frames, minus those that fall on a step boundary
+    stamps = [p.stamp for p in ks[:5]]
+    gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+    assert all(abs(g - 0.5) < 0.1 for g in gaps), gaps
+    assert all(p.x > 1.0 for p in poses[1:])  # it swims (u = 0 before any action)
+
+
+def test_step_clock_guidance_numbers_steps_itself(bus):
+    """With --step-clock, guidance ignores the poses' k and takes the latest pose every h."""
+    bus.start("sim", "services.sim")
+    bus.start("guidance", "services.guidance", ["--step-clock"])
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "guidance"})
+    obs = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "obs"), lambda smp: obs.append((time.time(), decode("obs", smp.payload.to_bytes()))))
+    s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "line", [[0.3, 1.0], [2.7, 1.0]])))
+    assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "line")
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 2, 0.5, 0.9, 0.0)))
+    time.sleep(1.8)
+    sub.undeclare()
+    ks = [o.k for _, o in obs]
+    assert ks[:3] == [0, 1, 2] and all(o.run == 2 for _, o in obs)
+    gaps = [b[0] - a[0] for a, b in zip(obs, obs[1:])]
+    assert all(abs(g - 0.5) < 0.1 for g in gaps), gaps
+    assert obs[0][1].d == pytest.approx(0.1, abs=1e-9) and obs[1][1].v > 0.0
+
+
+def test_realtime_loop_equals_lockstep(tmp_path, koi):
+    """In real time the sim steps on its clock with the action in force; with actions arriving
+    well within h, the run is the same as in lockstep."""
+    args = ["up", "--sim", "--episodes", "1", "--curve", "line", "--seed", "2", "--no-plots"]
+    a = koi(*args, "--out", str(tmp_path / "lock"))
+    b = koi(*args, "--realtime", "--out", str(tmp_path / "rt"))
+    assert a.returncode == 0 and b.returncode == 0, a.stderr + b.stderr
+    assert (tmp_path / "lock" / "metrics.json").read_text() == (tmp_path / "rt" / "metrics.json").read_text()
+    run = json.loads((tmp_path / "rt" / "run.json").read_text())
+    assert run["loop_s"] > 0.5 * (run["steps"] - 1)  # it really ran at h = 0.5 s per step

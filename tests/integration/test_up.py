@@ -1,0 +1,88 @@
+"""`koi up --sim` with real processes over Zenoh: its outputs, its determinism, its errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from services.loop import run_episode
+from services.policy.los import LOSPolicy
+from services.sim.surrogate import SurrogateModel
+
+
+@pytest.fixture(scope="module")
+def up_run(tmp_path_factory):
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("up")
+    p = subprocess.run([sys.executable, "-m", "services.cli", "up", "--sim", "--episodes", "3", "--seed", "5",
+                        "--out", str(out)], capture_output=True, text=True, timeout=180)
+    return p, out
+
+
+def test_up_writes_its_outputs(up_run):
+    p, out = up_run
+    assert p.returncode == 0, p.stderr
+    assert "Table 2" in p.stdout and "degree 10" in p.stdout
+    doc = json.loads((out / "metrics.json").read_text())
+    assert [e["curve"]["degree"] for e in doc["episodes"]] == [6, 10, 8]
+    for e in doc["episodes"]:
+        steps = e["steps"]
+        assert [s["k"] for s in steps] == list(range(len(steps)))
+        assert set(steps[0]) == {"k", "x", "y", "yaw", "v", "d", "alpha", "beta", "reward", "m", "u"}
+        assert steps[-1]["m"] is None and steps[-1]["u"] is None
+        assert all(0 <= s["m"] <= 6 for s in steps[:-1])
+        assert e["reason"] in ("end_of_path", "off_path", "time_limit")
+        assert e["e_max"] >= e["e_bar"] >= 0
+    for i in range(3):
+        png = (out / f"episode_{i:03d}.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    run = json.loads((out / "run.json").read_text())
+    assert run["seed"] == 5 and set(run["services"]) >= {"sim", "guidance", "policy", "router"}
+    assert run["services"]["sim"]["config"]["lockstep"] is True
+    assert (out / "table.txt").read_text().strip() in p.stdout
+
+
+def test_up_equals_the_in_process_loop(up_run):
+    """The distributed loop produces exactly what the same cores produce in one process."""
+    _, out = up_run
+    doc = json.loads((out / "metrics.json").read_text())
+    model = SurrogateModel.default()
+    for e in doc["episodes"]:
+        st = e["start"]
+        ref = run_episode(model, np.array(e["curve"]["control_points"]), (st["x"], st["y"], st["yaw"]), LOSPolicy())
+        assert json.loads(json.dumps(ref)) == e
+
+
+def test_same_seed_same_metrics(up_run, tmp_path, koi):
+    _, out = up_run
+    p = koi("up", "--sim", "--episodes", "3", "--seed", "5", "--out", str(tmp_path), "--no-plots")
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "metrics.json").read_bytes() == (out / "metrics.json").read_bytes()
+
+
+def test_up_fails_clearly(tmp_path, koi):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        p = koi("up", "--sim", "--port", str(port), "--out", str(tmp_path / "a"))
+    assert p.returncode != 0 and f"port {port}" in p.stderr and "in use" in p.stderr
+    p = koi("up", "--out", str(tmp_path / "b"))
+    assert p.returncode == 2 and "--sim" in p.stderr
+    bad = tmp_path / "path.json"
+    bad.write_text('{"control_points": [[0, 0]]}')
+    p = koi("up", "--sim", "--path", str(bad), "--out", str(tmp_path / "c"))
+    assert p.returncode == 2 and "at least 2" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_up_with_a_path_file(tmp_path, koi):
+    f = tmp_path / "line.json"
+    f.write_text(json.dumps({"control_points": [[0.3, 1.0], [1.5, 1.2], [2.7, 1.0]]}))
+    p = koi("up", "--sim", "--episodes", "1", "--path", str(f), "--out", str(tmp_path / "o"), "--no-plots")
+    assert p.returncode == 0, p.stderr
+    e = json.loads((tmp_path / "o" / "metrics.json").read_text())["episodes"][0]
+    assert e["curve"]["control_points"] == [[0.3, 1.0], [1.5, 1.2], [2.7, 1.0]] and e["reached_end"]
