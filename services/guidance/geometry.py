@@ -32,8 +32,10 @@ WINDOW_AHEAD = 0.8
 LOOKAHEAD_SPAN = 3.0
 """How far ahead of P the search for q looks, metres along the path."""
 
-NEWTON_ITERS = 6
-BISECT_ITERS = 30
+NEWTON_ITERS = 4
+"""Newton iterations refining P from the nearest sample (<= 5 mm away): quadratic convergence."""
+ROOT_ITERS = 4
+"""Newton iterations refining q from the crossing of the 1 cm sample bracket."""
 
 
 @dataclass
@@ -127,14 +129,23 @@ def lookahead(table: PathTable, x, y, proj: Projection, radius: float = R_E, spa
     hi = _gather(table.w, j, xp)[:, 0]
     lo = xp.maximum(_gather(table.w, xp.clip(j - 1, 0, None), xp)[:, 0], proj.w)
     lo = xp.minimum(lo, hi)
+    # safeguarded Newton on g(w) = |B(w) - p|^2 - radius^2 inside the bracket [lo, hi]
     p = xp.stack([x, y], axis=-1)
-    for _ in range(BISECT_ITERS):
-        mid = 0.5 * (lo + hi)
-        (B,) = evaluate(table.P, mid)
-        inside = xp.sum((B - p) ** 2, axis=-1) < radius * radius
-        lo = xp.where(inside, mid, lo)
-        hi = xp.where(inside, hi, mid)
-    (Bq,) = evaluate(table.P, hi)
+    (Blo,), (Bhi,) = evaluate(table.P, lo), evaluate(table.P, hi)
+    g_lo = xp.sqrt(xp.sum((Blo - p) ** 2, axis=-1)) - radius
+    g_hi = xp.sqrt(xp.sum((Bhi - p) ** 2, axis=-1)) - radius
+    span = g_hi - g_lo
+    frac = xp.where(span > 1e-15, -g_lo / xp.where(span > 1e-15, span, xp.ones_like(span)), xp.ones_like(span))
+    w = lo + xp.clip(frac, 0.0, 1.0) * (hi - lo)
+    for _ in range(ROOT_ITERS):
+        B, dB = evaluate(table.P, w, 1)
+        r = B - p
+        g = xp.sum(r * r, axis=-1) - radius * radius
+        dg = 2.0 * xp.sum(r * dB, axis=-1)
+        ok = xp.abs(dg) > 1e-15
+        w = xp.where(ok, w - g / xp.where(ok, dg, xp.ones_like(dg)), w)
+        w = xp.minimum(xp.maximum(w, lo), hi)
+    (Bq,) = evaluate(table.P, w)
     end_x = _gather(table.px, idx[:, -1:], xp)[:, 0]
     end_y = _gather(table.py, idx[:, -1:], xp)[:, 0]
     return xp.where(found, Bq[:, 0], end_x), xp.where(found, Bq[:, 1], end_y)
