@@ -18,6 +18,7 @@ from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 import services
 from proto import DecodeError, Keys, decode
@@ -160,9 +161,10 @@ def main(argv=None) -> int:
         children.append(procs.start("guidance", "services.guidance", common, out / "logs"))
         children.append(procs.start("policy", "services.policy", common + ["--policy", args.policy] + extra, out / "logs"))
         ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])
-        import zenoh
-
-        session = zenoh.open(zenoh_config(ns))
+        try:
+            session = zenoh.open(zenoh_config(ns))
+        except Exception as exc:
+            raise UpError(f"cannot reach the router at {endpoint}: {exc}") from None
         keys = Keys("koi")
         try:
             wait_alive(session, keys, children, 20.0)

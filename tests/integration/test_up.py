@@ -86,3 +86,11 @@ def test_up_with_a_path_file(tmp_path, koi):
     assert p.returncode == 0, p.stderr
     e = json.loads((tmp_path / "o" / "metrics.json").read_text())["episodes"][0]
     assert e["curve"]["control_points"] == [[0.3, 1.0], [1.5, 1.2], [2.7, 1.0]] and e["reached_end"]
+
+
+def test_a_service_that_dies_is_reported(tmp_path, koi):
+    bad = tmp_path / "model.json"
+    bad.write_text('{"schema": 1}')
+    p = koi("up", "--sim", "--model", str(bad), "--out", str(tmp_path / "o"))
+    assert p.returncode == 1
+    assert "exited with status 2" in p.stderr and "h must be a positive number" in p.stderr
