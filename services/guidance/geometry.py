@@ -1,15 +1,18 @@
 """Projection of the fish on its path and the guidance angles of section 3.1, as NOTES.md fixes them.
 
-- P: the projection of p on the path, searched in a window of samples around the previous
-  projection (so a path passing near itself cannot make P jump), then refined on the exact
-  Bezier curve by Newton's method on (B(w) - p) . B'(w) = 0.
+- P: the projection of p on the path. On a curve it is searched among samples in a window
+  around the previous projection (so a path passing near itself cannot make P jump), then refined
+  on the exact Bezier curve by Newton's method on (B(w) - p) . B'(w) = 0. On a straight path
+  (degree 1) it is computed in closed form. Either way P is clamped to the path's ends.
 - d: signed |pP|, positive when p is on the RIGHT of the directed path.
 - alpha: heading minus the direction of the tangent ray l_P. beta: direction of p->q minus the
-  direction of l_P, q the first intersection after P (along the path) of the circle of radius R_E
-  around p with the path, or the path's end point when the circle meets no point ahead.
+  direction of l_P, q the first point after P (along the path) at distance R_E from p; q = P when
+  P itself is already R_E or more away, and q is the path's end point when the circle meets no
+  point ahead.
 - All angles wrapped to (-pi, pi].
 
-Array-namespace code, batched over N fish (one path each in a PathTable).
+Array-namespace code, batched over N fish. Fish n follows path `rows[n]` of the PathTable
+(default: path n), so many fish can share a few paths without copying their samples.
 """
 
 from __future__ import annotations
@@ -31,11 +34,13 @@ WINDOW_AHEAD = 0.8
 """How far ahead of the previous projection the search looks, metres (a step is <= 0.17 m)."""
 LOOKAHEAD_SPAN = 3.0
 """How far ahead of P the search for q looks, metres along the path."""
+LOOKAHEAD_STRIDE = 5
+"""The search for q tests every 5th sample (5 cm); the crossing is then refined on the curve."""
 
 NEWTON_ITERS = 4
 """Newton iterations refining P from the nearest sample (<= 5 mm away): quadratic convergence."""
-ROOT_ITERS = 4
-"""Newton iterations refining q from the crossing of the 1 cm sample bracket."""
+ROOT_ITERS = 5
+"""Newton iterations refining q inside the bracket of samples where the circle is crossed."""
 
 
 @dataclass
@@ -52,49 +57,80 @@ class Projection:
     at_end: object
 
 
-def _gather(a, idx, xp):
-    return xp.take_along_axis(a, idx, axis=1)
+FIELDS = ("px", "py", "w", "tx", "ty", "i", "at_end")
 
 
-def project(table: PathTable, x, y, i_prev, back: float = WINDOW_BACK, ahead: float = WINDOW_AHEAD) -> Projection:
-    """Project points (x, y) [N] (m) on the paths, searching samples from back metres behind to
-    ahead metres past sample i_prev [N]. `locate` searches the whole path."""
+def _row(a, rows):
+    return a if rows is None else a[rows]
+
+
+def _gather(a, idx, rows, xp):
+    """a[rows[n], idx[n, j]] for [N, J] indices (a: [paths, S])."""
+    if rows is None:
+        return xp.take_along_axis(a, idx, axis=1)
+    return a[rows[:, None], idx]
+
+
+def is_line(table: PathTable) -> bool:
+    """Whether every path of the table is a straight segment (degree 1): closed forms apply."""
+    return table.P.shape[-2] == 2
+
+
+def project(table: PathTable, x, y, i_prev, rows=None, back: float = WINDOW_BACK, ahead: float = WINDOW_AHEAD) -> Projection:
+    """Project points (x, y) [N] (m) on their paths, searching samples from `back` metres behind
+    to `ahead` metres past sample i_prev [N]. `locate` searches the whole path."""
     xp = array_namespace(x, table.px)
+    if is_line(table):
+        return _project_line(table, x, y, rows, xp)
     nb, na = int(round(back / table.ds)), int(round(ahead / table.ds))
     offsets = xp.arange(-nb, na + 1, dtype=xp.int64)
-    last = table.n_valid[:, None] - 1
-    idx = xp.clip(i_prev[:, None] + offsets[None, :], 0, None)
-    idx = xp.minimum(idx, last)
-    return _refine(table, x, y, idx, xp)
+    last = _row(table.n_valid, rows)[:, None] - 1
+    idx = xp.minimum(xp.clip(i_prev[:, None] + offsets[None, :], 0, None), last)
+    return _refine(table, x, y, idx, rows, xp)
 
 
-def locate(table: PathTable, x, y) -> Projection:
+def locate(table: PathTable, x, y, rows=None) -> Projection:
     """Project on the whole path (used for the first pose of a run)."""
     xp = array_namespace(x, table.px)
+    if is_line(table):
+        return _project_line(table, x, y, rows, xp)
     idx = xp.arange(table.n_samples, dtype=xp.int64)[None, :]
-    idx = xp.minimum(xp.broadcast_to(idx, (x.shape[0], table.n_samples)), table.n_valid[:, None] - 1)
-    return _refine(table, x, y, idx, xp)
+    last = _row(table.n_valid, rows)[:, None] - 1
+    idx = xp.minimum(xp.broadcast_to(idx, (x.shape[0], table.n_samples)), last)
+    return _refine(table, x, y, idx, rows, xp)
 
 
-def _refine(table: PathTable, x, y, idx, xp) -> Projection:
-    cx, cy = _gather(table.px, idx, xp), _gather(table.py, idx, xp)
+def _project_line(table: PathTable, x, y, rows, xp) -> Projection:
+    P = _row(table.P, rows)
+    ax, ay = P[:, 0, 0], P[:, 0, 1]
+    L = _row(table.length, rows)
+    tx, ty = (P[:, 1, 0] - ax) / L, (P[:, 1, 1] - ay) / L
+    s = xp.clip((x - ax) * tx + (y - ay) * ty, 0.0, None)
+    s = xp.minimum(s, L)
+    i = xp.astype(xp.round(s / table.ds), xp.int64)
+    return Projection(ax + s * tx, ay + s * ty, s / L, tx, ty, i, s >= L)
+
+
+def _refine(table: PathTable, x, y, idx, rows, xp) -> Projection:
+    cx, cy = _gather(table.px, idx, rows, xp), _gather(table.py, idx, rows, xp)
     dist2 = (cx - x[:, None]) ** 2 + (cy - y[:, None]) ** 2
     j = xp.argmin(dist2, axis=1)[:, None]
-    i = _gather(idx, j, xp)  # [N, 1] nearest sample index
-    last = table.n_valid[:, None] - 1
-    lo = _gather(table.w, xp.clip(i - 1, 0, None), xp)[:, 0]
-    hi = _gather(table.w, xp.minimum(i + 1, last), xp)[:, 0]
-    w = _gather(table.w, i, xp)[:, 0]
+    i = xp.take_along_axis(idx, j, axis=1)  # [N, 1] nearest sample index
+    last = _row(table.n_valid, rows)[:, None] - 1
+    lo = _gather(table.w, xp.clip(i - 1, 0, None), rows, xp)[:, 0]
+    hi = _gather(table.w, xp.minimum(i + 1, last), rows, xp)[:, 0]
+    w = _gather(table.w, i, rows, xp)[:, 0]
+    P = _row(table.P, rows)
     p = xp.stack([x, y], axis=-1)
     for _ in range(NEWTON_ITERS):
-        B, dB, ddB = evaluate(table.P, w, 2)
+        B, dB, ddB = evaluate(P, w, 2)
         r = B - p
         f = xp.sum(r * dB, axis=-1)
         fp = xp.sum(dB * dB, axis=-1) + xp.sum(r * ddB, axis=-1)
         ok = fp > 1e-12
         w = xp.where(ok, w - f / xp.where(ok, fp, xp.ones_like(fp)), w)
         w = xp.minimum(xp.maximum(w, lo), hi)
-    B, dB = evaluate(table.P, w, 1)
+    B, dB = evaluate(P, w, 1)
     speed = xp.sqrt(xp.sum(dB * dB, axis=-1))
     speed = xp.where(speed > 1e-12, speed, xp.ones_like(speed))
     return Projection(B[:, 0], B[:, 1], w, dB[:, 0] / speed, dB[:, 1] / speed, i[:, 0], w >= 1.0)
@@ -114,41 +150,64 @@ def path_angle(proj: Projection):
     return xp.atan2(proj.ty, proj.tx)
 
 
-def lookahead(table: PathTable, x, y, proj: Projection, radius: float = R_E, span: float = LOOKAHEAD_SPAN):
-    """q: the first point after P along the path at distance `radius` (m) from p, or the path's
-    end point (the last point searched) when the circle meets no point ahead. Returns (qx, qy)."""
+def lookahead(table: PathTable, x, y, proj: Projection, rows=None, radius: float = R_E, span: float = LOOKAHEAD_SPAN):
+    """q = (qx, qy) in m: the first point after P along the path at distance `radius` from p (see
+    the module docstring for the cases where the circle does not cross the path ahead)."""
     xp = array_namespace(x, table.px)
-    n = int(round(span / table.ds))
-    last = table.n_valid[:, None] - 1
-    idx = xp.minimum(proj.i[:, None] + xp.arange(1, n + 1, dtype=xp.int64)[None, :], last)
-    cx, cy = _gather(table.px, idx, xp), _gather(table.py, idx, xp)
+    if is_line(table):
+        return _lookahead_line(table, x, y, proj, rows, radius, xp)
+    n = int(round(span / (table.ds * LOOKAHEAD_STRIDE)))
+    last = _row(table.n_valid, rows)[:, None] - 1
+    steps = xp.arange(1, n + 1, dtype=xp.int64)[None, :] * LOOKAHEAD_STRIDE
+    idx = xp.minimum(proj.i[:, None] + steps, last)
+    cx, cy = _gather(table.px, idx, rows, xp), _gather(table.py, idx, rows, xp)
     outside = ((cx - x[:, None]) ** 2 + (cy - y[:, None]) ** 2) >= radius * radius
     found = xp.any(outside, axis=1)
     first = xp.argmax(xp.astype(outside, xp.int8), axis=1)[:, None]
-    j = _gather(idx, first, xp)
-    hi = _gather(table.w, j, xp)[:, 0]
-    lo = xp.maximum(_gather(table.w, xp.clip(j - 1, 0, None), xp)[:, 0], proj.w)
+    j = xp.take_along_axis(idx, first, axis=1)
+    hi = _gather(table.w, j, rows, xp)[:, 0]
+    lo = xp.maximum(_gather(table.w, xp.clip(j - LOOKAHEAD_STRIDE, 0, None), rows, xp)[:, 0], proj.w)
     lo = xp.minimum(lo, hi)
     # safeguarded Newton on g(w) = |B(w) - p|^2 - radius^2 inside the bracket [lo, hi]
+    P = _row(table.P, rows)
     p = xp.stack([x, y], axis=-1)
-    (Blo,), (Bhi,) = evaluate(table.P, lo), evaluate(table.P, hi)
+    (Blo,), (Bhi,) = evaluate(P, lo), evaluate(P, hi)
     g_lo = xp.sqrt(xp.sum((Blo - p) ** 2, axis=-1)) - radius
     g_hi = xp.sqrt(xp.sum((Bhi - p) ** 2, axis=-1)) - radius
-    span = g_hi - g_lo
-    frac = xp.where(span > 1e-15, -g_lo / xp.where(span > 1e-15, span, xp.ones_like(span)), xp.ones_like(span))
+    span_g = g_hi - g_lo
+    ok = span_g > 1e-15
+    frac = xp.where(ok, -g_lo / xp.where(ok, span_g, xp.ones_like(span_g)), xp.ones_like(span_g))
     w = lo + xp.clip(frac, 0.0, 1.0) * (hi - lo)
     for _ in range(ROOT_ITERS):
-        B, dB = evaluate(table.P, w, 1)
+        B, dB = evaluate(P, w, 1)
         r = B - p
         g = xp.sum(r * r, axis=-1) - radius * radius
         dg = 2.0 * xp.sum(r * dB, axis=-1)
         ok = xp.abs(dg) > 1e-15
         w = xp.where(ok, w - g / xp.where(ok, dg, xp.ones_like(dg)), w)
         w = xp.minimum(xp.maximum(w, lo), hi)
-    (Bq,) = evaluate(table.P, w)
-    end_x = _gather(table.px, idx[:, -1:], xp)[:, 0]
-    end_y = _gather(table.py, idx[:, -1:], xp)[:, 0]
-    return xp.where(found, Bq[:, 0], end_x), xp.where(found, Bq[:, 1], end_y)
+    w = xp.where(g_lo >= 0, lo, w)  # the bracket starts outside the circle
+    (Bq,) = evaluate(P, w)
+    end_x = _gather(table.px, idx[:, -1:], rows, xp)[:, 0]
+    end_y = _gather(table.py, idx[:, -1:], rows, xp)[:, 0]
+    qx, qy = xp.where(found, Bq[:, 0], end_x), xp.where(found, Bq[:, 1], end_y)
+    P_out = (proj.px - x) ** 2 + (proj.py - y) ** 2 >= radius * radius
+    return xp.where(P_out, proj.px, qx), xp.where(P_out, proj.py, qy)
+
+
+def _lookahead_line(table: PathTable, x, y, proj: Projection, rows, radius: float, xp):
+    P = _row(table.P, rows)
+    ax, ay = P[:, 0, 0], P[:, 0, 1]
+    L = _row(table.length, rows)
+    s = (x - ax) * proj.tx + (y - ay) * proj.ty  # unclamped arc position of p's foot
+    h = (x - ax) * proj.ty - (y - ay) * proj.tx  # distance to the infinite line
+    s_P = proj.w * L
+    reach = radius * radius - h * h
+    s_q = xp.where(reach > 0, s + xp.sqrt(xp.clip(reach, 0.0, None)), s_P)
+    s_P_out = (x - proj.px) ** 2 + (y - proj.py) ** 2 >= radius * radius
+    s_q = xp.where(s_P_out, s_P, xp.maximum(s_q, s_P))
+    s_q = xp.minimum(s_q, L)
+    return ax + s_q * proj.tx, ay + s_q * proj.ty
 
 
 def angles(x, y, yaw, qx, qy, proj: Projection):
@@ -158,5 +217,3 @@ def angles(x, y, yaw, qx, qy, proj: Projection):
     alpha = wrap_angle(yaw - theta_p)
     beta = wrap_angle(xp.atan2(qy - y, qx - x) - theta_p)
     return alpha, beta
-
-

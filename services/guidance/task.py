@@ -67,26 +67,27 @@ class StepObs:
 
 
 def observe(table: PathTable, x, y, yaw, k, x_prev, y_prev, i_prev, h: float = 0.5,
-            k_max: int = K_MAX, end_counts=True, first=None) -> StepObs:
+            k_max: int = K_MAX, end_counts=True, first=None, rows=None) -> StepObs:
     """Observation, reward and termination of pose k = (x, y, yaw) (m, rad), all shaped [N].
 
     x_prev, y_prev: the pose that started step k-1 (ignored where k == 0); i_prev: the sample
     index of the previous projection (ignored where first). first: where to search the whole
-    path instead of the window (default: where k == 0).
+    path instead of the window (default: where k == 0). rows: the path of each fish in the table
+    (default: fish n follows path n).
     """
     xp = array_namespace(x, table.px)
     if first is None:
         first = k == 0
-    if bool(xp.all(first)):
-        proj = geometry.locate(table, x, y)
-    elif not bool(xp.any(first)):
-        proj = geometry.project(table, x, y, i_prev)
+    if geometry.is_line(table) or not bool(xp.any(first)):
+        proj = geometry.project(table, x, y, i_prev, rows)  # on a line the window plays no part
+    elif bool(xp.all(first)):
+        proj = geometry.locate(table, x, y, rows)
     else:
-        windowed, whole = geometry.project(table, x, y, i_prev), geometry.locate(table, x, y)
+        windowed, whole = geometry.project(table, x, y, i_prev, rows), geometry.locate(table, x, y, rows)
         proj = geometry.Projection(*(xp.where(first, getattr(whole, f), getattr(windowed, f))
-                                     for f in ("px", "py", "w", "tx", "ty", "i", "at_end")))
+                                     for f in geometry.FIELDS))
     d = geometry.signed_distance(x, y, proj)
-    qx, qy = geometry.lookahead(table, x, y, proj)
+    qx, qy = geometry.lookahead(table, x, y, proj, rows)
     alpha, beta = geometry.angles(x, y, yaw, qx, qy, proj)
     zero = k == 0
     v = xp.where(zero, xp.zeros_like(x), xp.sqrt((x - x_prev) ** 2 + (y - y_prev) ** 2) / h)

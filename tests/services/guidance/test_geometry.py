@@ -133,3 +133,21 @@ def test_torch_batch_equals_numpy():
     np.testing.assert_allclose(b.vector().numpy(), a.vector(), atol=1e-12)
     np.testing.assert_allclose(b.reward.numpy(), a.reward, atol=1e-12)
     np.testing.assert_array_equal(b.done.numpy(), a.done)
+
+
+def test_line_closed_form_agrees_with_the_sampled_search():
+    """A straight segment as a degree-1 path (closed form) and as a degree-2 curve (sampled search
+    and Newton) give the same observation, also behind the start, past the end and off the path."""
+    a = np.array([[0.5, 0.4], [2.5, 1.6]])
+    line, curve = path.build([a]), path.build([elevate(a, 2)])
+    rng = np.random.default_rng(7)
+    n = 200
+    w = rng.uniform(-0.2, 1.2, n)
+    base = a[0] + w[:, None] * (a[1] - a[0])
+    pts = base + rng.uniform(-0.8, 0.8, (n, 2))
+    yaw = rng.uniform(-3, 3, n)
+    A, B = obs_of(line, pts[:, 0], pts[:, 1], yaw), obs_of(curve, pts[:, 0], pts[:, 1], yaw)
+    np.testing.assert_allclose(A.d, B.d, atol=1e-9)
+    np.testing.assert_allclose(A.alpha, B.alpha, atol=1e-9)
+    np.testing.assert_allclose(A.beta, B.beta, atol=1e-7)
+    np.testing.assert_array_equal(A.done, B.done)
