@@ -161,15 +161,18 @@ def arc_pose(x, y, yaw, s, dyaw, tau):
 def step_increments(k, m, D, A, ramp_base: float):
     """Arc length (m) and heading change (rad) of the step from pose k to pose k+1 under action m.
 
-    k, m: integer arrays (any batch shape); D, A: [7, 2] tables in the same namespace.
+    k, m: integer arrays [N] (or any shape, with shared tables); D, A: [7, 2] tables shared by all
+    fish, or [N, 7, 2] with one table per fish (domain randomisation), in the same namespace.
     """
     xp = array_namespace(k, m, D)
-    ta = k % 2
-    idx = m * 2 + ta
-    D_km = xp.take(xp.reshape(D, (-1,)), xp.reshape(idx, (-1,)))
-    A_km = xp.take(xp.reshape(A, (-1,)), xp.reshape(idx, (-1,)))
-    D_km = xp.reshape(D_km, idx.shape)
-    A_km = xp.reshape(A_km, idx.shape)
+    idx = m * 2 + k % 2
+    if D.ndim == 3:
+        n = D.shape[0]
+        D_km = xp.take_along_axis(xp.reshape(D, (n, -1)), idx[:, None], axis=1)[:, 0]
+        A_km = xp.take_along_axis(xp.reshape(A, (n, -1)), idx[:, None], axis=1)[:, 0]
+    else:
+        D_km = xp.reshape(xp.take(xp.reshape(D, (-1,)), xp.reshape(idx, (-1,))), idx.shape)
+        A_km = xp.reshape(xp.take(xp.reshape(A, (-1,)), xp.reshape(idx, (-1,))), idx.shape)
     scale = 1.0 - ramp_base ** (-(xp.astype(k, D.dtype) + 1.0))
     return scale * D_km, A_km
 

@@ -1,0 +1,209 @@
+"""The batched surrogate environment: N fish stepped together as torch tensors (CPU or CUDA).
+
+It runs the very code the services run: `services.sim.surrogate.step_increments`/`arc_pose`
+for the motion and `services.guidance.task.observe` for s_k, the reward and termination. Only
+the bookkeeping of many fish (starts, auto-reset, episode statistics) lives here.
+
+Task (NOTES.md, section 3.6): by default a straight line in open water (no walls, 30 m long; 100
+steps cover about 14 m), starts on its right with d(0) uniform in (0, R_E) and alpha(0) uniform in
+[-pi/4, pi/4], 1 m after the line's start; a run ends off the path (|d| >= R_E) or at k_max = 100
+(a time-out). On curves (`curve` = bezier, bezier6, bezier8, bezier10) each reset draws one of a
+seeded pool of curves from the curve generator and starts near its start point, offset to the
+right by U(0, 0.3) m with heading within +-pi/4 of the tangent; reaching the end also ends a run.
+
+Observation s_k = [t_a, v, d, alpha, beta] (raw units; the policy network scales it). Optional
+robustness: Gaussian observation noise (`obs_noise`, standard deviations in the observation's
+units, applied to what the policy sees, not to the reward) and per-fish randomised surrogate
+tables (`randomize_D`: relative spread of D, `randomize_A`: spread of A in rad, both uniform).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import array_api_compat.torch as xt
+import numpy as np
+import torch
+
+from services.guidance import geometry, path, task
+from services.guidance.curves import CurveSpec, degree_of, random_curve
+from services.guidance.geometry import R_E
+from services.guidance.task import TIME_LIMIT
+from services.sim.surrogate import SurrogateModel, arc_pose, step_increments, wrap_angle
+
+CURVES = ("line", "bezier", "bezier6", "bezier8", "bezier10")
+LINE = np.array([[0.0, 0.0], [30.0, 0.0]])
+"""The training line: 30 m along +x from the origin (open water: no tank)."""
+LINE_START_S = 1.0
+"""Where along the line starts are placed, metres."""
+
+
+@dataclass
+class EnvConfig:
+    """Configuration of the batched environment (units in each field's comment)."""
+
+    n_envs: int = 256
+    curve: str = "line"  # line | bezier (degrees 6, 8, 10 mixed) | bezier6 | bezier8 | bezier10
+    k_max: int = task.K_MAX  # steps per run before a time-out
+    d0: tuple[float, float] = (0.0, R_E)  # start offset to the right of the line, m
+    alpha0: tuple[float, float] = (-math.pi / 4, math.pi / 4)  # start heading relative to the path, rad
+    curve_d0: tuple[float, float] = (0.0, 0.3)  # start offset on curves, m
+    n_curves: int = 128  # size of the curve pool
+    obs_noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # std of v (m/s), d (m), alpha, beta (rad)
+    randomize_D: float = 0.0  # relative half-width of the uniform spread of D per fish
+    randomize_A: float = 0.0  # half-width of the uniform spread of A per fish, rad
+    seed: int = 0
+    device: str = "cpu"
+    dtype: str = "float32"  # float32 for training speed; float64 reproduces the services bit for bit
+    model: SurrogateModel = field(default_factory=SurrogateModel.default)
+
+
+class FishEnv:
+    """N surrogate fish on paths, auto-resetting. `step(m)` returns (obs, reward, done, info)."""
+
+    def __init__(self, cfg: EnvConfig, paths: list | None = None):
+        if cfg.curve not in CURVES:
+            raise ValueError(f"unknown curve {cfg.curve!r}; choose from {', '.join(CURVES)}")
+        self.cfg = cfg
+        self.n = cfg.n_envs
+        self.device = torch.device(cfg.device)
+        self.dtype = getattr(torch, cfg.dtype)
+        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        if paths is None:
+            paths = [LINE] if cfg.curve == "line" else self._curve_pool(cfg)
+        self.end_counts = not (cfg.curve == "line" and paths is not None and len(paths) == 1 and np.array_equal(paths[0], LINE))
+        self.table = path.build(paths).to(xt, self.device)
+        self.table = _cast(self.table, self.dtype)
+        P = np.asarray(self.table.P.cpu().numpy())
+        from services.guidance.bezier import evaluate
+
+        B0, dB0 = evaluate(P, np.zeros(len(paths)), 1)
+        self._start_xy = torch.as_tensor(B0, dtype=self.dtype, device=self.device)
+        self._start_theta = torch.as_tensor(np.arctan2(dB0[:, 1], dB0[:, 0]), dtype=self.dtype, device=self.device)
+        if cfg.curve == "line":
+            self._start_xy = self._start_xy + LINE_START_S * torch.stack(
+                [torch.cos(self._start_theta), torch.sin(self._start_theta)], dim=-1)
+        m = cfg.model
+        self.ramp_base = m.ramp_base
+        self.h = m.h
+        self.D0 = torch.as_tensor(m.D, dtype=self.dtype, device=self.device)
+        self.A0 = torch.as_tensor(m.A, dtype=self.dtype, device=self.device)
+        self.randomized = cfg.randomize_D > 0 or cfg.randomize_A > 0
+        self.D = self.D0.expand(self.n, 7, 2).clone() if self.randomized else self.D0
+        self.A = self.A0.expand(self.n, 7, 2).clone() if self.randomized else self.A0
+        self.noise = torch.tensor([0.0, *cfg.obs_noise], dtype=self.dtype, device=self.device)
+        z = lambda dt=self.dtype: torch.zeros(self.n, dtype=dt, device=self.device)  # noqa: E731
+        self.x, self.y, self.yaw = z(), z(), z()
+        self.x_prev, self.y_prev = z(), z()
+        self.k = z(torch.int64)
+        self.i_prev = z(torch.int64)
+        self.rows = z(torch.int64)
+        self.ep_return = z()
+        self.obs_raw = torch.zeros(self.n, 5, dtype=self.dtype, device=self.device)
+        self.total_steps = 0
+        self.reset()
+
+    # --- set-up ---------------------------------------------------------------------------------
+    @staticmethod
+    def _curve_pool(cfg: EnvConfig) -> list[np.ndarray]:
+        rng = np.random.default_rng([cfg.seed, 7])
+        spec = CurveSpec()
+        pool = []
+        for i in range(cfg.n_curves):
+            degree = (6, 8, 10)[i % 3] if cfg.curve == "bezier" else degree_of(cfg.curve, i)
+            pool.append(random_curve(rng, degree, spec))
+        return pool
+
+    def _uniform(self, n: int, lo: float, hi: float):
+        return lo + (hi - lo) * torch.rand(n, generator=self.gen, device=self.device, dtype=self.dtype)
+
+    # --- reset ----------------------------------------------------------------------------------
+    def reset(self, ids=None, starts=None, rows=None):
+        """Start new runs for fish `ids` (default: all) and return the observations of all fish.
+
+        starts: optional [len(ids), 3] tensor of (x, y, yaw) to start from (else drawn as the module
+        docstring says); rows: optional path index of each (else drawn from the pool)."""
+        if ids is None:
+            ids = torch.arange(self.n, device=self.device)
+        n = int(ids.shape[0])
+        if n == 0:
+            return self.observations()
+        n_paths = self.table.n_paths
+        if rows is None:
+            rows = torch.randint(0, n_paths, (n,), generator=self.gen, device=self.device) if n_paths > 1 \
+                else torch.zeros(n, dtype=torch.int64, device=self.device)
+        self.rows[ids] = rows
+        if starts is None:
+            lo, hi = self.cfg.d0 if self.cfg.curve == "line" else self.cfg.curve_d0
+            off = self._uniform(n, lo, hi)
+            theta = self._start_theta[rows]
+            x = self._start_xy[rows, 0] + off * torch.sin(theta)
+            y = self._start_xy[rows, 1] - off * torch.cos(theta)
+            yaw = wrap_angle(theta + self._uniform(n, *self.cfg.alpha0))
+        else:
+            starts = torch.as_tensor(starts, dtype=self.dtype, device=self.device)
+            x, y, yaw = starts[:, 0], starts[:, 1], starts[:, 2]
+        self.x[ids], self.y[ids], self.yaw[ids] = x, y, yaw
+        self.x_prev[ids], self.y_prev[ids] = x, y
+        self.k[ids] = 0
+        self.ep_return[ids] = 0.0
+        if self.randomized:
+            cfg = self.cfg
+            self.D[ids] = self.D0 * (1.0 + cfg.randomize_D * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1))
+            self.A[ids] = self.A0 + cfg.randomize_A * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
+        o = task.observe(self.table, x, y, yaw, self.k[ids], x, y, self.i_prev[ids], self.h, self.cfg.k_max,
+                         self.end_counts, first=torch.ones(n, dtype=torch.bool, device=self.device), rows=rows)
+        self.i_prev[ids] = o.proj.i
+        self.obs_raw[ids] = o.vector()
+        return self.observations()
+
+    def observations(self):
+        """What the policy sees: s_k [N, 5], with observation noise if configured."""
+        if bool(torch.any(self.noise > 0)):
+            return self.obs_raw + self.noise * torch.randn(self.obs_raw.shape, generator=self.gen, device=self.device, dtype=self.dtype)
+        return self.obs_raw
+
+    # --- step -----------------------------------------------------------------------------------
+    def step(self, m):
+        """Apply action indices m [N] (0..6). Returns (obs [N, 5], reward [N], done [N] bool, info)
+        where info has `time_out` [N] bool (time-limit ends), `reason` [N] (termination codes),
+        `episode_reward` [N] (mean reward of each run that ended here, NaN elsewhere) and
+        `episode_length` [N], and `final_obs` [N, 5] and `final_pose` [N, 3] (x, y, yaw): the
+observation and pose this step reached, before any reset. Fish whose run ended are reset; obs is
+then their new obs 0."""
+        m = m.to(device=self.device, dtype=torch.int64)
+        s, dyaw = step_increments(self.k, m, self.D, self.A, self.ramp_base)
+        x, y, yaw = arc_pose(self.x, self.y, self.yaw, s, dyaw, 1.0)
+        yaw = wrap_angle(yaw)
+        k = self.k + 1
+        o = task.observe(self.table, x, y, yaw, k, self.x, self.y, self.i_prev, self.h, self.cfg.k_max,
+                         self.end_counts, first=torch.zeros(self.n, dtype=torch.bool, device=self.device), rows=self.rows)
+        self.x_prev, self.y_prev = self.x, self.y
+        self.x, self.y, self.yaw, self.k = x, y, yaw, k
+        self.i_prev = o.proj.i
+        self.obs_raw = o.vector()
+        final_obs = self.obs_raw
+        reward = o.reward
+        self.ep_return = self.ep_return + reward
+        done = o.done != 0
+        info = {
+            "time_out": o.done == TIME_LIMIT,
+            "reason": o.done,
+            "episode_reward": torch.where(done, self.ep_return / k.to(self.dtype), torch.full_like(reward, math.nan)),
+            "episode_length": torch.where(done, k, torch.zeros_like(k)),
+            "final_obs": final_obs,
+            "final_pose": torch.stack([x, y, yaw], dim=-1),
+        }
+        self.total_steps += self.n
+        if bool(torch.any(done)):
+            self.obs_raw = final_obs.clone()  # the reset overwrites rows of obs_raw in place
+            self.reset(torch.nonzero(done)[:, 0])
+        return self.observations(), reward, done, info
+
+
+def _cast(table, dtype):
+    from dataclasses import replace
+
+    return replace(table, P=table.P.to(dtype), px=table.px.to(dtype), py=table.py.to(dtype), w=table.w.to(dtype),
+                   length=table.length.to(dtype))

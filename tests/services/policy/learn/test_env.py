@@ -1,0 +1,94 @@
+"""The batched env runs the services' code: same poses, observations and rewards as the single-fish
+path (SurrogateFish + Tracker) under the same actions; and the Gymnasium env passes check_env."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from services.guidance.curves import random_curve
+from services.guidance.tracker import Tracker
+from services.policy.learn.env import EnvConfig, FishEnv
+from services.policy.learn.gym_env import ENV_ID, PathFollowingEnv
+from services.sim.fish import SurrogateFish
+from services.sim.surrogate import SurrogateModel
+
+
+def single_fish(path, start, actions, end_counts):
+    """Poses, observations and rewards from the services' single-fish path."""
+    model = SurrogateModel.default()
+    fish, tr = SurrogateFish(model), Tracker(path, end_counts=end_counts)
+    fish.reset(0, *start)
+    out = []
+    o = tr.observe(0, 0, fish.x, fish.y, fish.yaw)
+    out.append((fish.x, fish.y, fish.yaw, o.t_a, o.v, o.d, o.alpha, o.beta, o.reward, o.done))
+    for m in actions:
+        if o.done:
+            break
+        fish.step(m)
+        o = tr.observe(0, fish.k, fish.x, fish.y, fish.yaw)
+        out.append((fish.x, fish.y, fish.yaw, o.t_a, o.v, o.d, o.alpha, o.beta, o.reward, o.done))
+    return np.array(out, dtype=np.float64)
+
+
+@pytest.mark.parametrize("curve", ["line", "bezier"])
+def test_batched_env_equals_single_fish(curve):
+    rng = np.random.default_rng(5)
+    n, K = 6, 40
+    if curve == "line":
+        from services.policy.learn.env import LINE
+
+        paths = [LINE]
+    else:
+        paths = [random_curve(rng, d) for d in (6, 8, 10)]
+    env = FishEnv(EnvConfig(n_envs=n, curve=curve, dtype="float64", seed=1), paths=paths)
+    rows = torch.tensor([i % len(paths) for i in range(n)])
+    starts = []
+    for i in range(n):
+        P = paths[i % len(paths)]
+        starts.append((P[0, 0] + 1.0 + 0.02 * i if curve == "line" else P[0, 0], P[0, 1] - 0.05 * i, 0.1 * i - 0.2))
+    env.reset(starts=torch.tensor(starts), rows=rows)
+    actions = rng.integers(1, 6, (K, n))
+    got = [[] for _ in range(n)]
+    alive = np.ones(n, dtype=bool)
+    for i in range(n):
+        got[i].append((env.x[i].item(), env.y[i].item(), env.yaw[i].item(), *env.obs_raw[i].tolist(), 0.0, False))
+    for t in range(K):
+        _, r, done, info = env.step(torch.as_tensor(actions[t]))
+        for i in np.nonzero(alive)[0]:
+            got[i].append((*info["final_pose"][i].tolist(), *info["final_obs"][i].tolist(), r[i].item(), bool(done[i])))
+            alive[i] = not bool(done[i])
+    for i in range(n):
+        ref = single_fish(paths[i % len(paths)], starts[i], actions[:, i], end_counts=curve != "line")
+        mine = np.array(got[i], dtype=np.float64)
+        assert mine.shape == ref.shape
+        np.testing.assert_allclose(mine, ref, atol=1e-9)
+
+
+def test_auto_reset_and_episode_reward():
+    env = FishEnv(EnvConfig(n_envs=64, seed=3))
+    finished = []
+    for _ in range(120):
+        _, r, done, info = env.step(torch.full((64,), 3))
+        finished += info["episode_reward"][done].tolist()
+        assert torch.all(env.k[done] == 0)
+    assert len(finished) >= 64  # every fish ended at least once (time limit at 100 at the latest)
+    assert all(-1.0 <= f <= 1.0 for f in finished)
+
+
+def test_check_env_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make(ENV_ID)
+    check_env(env.unwrapped)
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == (5,) and obs[1] == 0.0 and 0 < obs[2] < 0.643
+
+
+def test_gym_env_truncates_at_k_max():
+    env = PathFollowingEnv(k_max=5)
+    env.reset(seed=0, options={"start": (1.0, 0.0, 0.0)})
+    outs = [env.step(3) for _ in range(5)]
+    assert [o[2] for o in outs] == [False] * 5 and [o[3] for o in outs] == [False] * 4 + [True]
