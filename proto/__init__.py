@@ -15,6 +15,7 @@ from proto.messages import (
     Info,
     Obs,
     Path,
+    PolicyUpdate,
     Pose,
     Reset,
 )
@@ -31,6 +32,7 @@ __all__ = [
     "Keys",
     "Obs",
     "Path",
+    "PolicyUpdate",
     "Pose",
     "Reset",
     "decode",

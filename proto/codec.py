@@ -15,7 +15,7 @@ from typing import Any
 
 import msgpack
 
-from proto.messages import MESSAGE_TYPES, POSE_SOURCES, REASONS, SCHEMA_VERSION, Path
+from proto.messages import MESSAGE_TYPES, POLICY_FORMATS, POSE_SOURCES, REASONS, SCHEMA_VERSION, Path
 
 MAX_PAYLOAD_BYTES = 1 << 20
 """Largest payload the decoder accepts (1 MiB); anything larger is rejected unread."""
@@ -101,6 +101,10 @@ def _check_value(type_name: str, spec: _FieldSpec, value: Any) -> Any:
         if not isinstance(value, (list, tuple)):
             raise DecodeError(f"{where}: expected an array, got {type(value).__name__}")
         return list(value)
+    if spec.base is bytes:
+        if not isinstance(value, (bytes, bytearray)):
+            raise DecodeError(f"{where}: expected binary data, got {type(value).__name__}")
+        return bytes(value)
     if spec.base is dict:
         if not isinstance(value, dict):
             raise DecodeError(f"{where}: expected a map, got {type(value).__name__}")
@@ -120,6 +124,8 @@ def _check_semantics(type_name: str, msg: Any) -> None:
         raise DecodeError(f"action.m: must be in 0..{N_ACTIONS - 1}, got {msg.m}")
     if type_name == "path":
         msg.control_points = _control_points(msg)
+    if type_name == "policy" and msg.format not in POLICY_FORMATS:
+        raise DecodeError(f"policy.format: {msg.format!r} is not one of {', '.join(POLICY_FORMATS)}")
 
 
 def _control_points(msg: Path) -> list[list[float]]:

@@ -43,6 +43,10 @@ class Keys:
         """Queryable answering the instance's version, effective config and counters."""
         return self.token(service, instance) + "/info"
 
+    def policy(self, name: str) -> str:
+        """`<prefix>/policy/<name>`: learned policies for the policy services serving `name`."""
+        return f"{self.prefix}/policy/{check_chunk('policy name', name)}"
+
     @property
     def all_tokens(self) -> str:
         return f"{self.prefix}/svc/*/*"
@@ -54,4 +58,6 @@ class Keys:
             return parts[-1]
         if parts[-1] == "info" and "svc" in parts:
             return "info"
+        if len(parts) >= 2 and parts[-2] == "policy":
+            return "policy"
         return None

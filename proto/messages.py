@@ -97,6 +97,26 @@ class Reset:
 
 
 @dataclass
+class PolicyUpdate:
+    """A learned policy for the policy services serving `name`, sent on `<prefix>/policy/<name>`.
+
+    blob: the policy file's bytes, a Koi checkpoint (`format` "koi-checkpoint", policy.pt) or an
+    ONNX model (`format` "onnx", policy.onnx); sha256: hex digest of blob; version: the policy's
+    version (it appears in every action it decides)."""
+
+    name: str
+    version: str
+    format: str
+    sha256: str
+    blob: bytes
+    stamp: float
+    source: str = ""
+
+
+POLICY_FORMATS = ("koi-checkpoint", "onnx")
+
+
+@dataclass
 class Info:
     """Reply of a service's info queryable: what it is, how it is configured, what it counted."""
 
@@ -114,6 +134,7 @@ MESSAGE_TYPES: dict[str, type] = {
     "action": Action,
     "path": Path,
     "reset": Reset,
+    "policy": PolicyUpdate,
     "info": Info,
 }
 """Message type by its name; the name is also the last chunk of its per-fish key expression."""

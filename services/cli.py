@@ -10,7 +10,9 @@ COMMANDS = {
     "router": ("services.router.service", "run a Zenoh router"),
     "sim": ("services.sim.service", "the simulated fish: reset + action in, pose out"),
     "guidance": ("services.guidance.service", "path + pose in, observation out"),
-    "policy": ("services.policy.service", "observation in, action out"),
+    "policy": ("services.policy.service", "observation in, action out (koi policy push PATH: send a policy)"),
+    "train": ("services.policy.learn.train", "train a policy on the batched surrogate (A2C or PPO)"),
+    "eval": ("services.policy.learn.evaluate", "the paper's Table 2: a policy against the LOS baseline"),
     "status": ("services.tools.status", "list the services alive on the bus"),
     "echo": ("services.tools.echo", "print decoded messages on a key expression"),
 }

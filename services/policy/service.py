@@ -1,15 +1,28 @@
-"""`koi policy`: observation in, action out.
+"""`koi policy`: observation in, action out; learned policies swapped live.
 
 Subscribes `<prefix>/<fish>/obs`, publishes `<prefix>/<fish>/action` for every observation that
-is not `done`, with the same `run` and `k`. The policy's per-run state is reset at k = 0.
+is not `done`, with the same `run` and `k` and the deciding policy's name and version in
+`policy`. The policy's per-run state is reset at k = 0.
+
+Hot swap: the service also subscribes `<prefix>/policy/<name>` (`--name`, default the fish's
+name). An update is checked off the event loop (sha256 of the blob, it loads, a test forward pass
+gives finite [3, 7] logits); then the switch is queued on the loop, so it happens between two
+observations and no step is missed. A bad update is rejected with a logged reason (counted as
+`rejected.policy`) and the old policy keeps running.
+
+`koi policy push PATH` sends a policy file (see services/policy/push.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import sys
+import threading
 import time
 
 from proto import Action
+from services.policy.learned import PolicyLoadError, load_policy_bytes, load_policy_file
 from services.policy.los import LOSGains, LOSPolicy
 from services.runtime import Node, add_zenoh_flags
 from services.sim.surrogate import ModelError, SurrogateModel
@@ -18,12 +31,13 @@ POLICIES = ("los",)
 
 
 class PolicyService:
-    def __init__(self, node: Node, policy, model: SurrogateModel):
+    def __init__(self, node: Node, policy, model: SurrogateModel, name: str):
         self.node, self.policy, self.model = node, policy, model
         self.run: int | None = None
         self.seq = 0
         self.last: tuple[int, int] | None = None
         node.subscribe("obs", self.on_obs)
+        node.subscribe("policy", self.on_update, key=node.keys.policy(name))
 
     def state(self) -> dict:
         return {"policy": self.policy.name, "run": self.last[0] if self.last else None,
@@ -41,11 +55,46 @@ class PolicyService:
         self.node.publish("action", Action(self.node.fish, msg.run, msg.k, time.time(), m, float(self.model.X[m]),
                                            self.policy.name, seq=self.seq))
 
+    # --- hot swap -------------------------------------------------------------------------------
+    def on_update(self, msg, _key) -> None:
+        threading.Thread(target=self._check_update, args=(msg,), daemon=True, name="policy-check").start()
+
+    def _check_update(self, msg) -> None:
+        try:
+            digest = hashlib.sha256(msg.blob).hexdigest()
+            if digest != msg.sha256:
+                raise PolicyLoadError(f"sha256 mismatch: blob has {digest[:12]}..., update says {msg.sha256[:12]}...")
+            policy = load_policy_bytes(msg.blob, msg.format)
+        except PolicyLoadError as exc:
+            self.node.call_soon(self._reject, msg, str(exc))
+            return
+        except Exception as exc:  # anything else a hostile blob provokes
+            self.node.call_soon(self._reject, msg, f"{type(exc).__name__}: {str(exc)[:200]}")
+            return
+        self.node.call_soon(self._switch, policy, msg)
+
+    def _reject(self, msg, reason: str) -> None:
+        self.node.counters["rejected.policy"] += 1
+        self.node.log.warning("rejected policy update %s from %s: %s; keeping %s", msg.version, msg.source or "?",
+                              reason, self.policy.name)
+
+    def _switch(self, policy, msg) -> None:
+        old = self.policy.name
+        self.policy = policy
+        self.node.counters["swapped.policy"] += 1
+        self.node.config["policy"] = policy.name
+        self.node.log.info("switched policy %s -> %s (from %s)", old, policy.name, msg.source or "?")
+
 
 def parser() -> argparse.ArgumentParser:
     g = LOSGains()
-    ap = argparse.ArgumentParser(prog="koi policy", description="The policy service: obs in, action out.")
-    ap.add_argument("--policy", choices=POLICIES, default="los", help="which policy to serve (default: los)")
+    ap = argparse.ArgumentParser(prog="koi policy", description="The policy service: obs in, action out. "
+                                 "`koi policy push PATH` sends a policy to running services.")
+    src = ap.add_mutually_exclusive_group()
+    src.add_argument("--policy", choices=POLICIES, default="los", help="classical policy to serve (default: los)")
+    src.add_argument("--checkpoint", metavar="PATH", help="serve this learned policy (policy.pt)")
+    src.add_argument("--onnx", metavar="PATH", help="serve this learned policy (policy.onnx)")
+    ap.add_argument("--name", help="policy name whose updates this service takes (default: the fish's name)")
     ap.add_argument("--model", metavar="FILE", help="surrogate table giving the actions X^m and, for LOS, "
                     "their turns (default: Table 1)")
     ap.add_argument("--los-delta", type=float, default=g.Delta, help=f"LOS look-ahead Delta, m (default {g.Delta})")
@@ -56,6 +105,11 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["push"]:
+        from services.policy.push import main as push_main
+
+        return push_main(argv[1:])
     ap = parser()
     args = ap.parse_args(argv)
     if args.los_delta <= 0:
@@ -64,10 +118,19 @@ def main(argv=None) -> int:
         model = SurrogateModel.load(args.model) if args.model else SurrogateModel.default()
     except ModelError as exc:
         ap.exit(2, f"koi policy: error: {exc}\n")
-    policy = LOSPolicy(LOSGains(args.los_delta, args.los_k, args.los_sigma), model)
-    config = {"policy": policy.name, "gains": vars(policy.gains) if hasattr(policy.gains, "__dict__") else {},
+    try:
+        if args.checkpoint or args.onnx:
+            policy = load_policy_file(args.checkpoint or args.onnx)
+        else:
+            policy = LOSPolicy(LOSGains(args.los_delta, args.los_k, args.los_sigma), model)
+    except PolicyLoadError as exc:
+        ap.exit(2, f"koi policy: error: {exc}\n")
+    name = args.name or args.fish
+    config = {"policy": policy.name, "source": args.checkpoint or args.onnx or args.policy, "name": name,
               "model": args.model or "embedded", "fish": args.fish, "prefix": args.prefix}
+    if isinstance(policy, LOSPolicy):
+        config["gains"] = {"Delta": policy.gains.Delta, "K": policy.gains.K, "sigma": policy.gains.sigma}
     node = Node("policy", args, config)
-    svc = PolicyService(node, policy, model)
+    svc = PolicyService(node, policy, model, name)
     node.state = svc.state
     return node.run()

@@ -5,7 +5,7 @@ import math
 import msgpack
 import pytest
 
-from proto import MAX_PAYLOAD_BYTES, Action, DecodeError, Info, Obs, Path, Pose, Reset, decode, decode_any, encode
+from proto import MAX_PAYLOAD_BYTES, Action, DecodeError, Info, Obs, Path, PolicyUpdate, Pose, Reset, decode, decode_any, encode
 
 SAMPLES = {
     "pose": Pose("fish1", 7, 1.7e9, 1.25, 0.5, -3.0, "sim", k=3, run=2, t=1.5),
@@ -14,6 +14,7 @@ SAMPLES = {
     "path": Path("fish1", "p1", [[0.3, 1.0], [1.5, 1.8], [2.7, 1.0]]),
     "reset": Reset("fish1", 2, 0.3, 0.9, 0.1),
     "info": Info("sim", "h-1", "0.1.0", {"lockstep": True}, {"rx.action": 3}, {"k": 3}),
+    "policy": PolicyUpdate("fish", "abc123", "onnx", "00" * 32, b"\x00\x01binary", 1.7e9, "trainer@h"),
 }
 
 
@@ -72,6 +73,8 @@ def test_missing_required_field_is_named(name, field):
     ("obs", "t_a", 2, "must be 0 or 1"),
     ("action", "m", 7, r"must be in 0\.\.6"),
     ("path", "control_points", [[0, 0]], "at least 2 points"),
+    ("policy", "blob", "text", "expected binary data"),
+    ("policy", "format", "pickle", "not one of"),
     ("path", "control_points", [[0, 0], [1, "a"]], r"\[1\]: expected \[x, y\]"),
 ])
 def test_mistyped_field_is_named(name, field, value, words):

@@ -1,0 +1,97 @@
+"""The paper's actor-critic (section 3.4), batched over many fish.
+
+Actor and critic each have one hidden layer of 20 units. Each update collects `rollout` steps
+from every fish, then takes one gradient step on
+
+    loss = -mean(log pi(a|s) A) + value_coef * mean(A^2) - entropy_coef * mean(H(pi(.|s)))
+    A = r + gamma V(s') - V(s)
+
+with V(s') = 0 where the run ended off the path or at the end of a curve, and bootstrapped where
+it ended at the time limit (a time-out is not a terminal state). Data-parallel across processes
+with torch.distributed (gradients averaged with all_reduce) when a process group is initialised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from services.policy.learn.env import FishEnv
+
+
+@dataclass
+class A2CConfig:
+    gamma: float = 0.99
+    lr: float = 3e-3
+    rollout: int = 8
+    entropy_coef: float = 0.01
+    value_coef: float = 0.5
+    max_grad_norm: float = 1.0
+
+
+class A2C:
+    def __init__(self, actor: nn.Module, critic: nn.Module, cfg: A2CConfig, device="cpu"):
+        self.actor, self.critic, self.cfg = actor.to(device), critic.to(device), cfg
+        self.params = list(actor.parameters()) + list(critic.parameters())
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr)
+        self.distributed = dist.is_available() and dist.is_initialized()
+
+    def iteration(self, env: FishEnv, obs: torch.Tensor, on_finished) -> tuple[torch.Tensor, dict]:
+        """Collect one rollout from `env` starting at `obs`, update, return (next obs, losses).
+
+        on_finished(rewards) is called once per step with that step's finished-episode rewards in
+        env-index order (an empty list when none finished)."""
+        cfg = self.cfg
+        O, A, R, T, F = [], [], [], [], []
+        with torch.no_grad():
+            for _ in range(cfg.rollout):
+                a = torch.distributions.Categorical(logits=self.actor(obs.float())).sample()
+                nxt, r, done, info = env.step(a)
+                O.append(obs)
+                A.append(a)
+                R.append(r)
+                T.append(done & ~info["time_out"])
+                F.append(info["final_obs"])
+                on_finished(info["episode_reward"][done].tolist())
+                obs = nxt
+            O, F = torch.cat(O).float(), torch.cat(F).float()
+            A, R, T = torch.cat(A), torch.cat(R).float(), torch.cat(T)
+            target = R + cfg.gamma * self.critic(F) * (~T).float()
+        v = self.critic(O)
+        adv = (target - v).detach()
+        logp_all = torch.log_softmax(self.actor(O), dim=-1)
+        logp = logp_all.gather(1, A[:, None])[:, 0]
+        entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+        policy_loss = -(logp * adv).mean()
+        value_loss = ((target - v) ** 2).mean()
+        loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy
+        self.optimizer.zero_grad()
+        loss.backward()
+        if self.distributed:
+            world = dist.get_world_size()
+            for p in self.params:
+                if p.grad is not None:
+                    dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
+                    p.grad /= world
+        nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
+        self.optimizer.step()
+        return obs, {"policy": policy_loss.item(), "value": value_loss.item(), "entropy": entropy.item()}
+
+
+def greedy_eval(actor: nn.Module, env: FishEnv) -> float:
+    """Mean episode reward of the greedy policy over one fresh episode of each of env's fish."""
+    obs = env.reset()
+    result = torch.full((env.n,), float("nan"))
+    with torch.no_grad():
+        for _ in range(env.cfg.k_max + 1):
+            a = torch.argmax(actor(obs.float()), dim=-1)
+            obs, _, done, info = env.step(a)
+            first = done & torch.isnan(result)
+            result[first] = info["episode_reward"][first].float().cpu()
+            if not bool(torch.isnan(result).any()):
+                break
+    return float(result.mean())
+

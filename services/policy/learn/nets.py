@@ -1,0 +1,135 @@
+"""The learned policy's networks and its checkpoint format.
+
+PolicyNet maps s_k = [t_a, v, d, alpha, beta] (raw units) to 7 logits; the fixed observation
+scaling is its first operation, so it travels inside the checkpoint and the ONNX graph. Its
+layers are laid out like rsl-rl's MLP (Linear, activation, ..., Linear, numbered from 0), so a
+PPO actor trained with rsl-rl loads into it unchanged.
+
+A checkpoint (`policy.pt`, torch.save of a dict of plain types and tensors, loadable with
+weights_only=True) holds: format "koi-policy", format_version, algo, net (hidden sizes,
+activation), actor (state dict), critic (state dict, for resuming), optimizer (for resuming),
+obs_order, obs_scale, actions (X^m in rad), model (the surrogate table trained on), config,
+train (the training figures) and version (the first 12 hex digits of the sha256 of the actor's
+weights).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+
+import torch
+from torch import nn
+
+from services.guidance.geometry import R_E
+from services.guidance.task import OBS_ORDER
+
+OBS_SCALE = (1.0, 0.3, R_E, math.pi, math.pi)
+"""Each observation is divided by this before the first layer: t_a, v (m/s), d (m), alpha, beta (rad)."""
+N_ACTIONS = 7
+FORMAT = "koi-policy"
+FORMAT_VERSION = 1
+ACTIVATIONS = {"tanh": nn.Tanh, "elu": nn.ELU, "relu": nn.ReLU}
+
+
+def mlp(n_in: int, n_out: int, hidden: tuple[int, ...], activation: str) -> nn.Sequential:
+    act = ACTIVATIONS[activation]
+    layers, width = [], n_in
+    for h in hidden:
+        layers += [nn.Linear(width, h), act()]
+        width = h
+    layers.append(nn.Linear(width, n_out))
+    return nn.Sequential(*layers)
+
+
+class PolicyNet(nn.Module):
+    """Actor: obs [B, 5] -> logits [B, 7]. The paper's network: one hidden layer of 20 units."""
+
+    def __init__(self, hidden: tuple[int, ...] = (20,), activation: str = "tanh"):
+        super().__init__()
+        self.hidden, self.activation = tuple(hidden), activation
+        self.register_buffer("obs_scale", torch.tensor(OBS_SCALE, dtype=torch.float32))
+        self.mlp = mlp(5, N_ACTIONS, self.hidden, activation)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.mlp(obs / self.obs_scale)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """Greedy action indices [B] (the deployment rule: highest probability)."""
+        return torch.argmax(self(obs), dim=-1)
+
+
+class ValueNet(nn.Module):
+    """Critic: obs [B, 5] -> V(s) [B]."""
+
+    def __init__(self, hidden: tuple[int, ...] = (20,), activation: str = "tanh"):
+        super().__init__()
+        self.register_buffer("obs_scale", torch.tensor(OBS_SCALE, dtype=torch.float32))
+        self.mlp = mlp(5, 1, tuple(hidden), activation)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.mlp(obs / self.obs_scale)[..., 0]
+
+
+def weights_version(actor: PolicyNet) -> str:
+    """A short content hash of the actor's weights: the policy's version."""
+    h = hashlib.sha256()
+    for k, v in sorted(actor.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().to(torch.float32).numpy().tobytes())
+    return h.hexdigest()[:12]
+
+
+def make_checkpoint(actor: PolicyNet, algo: str, actions, model: dict, config: dict, train: dict,
+                    critic: nn.Module | None = None, optimizer=None) -> dict:
+    return {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "algo": algo,
+        "net": {"hidden": list(actor.hidden), "activation": actor.activation},
+        "actor": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
+        "critic": {k: v.detach().cpu() for k, v in critic.state_dict().items()} if critic is not None else None,
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "obs_order": list(OBS_ORDER), "obs_scale": list(OBS_SCALE), "actions": [float(a) for a in actions],
+        "model": model, "config": config, "train": train, "version": weights_version(actor),
+    }
+
+
+class CheckpointError(ValueError):
+    """A file or blob that is not a usable Koi policy checkpoint; the text says why."""
+
+
+def load_checkpoint(source) -> tuple[PolicyNet, dict]:
+    """(actor in eval mode, checkpoint dict) from a path or bytes. Raises CheckpointError."""
+    try:
+        f = io.BytesIO(source) if isinstance(source, (bytes, bytearray)) else source
+        ck = torch.load(f, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{source}: no such file") from None
+    except Exception as exc:
+        raise CheckpointError(f"not a torch checkpoint ({type(exc).__name__}: {str(exc)[:200]})") from None
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+        raise CheckpointError("not a Koi policy checkpoint (format != 'koi-policy')")
+    if ck.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint format_version {ck.get('format_version')} is not supported")
+    if list(ck.get("obs_order", [])) != list(OBS_ORDER):
+        raise CheckpointError(f"checkpoint observation order {ck.get('obs_order')} is not {list(OBS_ORDER)}")
+    try:
+        net = ck["net"]
+        actor = PolicyNet(tuple(net["hidden"]), net["activation"])
+        actor.load_state_dict(ck["actor"])
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint weights do not fit the network ({str(exc)[:200]})") from None
+    actor.eval()
+    return actor, ck
+
+
+def check_policy(actor: nn.Module) -> None:
+    """A test forward pass: a batch of 3 observations must give finite logits [3, 7]."""
+    obs = torch.tensor([[0, 0.0, 0.0, 0.0, 0.0], [1, 0.3, 0.2, -0.5, 0.3], [0, 0.2, -0.6, 3.0, -3.0]])
+    with torch.no_grad():
+        out = actor(obs)
+    if tuple(out.shape) != (3, N_ACTIONS):
+        raise CheckpointError(f"policy maps [3, 5] observations to {tuple(out.shape)}, not [3, 7] logits")
+    if not bool(torch.all(torch.isfinite(out))):
+        raise CheckpointError("policy gives non-finite logits")

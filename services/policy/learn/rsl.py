@@ -1,0 +1,110 @@
+"""PPO from rsl-rl-lib on the batched environment.
+
+`RslEnv` is the env behind rsl-rl's `VecEnv` interface: observations in a TensorDict group
+"policy" (scaled by OBS_SCALE, so the actor's MLP is exactly PolicyNet's), one action per fish
+(an index, from the categorical distribution in `categorical.py`), `time_outs` for time-limit
+ends. `train_ppo` drives rsl-rl's OnPolicyRunner one iteration at a time so that the paper's stop
+rule decides when training ends.
+
+rsl-rl's own multi-GPU mode (torchrun with WORLD_SIZE > 1, device cuda:<local rank>) uses NCCL
+only; it cannot run on a machine without GPUs, so it is not tested here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+
+import torch
+from rsl_rl.env import VecEnv
+from rsl_rl.runners import OnPolicyRunner
+from tensordict import TensorDict
+
+from services.policy.learn.env import FishEnv
+from services.policy.learn.nets import OBS_SCALE, PolicyNet, ValueNet
+
+
+class RslEnv(VecEnv):
+    def __init__(self, env: FishEnv, on_finished):
+        self.env = env
+        self.on_finished = on_finished
+        self.num_envs = env.n
+        self.num_actions = 1
+        self.max_episode_length = env.cfg.k_max
+        self.device = env.device
+        self.cfg = {"curve": env.cfg.curve, "n_envs": env.n}
+        self.scale = torch.tensor(OBS_SCALE, dtype=torch.float32, device=env.device)
+
+    @property
+    def episode_length_buf(self) -> torch.Tensor:
+        return self.env.k
+
+    @episode_length_buf.setter
+    def episode_length_buf(self, value) -> None:
+        pass  # runs start at k = 0: the surrogate's speed ramp depends on k
+
+    def _td(self, obs) -> TensorDict:
+        return TensorDict({"policy": obs.float() / self.scale}, batch_size=[self.num_envs], device=self.device)
+
+    def get_observations(self) -> TensorDict:
+        return self._td(self.env.observations())
+
+    def step(self, actions: torch.Tensor):
+        m = actions[:, 0].round().long().clamp(0, 6)
+        obs, r, done, info = self.env.step(m)
+        self.on_finished(info["episode_reward"][done].tolist())
+        return self._td(obs), r.float(), done.long(), {"time_outs": info["time_out"], "log": {}}
+
+
+def ppo_config(hidden=(20,), lr: float = 3e-3, steps_per_env: int = 16, entropy_coef: float = 0.01,
+               gamma: float = 0.99) -> dict:
+    """The rsl-rl train_cfg Koi uses for PPO."""
+    net = {"class_name": "MLPModel", "hidden_dims": list(hidden), "activation": "tanh", "obs_normalization": False}
+    return {
+        "num_steps_per_env": steps_per_env, "save_interval": 10**9, "check_for_nan": True,
+        "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
+        "algorithm": {"class_name": "PPO", "learning_rate": lr, "num_learning_epochs": 4, "num_mini_batches": 4,
+                      "clip_param": 0.2, "gamma": gamma, "lam": 0.95, "entropy_coef": entropy_coef,
+                      "desired_kl": 0.01, "schedule": "adaptive", "max_grad_norm": 1.0, "value_loss_coef": 1.0,
+                      "use_clipped_value_loss": True},
+        "actor": {**net, "distribution_cfg": {"class_name": "services.policy.learn.categorical:CategoricalDistribution",
+                                              "n_categories": 7}},
+        "critic": dict(net),
+    }
+
+
+class PPO:
+    """rsl-rl's runner with Koi's env, stepped one iteration at a time."""
+
+    def __init__(self, env: FishEnv, on_finished, hidden=(20,), lr: float = 3e-3, steps_per_env: int = 16,
+                 entropy_coef: float = 0.01, gamma: float = 0.99, device: str = "cpu"):
+        self.venv = RslEnv(env, on_finished)
+        self.cfg = ppo_config(hidden, lr, steps_per_env, entropy_coef, gamma)
+        self.hidden = tuple(hidden)
+        with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the models; the trainer logs itself
+            self.runner = OnPolicyRunner(self.venv, self.cfg, log_dir=None, device=str(device))
+
+    def iteration(self) -> dict:
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            self.runner.learn(1)
+        self.last_log = out.getvalue()
+        alg = self.runner.alg
+        return {"learning_rate": alg.learning_rate}
+
+    def actor_net(self) -> PolicyNet:
+        """The trained actor as a PolicyNet (same layers; the scaling moves into the net)."""
+        net = PolicyNet(self.hidden, "tanh")
+        net.mlp.load_state_dict(self.runner.alg.actor.mlp.state_dict())
+        return net.eval()
+
+    def critic_net(self) -> ValueNet:
+        net = ValueNet(self.hidden, "tanh")
+        net.mlp.load_state_dict(self.runner.alg.critic.mlp.state_dict())
+        return net
+
+    def load_actor_critic(self, actor_sd: dict, critic_sd: dict | None) -> None:
+        """Start from a Koi checkpoint's weights (resume)."""
+        mlp_sd = {k[len("mlp."):]: v for k, v in actor_sd.items() if k.startswith("mlp.")}
+        self.runner.alg.actor.mlp.load_state_dict(mlp_sd)
+        if critic_sd:
+            self.runner.alg.critic.mlp.load_state_dict({k[len("mlp."):]: v for k, v in critic_sd.items() if k.startswith("mlp.")})
