@@ -44,7 +44,8 @@ def parser() -> argparse.ArgumentParser:
                     help="curve of each episode; paper = degrees 6, 10, 8 in turn as in Table 2 (default)")
     ap.add_argument("--path", metavar="FILE", help="follow this path file in every episode instead")
     ap.add_argument("--seed", type=int, default=0, help="seed of the curves and starts (default 0)")
-    ap.add_argument("--policy", choices=("los",), default="los", help="policy to serve (default: los)")
+    ap.add_argument("--policy", default="los", metavar="los|PATH",
+                    help="policy to serve: los (default) or a learned policy.pt / policy.onnx")
     ap.add_argument("--model", metavar="FILE", help="surrogate table for the sim and the policy (default: Table 1)")
     ap.add_argument("--out", metavar="DIR", help="output folder (default: runs/<timestamp>/)")
     ap.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
@@ -135,6 +136,8 @@ def main(argv=None) -> int:
         ap.error("only --sim is available: the tank services (tracker, radio) are not part of this build")
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
+    if args.policy != "los" and not Path(args.policy).is_file():
+        ap.error(f"--policy {args.policy}: no such file (give los, or a policy.pt / policy.onnx)")
     try:
         episodes_plan = plan(args)
     except (PathFileError, CurveError) as exc:
@@ -159,7 +162,11 @@ def main(argv=None) -> int:
         sim_flags = [] if args.realtime else ["--lockstep"]
         children.append(procs.start("sim", "services.sim", common + sim_flags + extra, out / "logs"))
         children.append(procs.start("guidance", "services.guidance", common, out / "logs"))
-        children.append(procs.start("policy", "services.policy", common + ["--policy", args.policy] + extra, out / "logs"))
+        if args.policy == "los":
+            policy_flags = ["--policy", "los"]
+        else:
+            policy_flags = ["--onnx" if args.policy.endswith(".onnx") else "--checkpoint", args.policy]
+        children.append(procs.start("policy", "services.policy", common + policy_flags + extra, out / "logs"))
         ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])
         try:
             session = zenoh.open(zenoh_config(ns))

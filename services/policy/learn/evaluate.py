@@ -1,0 +1,160 @@
+"""`koi eval POLICY`: the paper's evaluation (section 4.2, Table 2) of a policy beside the LOS baseline.
+
+The policy (trained on the line) follows seeded random Bezier curves of degree 6, 10 and 8
+(`--curves` of each, default 1 as in the paper), `--repeats` runs each (default 5) from seeded
+starts near the curve's start; the LOS baseline runs the same curves from the same starts. For
+each curve it reports e_bar, e_max and k_o averaged over the runs (as Table 2) and the completion
+(share of runs that reached the end), and draws a PNG with both policies' tracks.
+
+The runs use the in-process loop (`services.loop`): the same cores as the services. POLICY is a
+policy.pt, a policy.onnx, or `los`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.guidance.curves import CurveError, random_curve, start_near
+from services.loop import run_episode
+from services.policy.learned import PolicyLoadError, load_policy_file
+from services.policy.los import LOSPolicy
+from services.sim.surrogate import ModelError, SurrogateModel
+
+DEGREES = (6, 10, 8)
+"""The paper's curves P1, P2, P3."""
+
+
+def eval_curves(seed: int, n_curves: int, repeats: int):
+    """[(label, control points, [starts])] for the evaluation, all from `seed`."""
+    out = []
+    for j, deg in enumerate(DEGREES):
+        for i in range(n_curves):
+            rng = np.random.default_rng([seed, deg, i])
+            P = random_curve(rng, deg)
+            starts = [start_near(np.random.default_rng([seed, deg, i, r]), P) for r in range(repeats)]
+            label = f"P{j + 1}" if n_curves == 1 else f"P{j + 1}.{i + 1}"
+            out.append((label, P, starts))
+    return out
+
+
+def evaluate(policies: dict, model: SurrogateModel, curves) -> dict:
+    """{"curves": [{label, degree, control_points, <policy>: {e_bar, e_max, k_o, completion, runs}}], "summary"}"""
+    rows = []
+    for label, P, starts in curves:
+        row = {"label": label, "degree": len(P) - 1, "control_points": P.tolist()}
+        for name, make in policies.items():
+            recs = [run_episode(model, P, st, make(), run=r) for r, st in enumerate(starts)]
+            row[name] = {
+                "e_bar": float(np.mean([r["e_bar"] for r in recs])), "e_max": float(np.mean([r["e_max"] for r in recs])),
+                "k_o": float(np.mean([r["k_o"] for r in recs])), "completion": float(np.mean([r["reached_end"] for r in recs])),
+                "runs": [{"start": r["start"], "e_bar": r["e_bar"], "e_max": r["e_max"], "k_o": r["k_o"],
+                          "reason": r["reason"], "track": [[s["x"], s["y"]] for s in r["steps"]]} for r in recs],
+            }
+        rows.append(row)
+    summary = {name: {m: float(np.mean([r[name][m] for r in rows])) for m in ("e_bar", "e_max", "k_o", "completion")}
+               for name in policies}
+    return {"curves": rows, "summary": summary}
+
+
+def table(result: dict, names: list[str]) -> str:
+    head = f"{'curve':<7} {'deg':>3}  " + "  ".join(f"{n + ': e_bar/e_max/k_o':<30} {'done':>5}" for n in names)
+    lines = [head]
+    for r in result["curves"]:
+        cells = []
+        for n in names:
+            s = r[n]
+            cells.append(f"{s['e_bar']:.3f} / {s['e_max']:.3f} / {s['k_o']:<5.1f}{'':<11} {s['completion']:>5.0%}")
+        lines.append(f"{r['label']:<7} {r['degree']:>3}  " + "  ".join(cells))
+    cells = []
+    for n in names:
+        s = result["summary"][n]
+        cells.append(f"{s['e_bar']:.3f} / {s['e_max']:.3f} / {s['k_o']:<5.1f}{'':<11} {s['completion']:>5.0%}")
+    lines.append(f"{'mean':<7} {'':>3}  " + "  ".join(cells))
+    lines.append("(the paper's real robot: P1 0.062/0.199/2.4, P2 0.038/0.173/10.8, P3 0.051/0.212/22)")
+    return "\n".join(lines)
+
+
+def plot(result: dict, names: list[str], out_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from services.guidance.bezier import evaluate as bezier
+    from services.guidance.curves import TANK
+
+    colors = ["tab:red", "tab:green", "tab:purple"]
+    for r in result["curves"]:
+        P = np.asarray(r["control_points"])
+        (B,) = bezier(P, np.linspace(0, 1, 400))
+        fig, ax = plt.subplots(figsize=(7.5, 5.2), dpi=100)
+        ax.add_patch(plt.Rectangle((0, 0), *TANK, fill=False, lw=2, color="0.3"))
+        ax.plot(B[:, 0], B[:, 1], "--", color="tab:blue", lw=1.5, label=f"desired {r['label']} (degree {r['degree']})")
+        for c, n in zip(colors, names):
+            for i, run in enumerate(r[n]["runs"]):
+                t = np.asarray(run["track"])
+                ax.plot(t[:, 0], t[:, 1], "-", color=c, lw=1, alpha=0.7,
+                        label=f"{n}: e_bar {r[n]['e_bar']:.3f} m" if i == 0 else None)
+        ax.set_xlim(-0.1, TANK[0] + 0.1)
+        ax.set_ylim(-0.1, TANK[1] + 0.1)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.legend(loc="upper right", fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out_dir / f"{r['label']}.png")
+        plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="koi eval", description=__doc__.split("\n\n")[0])
+    ap.add_argument("policy", metavar="POLICY", help="policy.pt, policy.onnx, or los")
+    ap.add_argument("--repeats", type=int, default=5, help="runs per curve (default 5)")
+    ap.add_argument("--curves", type=int, default=1, help="curves of each degree (default 1)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the curves and starts (default 0)")
+    ap.add_argument("--model", metavar="FILE", help="surrogate table the fish runs on (default: Table 1)")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
+    ap.add_argument("--out", metavar="DIR", help="folder for eval.json and the PNGs (default runs/eval-<time>)")
+    a = ap.parse_args(argv)
+    if a.repeats < 1 or a.curves < 1:
+        ap.error("--repeats and --curves must be at least 1")
+    try:
+        model = SurrogateModel.load(a.model) if a.model else SurrogateModel.default()
+    except ModelError as exc:
+        ap.exit(2, f"koi eval: error: {exc}\n")
+    policies = {}
+    if a.policy != "los":
+        try:
+            learned = load_policy_file(a.policy)
+        except PolicyLoadError as exc:
+            ap.exit(2, f"koi eval: error: {exc}\n")
+        policies[learned.name] = lambda: learned
+    policies["los"] = lambda: LOSPolicy(model=model)
+    try:
+        curves = eval_curves(a.seed, a.curves, a.repeats)
+    except CurveError as exc:
+        ap.exit(2, f"koi eval: error: {exc}\n")
+    result = evaluate(policies, model, curves)
+    result["config"] = {"policy": a.policy, "repeats": a.repeats, "curves": a.curves, "seed": a.seed,
+                        "model": a.model or "embedded"}
+    out = Path(a.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval.json").write_text(json.dumps(result, indent=1))
+    names = list(policies)
+    plot(result, names, out)
+    if a.json:
+        print(json.dumps({k: v for k, v in result.items()}, indent=1))
+    else:
+        print(table(result, names))
+        print(f"outputs in {out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""Hot swap under a running real-time loop: a pushed policy takes over between two steps, no step
+is missed, and corrupt updates are rejected while the old policy keeps running."""
+
+import hashlib
+import time
+
+import pytest
+import torch
+
+from proto import Keys, Path, PolicyUpdate, Reset, decode, encode
+from services.policy.learn.nets import PolicyNet, make_checkpoint
+from services.sim.surrogate import SurrogateModel
+
+KEYS = Keys()
+
+
+def constant_policy(m: int) -> PolicyNet:
+    """A valid learned-policy network that always prefers action m."""
+    net = PolicyNet()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+        net.mlp[-1].bias[m] = 5.0
+    return net
+
+
+def save(tmp_path, name, m):
+    model = SurrogateModel.default()
+    ck = make_checkpoint(constant_policy(m), "a2c", model.X, model.to_dict(), {"test": name}, {})
+    f = tmp_path / f"{name}.pt"
+    torch.save(ck, f)
+    return f, f"a2c/{ck['version']}"
+
+
+def test_hot_swap_in_real_time(bus, tmp_path, koi):
+    a_path, a_name = save(tmp_path, "a", 3)
+    b_path, b_name = save(tmp_path, "b", 4)
+    bus.start("sim", "services.sim")  # real time: a late action would cost a step
+    bus.start("guidance", "services.guidance", ["--k-max", "14"])
+    bus.start("policy", "services.policy", ["--checkpoint", str(a_path)])
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "guidance", "policy"})
+    poses, actions, obs = {}, {}, {}
+
+    def on_pose(smp):
+        p = decode("pose", smp.payload.to_bytes())
+        if p.k is not None and p.run == 1:
+            poses[p.k] = p
+
+    def on_action(smp):
+        a = decode("action", smp.payload.to_bytes())
+        actions[a.k] = (a, time.time())
+
+    def on_obs(smp):
+        o = decode("obs", smp.payload.to_bytes())
+        obs[o.k] = o
+
+    subs = [s.declare_subscriber(KEYS.fish("fish1", t), cb) for t, cb in (("pose", on_pose), ("action", on_action), ("obs", on_obs))]
+    s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "line", [[0.2, 1.0], [2.8, 1.0]])))
+    time.sleep(0.5)
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, 0.3, 1.0, 0.0)))
+    deadline = time.time() + 20
+    while 3 not in actions and time.time() < deadline:
+        time.sleep(0.05)
+    p = koi("policy", "push", str(b_path), "--connect", bus.endpoint, "--name", "fish1")
+    assert p.returncode == 0, p.stderr
+    while 9 not in actions and time.time() < deadline:
+        time.sleep(0.05)
+    blob = b_path.read_bytes()
+    pub = s.declare_publisher(KEYS.policy("fish1"))
+    time.sleep(0.2)
+    pub.put(encode(PolicyUpdate("fish1", "bad1", "koi-checkpoint", "0" * 64, blob, time.time(), "test")))
+    garbage = b"\x00not a checkpoint"
+    pub.put(encode(PolicyUpdate("fish1", "bad2", "koi-checkpoint", hashlib.sha256(garbage).hexdigest(), garbage,
+                                time.time(), "test")))
+    while not (obs and any(o.done for o in obs.values())) and time.time() < deadline:
+        time.sleep(0.05)
+    for sub in subs:
+        sub.undeclare()
+    K = max(obs)
+    assert obs[K].done and obs[K].reason == "time_limit" and K == 14
+    assert sorted(actions) == list(range(K)), "a step went without an action"
+    for k in range(K):
+        assert actions[k][1] < poses[k + 1].stamp, f"action {k} arrived after its step ended"
+    names = [actions[k][0].policy for k in range(K)]
+    swap = names.index(b_name)
+    assert names[:swap] == [a_name] * swap and names[swap:] == [b_name] * (K - swap) and 3 <= swap <= 9
+    assert [actions[k][0].m for k in range(K)] == [3] * swap + [4] * (K - swap)
+    info = None
+    for reply in s.get("koi/svc/policy/*/info", timeout=2.0):
+        if reply.ok is not None:
+            info = decode("info", reply.ok.payload.to_bytes())
+    assert info.counters.get("swapped.policy") == 1 and info.counters.get("rejected.policy") == 2
+    assert info.state["policy"] == b_name
+    sim_info = [decode("info", r.ok.payload.to_bytes()) for r in s.get("koi/svc/sim/*/info", timeout=2.0) if r.ok]
+    assert sim_info[0].counters.get("ignored.action", 0) == 0
+    log = (bus.log_dir / "policy.log").read_text()
+    assert "sha256 mismatch" in log and "not a torch checkpoint" in log and "switched policy" in log
+
+
+def test_serving_a_bad_file_fails_clearly(tmp_path, koi):
+    bad = tmp_path / "p.onnx"
+    bad.write_bytes(b"nope")
+    p = koi("policy", "--onnx", str(bad))
+    assert p.returncode == 2 and "not a usable ONNX policy" in p.stderr and "Traceback" not in p.stderr
+    p = koi("policy", "--checkpoint", str(tmp_path / "missing.pt"))
+    assert p.returncode == 2 and "cannot read" in p.stderr
+
+
+@pytest.mark.parametrize("fmt", ["pt", "onnx"])
+def test_up_serves_a_learned_policy(tmp_path, koi, fmt):
+    from services.policy.learn.export import export_onnx
+
+    f, name = save(tmp_path, "c", 3)
+    if fmt == "onnx":
+        export_onnx(constant_policy(3), tmp_path / "c.onnx", {"koi_policy": "a2c/const3"})
+        f, name = tmp_path / "c.onnx", "a2c/const3"
+    p = koi("up", "--sim", "--episodes", "1", "--curve", "line", "--policy", str(f), "--out", str(tmp_path / "o"), "--no-plots")
+    assert p.returncode == 0, p.stderr
+    import json
+
+    run = json.loads((tmp_path / "o" / "run.json").read_text())
+    assert run["services"]["policy"]["config"]["policy"] == name
+    steps = json.loads((tmp_path / "o" / "metrics.json").read_text())["episodes"][0]["steps"]
+    assert all(s["m"] == 3 for s in steps[:-1])
