@@ -72,13 +72,15 @@ def observe(table: PathTable, x, y, yaw, k, x_prev, y_prev, i_prev, h: float = 0
 
     x_prev, y_prev: the pose that started step k-1 (ignored where k == 0); i_prev: the sample
     index of the previous projection (ignored where first). first: where to search the whole
-    path instead of the window (default: where k == 0). rows: the path of each fish in the table
+    path instead of the window (default: where k == 0), an array or one bool for all. rows: the path of each fish in the table
     (default: fish n follows path n).
     """
     xp = array_namespace(x, table.px)
     if first is None:
         first = k == 0
-    if geometry.is_line(table) or not bool(xp.any(first)):
+    if isinstance(first, bool):  # one answer for every fish: no data-dependent branch (compilable)
+        proj = geometry.locate(table, x, y, rows) if first else geometry.project(table, x, y, i_prev, rows)
+    elif geometry.is_line(table) or not bool(xp.any(first)):
         proj = geometry.project(table, x, y, i_prev, rows)  # on a line the window plays no part
     elif bool(xp.all(first)):
         proj = geometry.locate(table, x, y, rows)

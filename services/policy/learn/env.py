@@ -56,6 +56,7 @@ class EnvConfig:
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"  # float32 for training speed; float64 reproduces the services bit for bit
+    compile: bool = False  # torch.compile the step (fuses its elementwise work; costs a compile at start)
     model: SurrogateModel = field(default_factory=SurrogateModel.default)
 
 
@@ -102,6 +103,9 @@ class FishEnv:
         self.ep_return = z()
         self.obs_raw = torch.zeros(self.n, 5, dtype=self.dtype, device=self.device)
         self.total_steps = 0
+        self._advance = self._advance_eager
+        if cfg.compile:
+            self._advance = torch.compile(self._advance_eager, dynamic=False)
         self.reset()
 
     # --- set-up ---------------------------------------------------------------------------------
@@ -165,6 +169,16 @@ class FishEnv:
         return self.obs_raw
 
     # --- step -----------------------------------------------------------------------------------
+    def _advance_eager(self, x0, y0, yaw0, k0, i_prev, rows, m, D, A):
+        """One step of every fish, pure: the surrogate's motion, then the task's observation."""
+        s, dyaw = step_increments(k0, m, D, A, self.ramp_base)
+        x, y, yaw = arc_pose(x0, y0, yaw0, s, dyaw, 1.0)
+        yaw = wrap_angle(yaw)
+        k = k0 + 1
+        o = task.observe(self.table, x, y, yaw, k, x0, y0, i_prev, self.h, self.cfg.k_max, self.end_counts,
+                         first=False, rows=rows)
+        return x, y, yaw, k, o.proj.i, o.vector(), o.reward, o.done
+
     def step(self, m):
         """Apply action indices m [N] (0..6). Returns (obs [N, 5], reward [N], done [N] bool, info)
         where info has `time_out` [N] bool (time-limit ends), `reason` [N] (termination codes),
@@ -173,23 +187,18 @@ class FishEnv:
 observation and pose this step reached, before any reset. Fish whose run ended are reset; obs is
 then their new obs 0."""
         m = m.to(device=self.device, dtype=torch.int64)
-        s, dyaw = step_increments(self.k, m, self.D, self.A, self.ramp_base)
-        x, y, yaw = arc_pose(self.x, self.y, self.yaw, s, dyaw, 1.0)
-        yaw = wrap_angle(yaw)
-        k = self.k + 1
-        o = task.observe(self.table, x, y, yaw, k, self.x, self.y, self.i_prev, self.h, self.cfg.k_max,
-                         self.end_counts, first=torch.zeros(self.n, dtype=torch.bool, device=self.device), rows=self.rows)
+        x, y, yaw, k, i, vec, reward, code = self._advance(self.x, self.y, self.yaw, self.k, self.i_prev, self.rows,
+                                                           m, self.D, self.A)
         self.x_prev, self.y_prev = self.x, self.y
         self.x, self.y, self.yaw, self.k = x, y, yaw, k
-        self.i_prev = o.proj.i
-        self.obs_raw = o.vector()
+        self.i_prev = i
+        self.obs_raw = vec
         final_obs = self.obs_raw
-        reward = o.reward
         self.ep_return = self.ep_return + reward
-        done = o.done != 0
+        done = code != 0
         info = {
-            "time_out": o.done == TIME_LIMIT,
-            "reason": o.done,
+            "time_out": code == TIME_LIMIT,
+            "reason": code,
             "episode_reward": torch.where(done, self.ep_return / k.to(self.dtype), torch.full_like(reward, math.nan)),
             "episode_length": torch.where(done, k, torch.zeros_like(k)),
             "final_obs": final_obs,

@@ -66,6 +66,8 @@ def parser() -> argparse.ArgumentParser:
                     help="std of Gaussian noise on v (m/s), d (m), alpha, beta (rad) seen by the policy")
     ap.add_argument("--randomize-D", type=float, default=0.0, help="per-fish relative spread of the table's D")
     ap.add_argument("--randomize-A", type=float, default=0.0, help="per-fish spread of the table's A, rad")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the environment step (faster at large "
+                    "--envs; costs a compile of 5-30 s at start)")
     ap.add_argument("--resume", metavar="CKPT", help="start from this checkpoint's weights (and optimizer, a2c)")
     ap.add_argument("--eval-episodes", type=int, default=1000, help="fresh line episodes for the greedy evaluation")
     ap.add_argument("--out", metavar="DIR", help="output folder (default runs/train-<time>)")
@@ -136,7 +138,8 @@ def main(argv=None) -> int:
     device = a.device if not (ranks.world > 1 and a.device.startswith("cuda")) else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     torch.manual_seed(a.seed)
     env_cfg = EnvConfig(n_envs=a.envs, curve=a.curve, obs_noise=tuple(a.obs_noise), randomize_D=a.randomize_D,
-                        randomize_A=a.randomize_A, seed=a.seed * 1000 + ranks.rank, device=device, model=model)
+                        randomize_A=a.randomize_A, seed=a.seed * 1000 + ranks.rank, device=device, model=model,
+                        compile=a.compile)
     env = FishEnv(env_cfg)
     stop = StopRule(a.threshold, a.window)
     out = Path(a.out or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
