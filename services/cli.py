@@ -39,7 +39,12 @@ def main(argv=None) -> int:
     if name not in COMMANDS:
         print(f"koi: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+    except ModuleNotFoundError as exc:
+        print(f"koi {name}: needs the Python package {exc.name!r}; install the learning extras with "
+              f"pip install -e '.[learn]'", file=sys.stderr)
+        return 2
     try:
         return int(module.main(rest) or 0)
     except KeyboardInterrupt:

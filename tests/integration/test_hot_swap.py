@@ -2,6 +2,7 @@
 is missed, and corrupt updates are rejected while the old policy keeps running."""
 
 import hashlib
+import json
 import time
 
 import pytest
@@ -117,9 +118,27 @@ def test_up_serves_a_learned_policy(tmp_path, koi, fmt):
         f, name = tmp_path / "c.onnx", "a2c/const3"
     p = koi("up", "--sim", "--episodes", "1", "--curve", "line", "--policy", str(f), "--out", str(tmp_path / "o"), "--no-plots")
     assert p.returncode == 0, p.stderr
-    import json
-
     run = json.loads((tmp_path / "o" / "run.json").read_text())
     assert run["services"]["policy"]["config"]["policy"] == name
     steps = json.loads((tmp_path / "o" / "metrics.json").read_text())["episodes"][0]["steps"]
     assert all(s["m"] == 3 for s in steps[:-1])
+
+
+def test_trainer_publishes_to_a_running_policy_service(bus, tmp_path, koi):
+    bus.start("policy", "services.policy")
+    s = bus.client()
+    bus.wait_alive(s, {"policy"})
+    p = koi("train", "--max-episodes", "200", "--eval-episodes", "20", "--no-progress", "--out", str(tmp_path / "t"),
+            "--publish", "--connect", bus.endpoint, "--name", "fish1", timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    version = json.loads((tmp_path / "t" / "train.json").read_text())["version"]
+    deadline = time.time() + 15
+    state = None
+    while time.time() < deadline:
+        for reply in s.get("koi/svc/policy/*/info", timeout=2.0):
+            if reply.ok is not None:
+                state = decode("info", reply.ok.payload.to_bytes()).state
+        if state and state["policy"] == f"a2c/{version}":
+            break
+        time.sleep(0.2)
+    assert state["policy"] == f"a2c/{version}"
