@@ -159,4 +159,18 @@ class Node:
         self.log.info("stopped (%s)", ", ".join(f"{k}={v}" for k, v in sorted(self.counters.items())) or "no traffic")
 
 
+def query_info(session: zenoh.Session, key_expr: str, timeout: float = 2.0) -> list[Info]:
+    """The Info replies of the info queryables matching key_expr (e.g. `koi/svc/*/*/info`);
+    replies that fail or do not decode are skipped."""
+    out = []
+    for reply in session.get(key_expr, timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            out.append(decode("info", reply.ok.payload.to_bytes()))
+        except DecodeError:
+            continue
+    return out
+
+
 logging.getLogger("zenoh").setLevel(logging.WARNING)

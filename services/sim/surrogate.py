@@ -129,9 +129,6 @@ class SurrogateModel:
 _KNOWN = {"schema", "source", "h", "V_max", "ramp_base", "actions"}
 
 
-def t_a(k):
-    """Time tag t_a(k) = k mod 2: 0 in the first half of a swing period."""
-    return k % 2
 
 
 def speed(k, V_max: float, ramp_base: float):

@@ -6,8 +6,8 @@ import argparse
 import json
 import sys
 
-from proto import DecodeError, decode
-from services.runtime import add_zenoh_flags, open_session
+from proto import Keys
+from services.runtime import add_zenoh_flags, open_session, query_info
 
 
 def collect(session, keys, timeout: float = 2.0) -> list[dict]:
@@ -19,15 +19,12 @@ def collect(session, keys, timeout: float = 2.0) -> list[dict]:
         parts = str(reply.ok.key_expr).split("/")
         service, instance = parts[-2], parts[-1]
         row = {"service": service, "instance": instance}
-        try:
-            answers = [r for r in session.get(keys.info(service, instance), timeout=timeout) if r.ok is not None]
-            if not answers:
-                row["error"] = "no info reply"
-            else:
-                info = decode("info", answers[0].ok.payload.to_bytes())
-                row.update(version=info.version, counters=info.counters, state=info.state, config=info.config)
-        except (DecodeError, Exception) as exc:
-            row["error"] = str(exc)
+        infos = query_info(session, keys.info(service, instance), timeout)
+        if infos:
+            info = infos[0]
+            row.update(version=info.version, counters=info.counters, state=info.state, config=info.config)
+        else:
+            row["error"] = "no valid info reply"
         rows.append(row)
     rows.sort(key=lambda r: (r["service"], r["instance"]))
     return rows
@@ -39,8 +36,6 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies (default 2)")
     add_zenoh_flags(ap, fish=False)
     args = ap.parse_args(argv)
-    from proto import Keys
-
     session = open_session(args)
     try:
         rows = collect(session, Keys(args.prefix), args.timeout)

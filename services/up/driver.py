@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from proto import DecodeError, Keys, Path, Reset, decode, encode
+from services.runtime.node import query_info
 from services.up.procs import UpError
 
 
@@ -76,17 +77,8 @@ class Driver:
 
     def guidance_path_id(self, timeout: float = 1.0) -> set:
         """The path ids the guidance instances for this fish report."""
-        ids = set()
-        for reply in self.session.get(f"{self.keys.prefix}/svc/guidance/*/info", timeout=timeout):
-            if reply.ok is None:
-                continue
-            try:
-                info = decode("info", reply.ok.payload.to_bytes())
-            except DecodeError:
-                continue
-            if info.config.get("fish") == self.fish:
-                ids.add(info.state.get("path_id"))
-        return ids
+        infos = query_info(self.session, f"{self.keys.prefix}/svc/guidance/*/info", timeout)
+        return {i.state.get("path_id") for i in infos if i.config.get("fish") == self.fish}
 
     def send_path(self, path_id: str, control_points, timeout: float = 10.0) -> None:
         """Publish the path and wait until guidance holds it."""
@@ -115,7 +107,11 @@ class Driver:
             elif time.monotonic() - last > progress_timeout:
                 k = max(log.poses) if log.poses else None
                 raise UpError(f"no progress in run {run} for {progress_timeout:.0f} s (last pose k={k})")
-        # the action for the last observation never comes: done obs end the run
+        # messages from different publishers can arrive out of order: wait for the rest of the run
+        # (the action for the last observation never comes: a done obs ends the run)
+        deadline = time.monotonic() + 2.0
+        while not complete(log) and time.monotonic() < deadline:
+            self._drain(0.05)
         return log
 
     def close(self) -> None:
@@ -123,6 +119,12 @@ class Driver:
             s.undeclare()
         for p in self._pub.values():
             p.undeclare()
+
+
+def complete(log: RunLog) -> bool:
+    """Whether a finished run has every pose and obs 0..K and every action 0..K-1."""
+    K = log.done.k
+    return all(k in log.poses and k in log.obs for k in range(K + 1)) and all(k in log.actions for k in range(K))
 
 
 def steps_of(log: RunLog) -> list[dict]:

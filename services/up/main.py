@@ -21,13 +21,14 @@ import numpy as np
 import zenoh
 
 import services
-from proto import DecodeError, Keys, decode
+from proto import Keys
 from services.guidance import metrics
 from services.guidance.curves import CURVE_KINDS, CurveError, episode_curve, start_near
 from services.guidance.pathfile import PathFileError
 from services.guidance.pathfile import load as load_path
 from services.loop import episode_record
 from services.runtime.flags import FlagError, zenoh_config
+from services.runtime.node import query_info
 from services.up import procs
 from services.up.driver import Driver, steps_of
 from services.up.plots import plot_episode
@@ -101,17 +102,8 @@ def summary(episodes: list[dict]) -> dict:
 
 
 def service_infos(session, keys: Keys) -> dict:
-    out = {}
-    for reply in session.get(f"{keys.prefix}/svc/*/*/info", timeout=2.0):
-        if reply.ok is None:
-            continue
-        try:
-            info = decode("info", reply.ok.payload.to_bytes())
-        except DecodeError:
-            continue
-        out[info.service] = {"instance": info.instance, "version": info.version, "config": info.config,
-                             "counters": info.counters}
-    return out
+    return {i.service: {"instance": i.instance, "version": i.version, "config": i.config, "counters": i.counters}
+            for i in query_info(session, f"{keys.prefix}/svc/*/*/info")}
 
 
 def wait_alive(session, keys: Keys, children, timeout: float) -> None:

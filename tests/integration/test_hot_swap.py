@@ -10,6 +10,7 @@ import torch
 
 from proto import Keys, Path, PolicyUpdate, Reset, decode, encode
 from services.policy.learn.nets import PolicyNet, make_checkpoint
+from services.runtime import query_info
 from services.sim.surrogate import SurrogateModel
 
 KEYS = Keys()
@@ -87,14 +88,11 @@ def test_hot_swap_in_real_time(bus, tmp_path, koi):
     swap = names.index(b_name)
     assert names[:swap] == [a_name] * swap and names[swap:] == [b_name] * (K - swap) and 3 <= swap <= 9
     assert [actions[k][0].m for k in range(K)] == [3] * swap + [4] * (K - swap)
-    info = None
-    for reply in s.get("koi/svc/policy/*/info", timeout=2.0):
-        if reply.ok is not None:
-            info = decode("info", reply.ok.payload.to_bytes())
+    (info,) = query_info(s, "koi/svc/policy/*/info")
     assert info.counters.get("swapped.policy") == 1 and info.counters.get("rejected.policy") == 2
     assert info.state["policy"] == b_name
-    sim_info = [decode("info", r.ok.payload.to_bytes()) for r in s.get("koi/svc/sim/*/info", timeout=2.0) if r.ok]
-    assert sim_info[0].counters.get("ignored.action", 0) == 0
+    (sim_info,) = query_info(s, "koi/svc/sim/*/info")
+    assert sim_info.counters.get("ignored.action", 0) == 0
     log = (bus.log_dir / "policy.log").read_text()
     assert "sha256 mismatch" in log and "not a torch checkpoint" in log and "switched policy" in log
 
@@ -135,10 +133,8 @@ def test_trainer_publishes_to_a_running_policy_service(bus, tmp_path, koi):
     deadline = time.time() + 15
     state = None
     while time.time() < deadline:
-        for reply in s.get("koi/svc/policy/*/info", timeout=2.0):
-            if reply.ok is not None:
-                state = decode("info", reply.ok.payload.to_bytes()).state
-        if state and state["policy"] == f"a2c/{version}":
+        state = query_info(s, "koi/svc/policy/*/info")[0].state
+        if state["policy"] == f"a2c/{version}":
             break
         time.sleep(0.2)
     assert state["policy"] == f"a2c/{version}"

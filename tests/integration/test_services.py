@@ -14,16 +14,16 @@ from services.guidance.curves import episode_curve
 from services.loop import run_episode
 from services.policy.los import LOSPolicy
 from services.sim.surrogate import SurrogateModel
+from services.runtime import query_info
 from services.tools.status import collect
 
 KEYS = Keys()
 
 
 def info_of(session, service):
-    for reply in session.get(f"koi/svc/{service}/*/info", timeout=2.0):
-        if reply.ok is not None:
-            return decode("info", reply.ok.payload.to_bytes())
-    raise AssertionError(f"no info from {service}")
+    infos = query_info(session, f"koi/svc/{service}/*/info")
+    assert infos, f"no info from {service}"
+    return infos[0]
 
 
 def wait_for(pred, timeout=10.0):
