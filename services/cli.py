@@ -13,6 +13,11 @@ COMMANDS = {
     "policy": ("services.policy.service", "observation in, action out (koi policy push PATH: send a policy)"),
     "train": ("services.policy.learn.train", "train a policy on the batched surrogate (A2C or PPO)"),
     "eval": ("services.policy.learn.evaluate", "the paper's Table 2: a policy against the LOS baseline"),
+    "record": ("services.record.recorder", "record the bus to MCAP"),
+    "recover": ("services.record.recover", "rewrite a crashed recording with a full summary and index"),
+    "replay": ("services.record.replay", "publish a recording back onto the bus"),
+    "report": ("services.record.report", "metrics, plots and an HTML page from a recording"),
+    "export": ("services.record.export", "a recording as Foxglove-readable JSON MCAP, or CSV"),
     "status": ("services.tools.status", "list the services alive on the bus"),
     "echo": ("services.tools.echo", "print decoded messages on a key expression"),
 }

@@ -44,6 +44,7 @@ class Node:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._timers: list[threading.Thread] = []
+        self._at_close: list[Callable[[], None]] = []
         self.session = open_session(args)
         token_key = self.keys.token(service, self.instance)
         self._declared.append(self.session.liveliness().declare_token(token_key))
@@ -82,6 +83,17 @@ class Node:
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
+    def subscribe_raw(self, key: str, handler: Callable[[str, bytes, int], None]) -> None:
+        """Call handler(key, payload, receive_time_ns) on the loop for every sample on `key` (a key
+        expression), undecoded (for the recorder, which keeps the exact wire bytes)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            t = time.time_ns()
+            self.counters["rx.raw"] += 1
+            self._events.put((handler, (str(sample.key_expr), sample.payload.to_bytes(), t)))
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
     def publish(self, topic: str, msg: Any, key: str | None = None) -> None:
         """Publish a message on `key` (default: this fish's key for the topic), reliably and
         blocking under congestion (nothing is dropped), without batching delay."""
@@ -114,6 +126,10 @@ class Node:
         th = threading.Thread(target=tick, daemon=True, name=f"{self.service}-timer")
         self._timers.append(th)
         th.start()
+
+    def at_close(self, fn: Callable[[], None]) -> None:
+        """Call fn() at shutdown, after the subscriptions are gone and before the session closes."""
+        self._at_close.append(fn)
 
     def stop(self, *_: Any) -> None:
         self._stopped.set()
@@ -152,6 +168,11 @@ class Node:
                 p.undeclare()
             except Exception:
                 pass
+        for fn in self._at_close:
+            try:
+                fn()
+            except Exception:
+                self.log.exception("shutdown step %s failed", getattr(fn, "__name__", fn))
         try:
             self.session.close()
         except Exception:

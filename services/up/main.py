@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import sys
 import time
 from datetime import datetime
@@ -29,6 +28,7 @@ from services.guidance.pathfile import load as load_path
 from services.loop import episode_record
 from services.runtime.flags import FlagError, zenoh_config
 from services.runtime.node import query_info
+from services.runtime.version import git_revision
 from services.up import procs
 from services.up.driver import Driver, steps_of
 from services.up.plots import plot_episode
@@ -54,16 +54,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--timeout", type=float, default=15.0,
                     help="seconds without progress before giving up (default 15)")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    ap.add_argument("--record", action="store_true", help="record the session to DIR/session.mcap (koi record)")
     return ap
-
-
-def git_revision() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
-        return out.stdout.strip() if out.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def plan(args) -> list[tuple[np.ndarray, tuple]]:
@@ -106,7 +98,7 @@ def service_infos(session, keys: Keys) -> dict:
             for i in query_info(session, f"{keys.prefix}/svc/*/*/info")}
 
 
-def wait_alive(session, keys: Keys, children, timeout: float) -> None:
+def wait_alive(session, keys: Keys, children, timeout: float, services=SERVICES) -> None:
     deadline = time.monotonic() + timeout
     while True:
         for c in children:
@@ -114,10 +106,10 @@ def wait_alive(session, keys: Keys, children, timeout: float) -> None:
                 raise UpError(f"{c.name} exited with status {c.proc.returncode} at start-up:\n{c.log_tail()}")
         alive = {str(r.ok.key_expr).split("/")[-2] for r in session.liveliness().get(keys.all_tokens, timeout=1.0)
                  if r.ok is not None}
-        if set(SERVICES) <= alive:
+        if set(services) <= alive:
             return
         if time.monotonic() > deadline:
-            raise UpError(f"services not alive within {timeout:.0f} s: {', '.join(sorted(set(SERVICES) - alive))}")
+            raise UpError(f"services not alive within {timeout:.0f} s: {', '.join(sorted(set(services) - alive))}")
         time.sleep(0.1)
 
 
@@ -167,6 +159,11 @@ def main(argv=None) -> int:
         keys = Keys("koi")
         try:
             wait_alive(session, keys, children, 20.0)
+            if args.record:
+                recorder = procs.start("record", "services.record", common + ["--out", str(out / "session.mcap")],
+                                       out / "logs")
+                children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
+                wait_alive(session, keys, children, 20.0, ("record",))
             driver = Driver(session, keys, "fish1")
 
             def check():

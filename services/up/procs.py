@@ -69,7 +69,15 @@ def wait_port(child: Child, port: int, timeout: float) -> None:
 
 
 def stop_all(children: list[Child], timeout: float = 5.0) -> None:
-    """SIGTERM every child, then SIGKILL those still running after `timeout` seconds."""
+    """SIGTERM every child, then SIGKILL those still running after `timeout` seconds. A recorder
+    (named "record") is stopped and waited for first, so it sees the others' last messages."""
+    first = [c for c in children if c.name == "record"]
+    rest = [c for c in children if c.name != "record"]
+    for group in (first, rest):
+        _stop(group, timeout)
+
+
+def _stop(children: list[Child], timeout: float) -> None:
     for c in children:
         if c.alive():
             c.proc.send_signal(signal.SIGTERM)

@@ -53,6 +53,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
     ap.add_argument("--curve", choices=CURVES, default="line", help="train on the line (default) or on curves")
     ap.add_argument("--model", metavar="FILE", help="surrogate table (default: Table 1)")
+    ap.add_argument("--d0", type=float, nargs=2, metavar=("LO", "HI"),
+                    help="start offset to the right of the path, m (default: line 0 0.643, curves 0 0.3)")
+    ap.add_argument("--alpha0", type=float, nargs=2, metavar=("LO", "HI"),
+                    help="start heading relative to the path, rad (default -pi/4 pi/4)")
     ap.add_argument("--threshold", type=float, default=0.94, help="stop at this mean of the last 50 episodes")
     ap.add_argument("--window", type=int, default=50, help="episodes in the stop rule's mean (default 50)")
     ap.add_argument("--max-seconds", type=float, default=600.0, help="give up after this much wall time")
@@ -137,7 +141,12 @@ def main(argv=None) -> int:
     ranks = _Ranks(a.device)
     device = a.device if not (ranks.world > 1 and a.device.startswith("cuda")) else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
     torch.manual_seed(a.seed)
-    env_cfg = EnvConfig(n_envs=a.envs, curve=a.curve, obs_noise=tuple(a.obs_noise), randomize_D=a.randomize_D,
+    starts = {}
+    if a.d0:
+        starts["d0" if a.curve == "line" else "curve_d0"] = tuple(a.d0)
+    if a.alpha0:
+        starts["alpha0"] = tuple(a.alpha0)
+    env_cfg = EnvConfig(n_envs=a.envs, curve=a.curve, **starts, obs_noise=tuple(a.obs_noise), randomize_D=a.randomize_D,
                         randomize_A=a.randomize_A, seed=a.seed * 1000 + ranks.rank, device=device, model=model,
                         compile=a.compile)
     env = FishEnv(env_cfg)

@@ -1,0 +1,2 @@
+"""Recorded sessions: MCAP recording (`koi record`), the reader every tool uses, recovery,
+replay, reports and export."""

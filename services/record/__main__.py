@@ -1,0 +1,5 @@
+import sys
+
+from services.record.recorder import main
+
+sys.exit(main())

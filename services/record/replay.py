@@ -1,0 +1,153 @@
+"""`koi replay FILE`: publish a recording back onto Zenoh, with its original timing.
+
+`--rate R` plays at R times the recorded speed; `--fast` as fast as the receivers take it (the
+publishers are reliable with congestion control BLOCK, so nothing is lost); `--loop` starts again
+at the end; `--start`/`--end` (seconds from the recording's first message) cut it; `--keys`
+(a key expression) picks channels; `--prefix NEW` replaces the recorded prefix in every key. When
+attached to a terminal, the space bar pauses and resumes. The exact recorded bytes are published,
+so a replay is indistinguishable from the original session on the bus. The conventions follow
+rosbag2's player where they fit (rate, loop, start offset, topic filter).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from services.record.mcapfile import Recording, RecordingError
+from services.runtime import add_zenoh_flags, open_session
+
+
+class Pause:
+    """Space toggles pause when stdin is a terminal."""
+
+    def __init__(self):
+        self.paused = threading.Event()
+        self.stop = threading.Event()
+        self._thread = None
+        if sys.stdin.isatty():
+            self._thread = threading.Thread(target=self._keys, daemon=True)
+            self._thread.start()
+
+    def _keys(self) -> None:
+        import termios
+        import tty
+
+        fd = sys.stdin.fileno()
+        old = termios.tcgetattr(fd)
+        try:
+            tty.setcbreak(fd)
+            while not self.stop.is_set():
+                r, _, _ = select.select([fd], [], [], 0.2)
+                if r and os.read(fd, 1) == b" ":
+                    if self.paused.is_set():
+                        self.paused.clear()
+                        print("resumed", file=sys.stderr)
+                    else:
+                        self.paused.set()
+                        print("paused (space to resume)", file=sys.stderr)
+        finally:
+            termios.tcsetattr(fd, termios.TCSADRAIN, old)
+
+
+def rename(topic: str, old: str, new: str | None) -> str:
+    if new is None or not topic.startswith(old + "/"):
+        return topic
+    return new + topic[len(old):]
+
+
+def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool = False, loop: bool = False,
+           start: float | None = None, end: float | None = None, keys: str | None = None, prefix: str | None = None,
+           pause: Pause | None = None, stop: threading.Event | None = None) -> dict:
+    """Publish the recording; returns {"messages", "wall_s", "lateness": [s per message]}."""
+    rng = rec.time_range()
+    if rng is None:
+        return {"messages": 0, "wall_s": 0.0, "lateness": []}
+    t_first = rng[0]
+    a = None if start is None else t_first + start
+    b = None if end is None else t_first + end
+    old_prefix = rec.session().get("prefix") or "koi"
+    pubs: dict[str, zenoh.Publisher] = {}
+    n, lateness = 0, []
+    t_begin = time.perf_counter()
+    while True:
+        t0_wall, t0_log, paused_for = None, None, 0.0
+        for m in rec.messages(keys, a, b):
+            if stop is not None and stop.is_set():
+                return {"messages": n, "wall_s": time.perf_counter() - t_begin, "lateness": lateness}
+            if t0_wall is None:
+                t0_wall, t0_log = time.perf_counter(), m.log_time
+            if pause is not None and pause.paused.is_set():
+                p0 = time.perf_counter()
+                while pause.paused.is_set():
+                    time.sleep(0.05)
+                paused_for += time.perf_counter() - p0
+            if not fast:
+                due = t0_wall + paused_for + (m.log_time - t0_log) / rate
+                delay = due - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                lateness.append(time.perf_counter() - due)
+            key = rename(m.topic, old_prefix, prefix)
+            pub = pubs.get(key)
+            if pub is None:
+                pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                reliability=zenoh.Reliability.RELIABLE, express=True)
+                pubs[key] = pub
+            pub.put(m.payload)
+            n += 1
+        if not loop:
+            break
+    for p in pubs.values():
+        p.undeclare()
+    return {"messages": n, "wall_s": time.perf_counter() - t_begin, "lateness": lateness}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="koi replay", description=__doc__.split("\n\n")[0])
+    ap.add_argument("file", metavar="FILE", help="recording (.mcap)")
+    ap.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
+    ap.add_argument("--loop", action="store_true", help="start again at the end")
+    ap.add_argument("--start", type=float, help="seconds from the first message to start at")
+    ap.add_argument("--end", type=float, help="seconds from the first message to end at")
+    ap.add_argument("--keys", metavar="PATTERN", action="append",
+                    help="key expression of the channels to replay (repeatable: any of them)")
+    ap.add_argument("--prefix", metavar="NEW", help="publish under this prefix instead of the recorded one")
+    ap.add_argument("--fast", action="store_true", help="as fast as the receivers take it")
+    ap.add_argument("--wait", type=float, default=0.5, help="seconds to let subscribers connect first (default 0.5)")
+    add_zenoh_flags(ap, fish=False)
+    a = ap.parse_args(argv)
+    if a.rate <= 0:
+        ap.error("--rate must be positive")
+    try:
+        rec = Recording(a.file)
+    except RecordingError as exc:
+        print(f"koi replay: error: {exc}", file=sys.stderr)
+        return 2
+    if rec.truncated:
+        print(f"koi replay: warning: {a.file} is truncated ({rec.problem}); replaying what is readable", file=sys.stderr)
+    session = open_session(a)
+    pause = Pause()
+    try:
+        time.sleep(a.wait)
+        out = replay(session, rec, a.rate, a.fast, a.loop, a.start, a.end, a.keys, a.prefix, pause)
+        time.sleep(0.2)
+    except KeyboardInterrupt:
+        out = None
+    finally:
+        pause.stop.set()
+        session.close()
+    if out is not None:
+        print(f"replayed {out['messages']} messages from {Path(a.file).name} in {out['wall_s']:.2f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
