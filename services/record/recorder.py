@@ -30,6 +30,10 @@ from services.runtime import Node, add_zenoh_flags, query_info
 from services.runtime.version import git_revision
 
 
+SERVICES_EVERY = 5.0
+"""Seconds between two looks at which services are alive (their info goes into koi.session)."""
+
+
 class Recorder:
     def __init__(self, node: Node, out: Path, key_expr: str, rotate_bytes: int = 0, rotate_seconds: float = 0.0,
                  attach: list[Path] | None = None, chunk_seconds: float = 0.5):
@@ -42,7 +46,8 @@ class Recorder:
         self.paths: dict[str, list] = {}
         self.policies: set[str] = set()
         self.started = time.time()
-        self.services = self._services()
+        self.services: dict = {}
+        self._refresh_services()
         self.sink: McapSink | None = None
         self._open()
         node.subscribe_raw(key_expr, self.on_sample)
@@ -50,8 +55,13 @@ class Recorder:
         node.at_close(self.finish)
 
     def _services(self) -> dict:
-        infos = query_info(self.node.session, f"{self.node.keys.prefix}/svc/*/*/info", timeout=1.0)
+        infos = query_info(self.node.session, f"{self.node.keys.prefix}/svc/*/*/info", timeout=0.5)
         return {f"{i.service}/{i.instance}": {"version": i.version, "config": i.config} for i in infos}
+
+    def _refresh_services(self) -> None:
+        """Services seen alive: those answering now, added to those seen before."""
+        self.services.update(self._services())
+        self.refreshed = time.monotonic()
 
     def _session(self, final: bool) -> dict:
         models = sorted({str(s["config"].get("model")) for s in self.services.values() if s["config"].get("model")})
@@ -113,15 +123,17 @@ class Recorder:
 
     def on_tick(self, _t: float) -> None:
         self.sink.tick()
+        if time.monotonic() - self.refreshed >= SERVICES_EVERY:
+            self._refresh_services()
         if self.rotate_seconds and time.monotonic() - self.opened >= self.rotate_seconds:
             self._rotate()
 
     def _rotate(self) -> None:
         self._close_sink()
-        self.services = self._services() or self.services
         self._open()
 
     def _close_sink(self) -> None:
+        self._refresh_services()
         self.sink.metadata(SESSION_METADATA, self._session(final=True))
         self.sink.close()
         self.node.log.info("closed %s: %d messages", self.sink.path, self.sink.messages)

@@ -1,7 +1,10 @@
 """`koi replay FILE`: publish a recording back onto Zenoh, with its original timing.
 
 `--rate R` plays at R times the recorded speed; `--fast` as fast as the receivers take it (the
-publishers are reliable with congestion control BLOCK, so nothing is lost); `--loop` starts again
+publishers are reliable with congestion control BLOCK, so nothing is lost; each key keeps its
+order, but a receiver may interleave messages of different keys otherwise than recorded, so
+replays that must keep causality across keys, such as a path before the poses on it, use
+`--rate`); `--loop` starts again
 at the end; `--start`/`--end` (seconds from the recording's first message) cut it; `--keys`
 (a key expression) picks channels; `--prefix NEW` replaces the recorded prefix in every key. When
 attached to a terminal, the space bar pauses and resumes. The exact recorded bytes are published,

@@ -184,7 +184,7 @@ def query_info(session: zenoh.Session, key_expr: str, timeout: float = 2.0) -> l
     """The Info replies of the info queryables matching key_expr (e.g. `koi/svc/*/*/info`);
     replies that fail or do not decode are skipped."""
     out = []
-    for reply in session.get(key_expr, timeout=timeout):
+    for reply in session.get(key_expr, target=zenoh.QueryTarget.ALL, timeout=timeout):
         if reply.ok is None:
             continue
         try:

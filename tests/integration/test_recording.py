@@ -1,0 +1,165 @@
+"""Recording with real processes: round trip over the bus, SIGKILL safety, replay timing, replay
+reproducing the services, and koi up --record with koi report."""
+
+import json
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+from proto import Keys, Pose, decode, encode
+from services.record.mcapfile import McapSink, Recording
+from services.record.replay import replay
+from tests.services.record.test_mcapfile import sample_messages
+
+KEYS = Keys()
+
+
+def start_recorder(bus, out, *extra):
+    child = bus.start("record", "services.record", ["--out", str(out), *extra])
+    s = bus.client()
+    bus.wait_alive(s, {"record"})
+    time.sleep(0.3)  # its subscription reaches the router
+    return child, s
+
+
+def test_every_type_round_trips_through_the_recorder(bus, tmp_path):
+    out = tmp_path / "r.mcap"
+    child, s = start_recorder(bus, out)
+    msgs = sample_messages()
+    for key, _, msg in msgs:
+        s.put(key, encode(msg))
+        time.sleep(0.02)
+    s.put("koi/fish1/pose", b"\xc1 not msgpack")  # recorded as it came: a recording keeps what was on the bus
+    time.sleep(0.5)
+    child.proc.send_signal(signal.SIGTERM)
+    assert child.proc.wait(10) == 0
+    rec = Recording(out)
+    assert rec.has_footer and not rec.truncated
+    got = list(rec.messages())
+    assert [m.payload for m in got] == [encode(m) for _, _, m in msgs] + [b"\xc1 not msgpack"]
+    for m, (key, kind, msg) in zip(got, msgs):
+        assert (m.topic, m.type) == (key, kind) and m.decode() == msg
+        if hasattr(msg, "stamp"):
+            assert m.publish_time == pytest.approx(msg.stamp, abs=1e-6)
+        assert m.log_time >= m.publish_time - 5 or not hasattr(msg, "stamp")
+    sess = rec.session()
+    assert sess["complete"] is True and sess["prefix"] == "koi" and sess["paths"] == {"p1": [[0.3, 1.0], [2.7, 1.0]]}
+    assert {k.split("/")[0] for k in sess["services"]} >= {"router", "record"}
+    assert sess["policies"] == ["los/1"] and sess["counters"]["written"] == len(msgs) + 1
+
+
+def test_sigkill_loses_at_most_the_last_second(bus, tmp_path, koi):
+    out = tmp_path / "k.mcap"
+    child, s = start_recorder(bus, out)
+    pub = s.declare_publisher("koi/fish1/pose")
+    stop = threading.Event()
+    sent = []
+
+    def publish():
+        i = 0
+        while not stop.is_set():
+            i += 1
+            t = time.time()
+            pub.put(encode(Pose("fish1", i, t, 1.0, 1.0, 0.0, "sim")))
+            sent.append(t)
+            time.sleep(0.005)
+
+    th = threading.Thread(target=publish)
+    th.start()
+    time.sleep(2.5)
+    t_kill = time.time()
+    os.kill(child.proc.pid, signal.SIGKILL)
+    time.sleep(0.3)
+    stop.set()
+    th.join()
+    child.proc.wait(5)
+    rec = Recording(out)
+    assert not rec.has_footer
+    got = list(rec.messages())
+    assert got, "nothing readable"
+    lost = t_kill - got[-1].log_time
+    assert lost < 1.0, f"lost {lost:.2f} s of data"
+    seqs = [decode("pose", m.payload).seq for m in got]
+    assert seqs == list(range(1, len(seqs) + 1))  # every message up to there, in order
+    p = koi("recover", str(out), "--out", str(tmp_path / "fixed.mcap"))
+    assert p.returncode == 0, p.stderr
+    fixed = Recording(tmp_path / "fixed.mcap")
+    assert fixed.has_footer and len(list(fixed.messages())) == len(got)
+
+
+def test_replay_keeps_order_and_rate(bus, tmp_path):
+    f = tmp_path / "syn.mcap"
+    sink = McapSink(f, KEYS)
+    t0 = 1_700_000_000.0
+    for i in range(50):
+        p = Pose("fish1", i + 1, t0 + 0.02 * i, 1.0, 1.0, 0.0, "sim")
+        sink.add("koi/fish1/pose", encode(p), int(p.stamp * 1e9), int(p.stamp * 1e9), i + 1)
+    sink.close()
+    rec = Recording(f)
+    s = bus.client()
+    for rate, expected in ((1.0, 0.98), (10.0, 0.098)):
+        got = []
+        sub = s.declare_subscriber("koi/fish1/pose", lambda smp: got.append((time.perf_counter(), decode("pose", smp.payload.to_bytes()).seq)))
+        time.sleep(0.3)
+        pub_session = bus.client()
+        time.sleep(0.5)  # as koi replay --wait: let the new session learn the subscribers' interest
+        out = replay(pub_session, rec, rate=rate)
+        time.sleep(0.3)
+        sub.undeclare()
+        assert out["messages"] == 50
+        assert [q for _, q in got] == list(range(1, 51))
+        span = got[-1][0] - got[0][0]
+        assert abs(span - expected) < 0.25 * expected + 0.05, (rate, span)
+
+
+def test_replay_reproduces_the_services(tmp_path, koi, bus):
+    """Replay only the inputs of a recorded run (path, reset, pose) into a fresh guidance and policy:
+    the observations and actions they produce equal the recorded ones, except stamp and seq."""
+    p = koi("up", "--sim", "--episodes", "2", "--record", "--seed", "3", "--out", str(tmp_path / "up"), "--no-plots")
+    assert p.returncode == 0, p.stderr
+    rec = Recording(tmp_path / "up" / "session.mcap")
+    recorded = {"obs": [], "action": []}
+    for m in rec.messages(["koi/*/obs", "koi/*/action"]):
+        recorded[m.type].append(m.decode())
+    assert len(recorded["obs"]) > 40
+    bus.start("guidance", "services.guidance")
+    bus.start("policy", "services.policy")
+    s = bus.client()
+    bus.wait_alive(s, {"guidance", "policy"})
+    got = {"obs": [], "action": []}
+    subs = [s.declare_subscriber(f"koi/fish1/{t}", (lambda t: lambda smp: got[t].append(decode(t, smp.payload.to_bytes())))(t))
+            for t in ("obs", "action")]
+    player = bus.client()
+    time.sleep(0.5)  # as koi replay --wait
+    out = replay(player, rec, rate=1.0, keys=["koi/*/path", "koi/*/reset", "koi/*/pose"])
+    deadline = time.time() + 15
+    while len(got["action"]) < len(recorded["action"]) and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    for sub in subs:
+        sub.undeclare()
+    assert out["messages"] > 40
+
+    def strip(msgs):
+        return [{k: v for k, v in vars(m).items() if k not in ("stamp", "seq")} for m in msgs]
+
+    assert strip(got["obs"]) == strip(recorded["obs"])
+    assert strip(got["action"]) == strip(recorded["action"])
+
+
+def test_up_record_and_report(tmp_path, koi):
+    p = koi("up", "--sim", "--episodes", "2", "--record", "--out", str(tmp_path / "up"), "--no-plots")
+    assert p.returncode == 0, p.stderr
+    p = koi("report", str(tmp_path / "up" / "session.mcap"), "--out", str(tmp_path / "rep"))
+    assert p.returncode == 0, p.stderr
+    page = (tmp_path / "rep" / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 6 and "run 1" in page
+    doc = json.loads((tmp_path / "rep" / "report.json").read_text())
+    metrics = json.loads((tmp_path / "up" / "metrics.json").read_text())["episodes"]
+    for r, e in zip(doc["runs"], metrics):
+        assert (r["e_bar"], r["e_max"], r["k_o"], r["reason"]) == (e["e_bar"], e["e_max"], e["k_o"], e["reason"])
+    p = koi("report", str(tmp_path / "nope.mcap"))
+    assert p.returncode == 2 and "cannot read" in p.stderr
