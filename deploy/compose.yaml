@@ -26,3 +26,8 @@ services:
   policy:
     <<: *koi
     command: ["policy", "--policy", "los", "--connect", "tcp/router:7447"]
+  record:
+    <<: *koi
+    command: ["record", "--connect", "tcp/router:7447", "--out", "/recordings/session.mcap", "--rotate-minutes", "60"]
+    volumes: ["./recordings:/recordings"]
+    stop_signal: SIGINT

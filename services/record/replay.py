@@ -122,10 +122,15 @@ def main(argv=None) -> int:
     ap.add_argument("--end", type=float, help="seconds from the first message to end at")
     ap.add_argument("--keys", metavar="PATTERN", action="append",
                     help="key expression of the channels to replay (repeatable: any of them)")
-    ap.add_argument("--prefix", metavar="NEW", help="publish under this prefix instead of the recorded one")
     ap.add_argument("--fast", action="store_true", help="as fast as the receivers take it")
     ap.add_argument("--wait", type=float, default=0.5, help="seconds to let subscribers connect first (default 0.5)")
     add_zenoh_flags(ap, fish=False)
+    # the shared --prefix flag here means: publish under this prefix instead of the recorded one
+    ap.set_defaults(prefix=None)
+    for action in ap._actions:
+        if action.dest == "prefix":
+            action.metavar = "NEW"
+            action.help = "publish under this prefix instead of the recorded one (default: the recorded prefix)"
     a = ap.parse_args(argv)
     if a.rate <= 0:
         ap.error("--rate must be positive")

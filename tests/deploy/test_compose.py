@@ -14,7 +14,7 @@ COMPOSE = Path(__file__).resolve().parents[2] / "deploy" / "compose.yaml"
 
 def test_commands_are_koi_commands():
     commands = re.findall(r'command: \["(\w+)"', COMPOSE.read_text())
-    assert set(commands) == {"router", "sim", "guidance", "policy"}
+    assert set(commands) == {"router", "sim", "guidance", "policy", "record"}
     assert set(commands) <= set(COMMANDS)
 
 

@@ -163,3 +163,80 @@ def test_up_record_and_report(tmp_path, koi):
         assert (r["e_bar"], r["e_max"], r["k_o"], r["reason"]) == (e["e_bar"], e["e_max"], e["k_o"], e["reason"])
     p = koi("report", str(tmp_path / "nope.mcap"))
     assert p.returncode == 2 and "cannot read" in p.stderr
+
+
+def test_rotation_by_size(bus, tmp_path):
+    out = tmp_path / "rot.mcap"
+    child, s = start_recorder(bus, out, "--rotate-mb", "0.02")
+    pub = s.declare_publisher("koi/fish1/pose")
+    for i in range(1500):
+        pub.put(encode(Pose("fish1", i + 1, time.time(), 1.0, 1.0, 0.0, "sim")))
+        if i % 100 == 0:
+            time.sleep(0.05)
+    time.sleep(1.0)
+    child.proc.send_signal(signal.SIGTERM)
+    assert child.proc.wait(10) == 0
+    files = [out] + sorted(tmp_path.glob("rot-*.mcap"))
+    assert len(files) >= 3 and files[0] == out and files[1].name == "rot-001.mcap"
+    seqs = []
+    for f in files:
+        rec = Recording(f)
+        assert rec.has_footer and rec.session()["complete"] is True
+        seqs += [decode("pose", m.payload).seq for m in rec.messages()]
+    assert seqs == list(range(1, 1501))
+
+
+def test_replay_pauses_on_the_space_bar(bus, tmp_path):
+    """Attached to a terminal, space pauses the replay and space again resumes it."""
+    import pty
+    import subprocess
+    import sys
+
+    f = tmp_path / "long.mcap"
+    sink = McapSink(f, KEYS)
+    t0 = 1_700_000_000.0
+    for i in range(100):
+        p = Pose("fish1", i + 1, t0 + 0.05 * i, 1.0, 1.0, 0.0, "sim")
+        sink.add("koi/fish1/pose", encode(p), int(p.stamp * 1e9), int(p.stamp * 1e9), i + 1)
+    sink.close()
+    s = bus.client()
+    got = []
+    sub = s.declare_subscriber("koi/fish1/pose", lambda smp: got.append(time.perf_counter()))
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "replay", str(f), "--connect", bus.endpoint],
+                            stdin=slave, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    os.close(slave)
+    deadline = time.time() + 20
+    while len(got) < 20 and time.time() < deadline:
+        time.sleep(0.02)
+    os.write(master, b" ")
+    time.sleep(0.3)
+    n_paused = len(got)
+    time.sleep(1.0)
+    assert len(got) == n_paused, "messages kept coming while paused"
+    os.write(master, b" ")
+    assert proc.wait(20) == 0, proc.stderr.read().decode()
+    sub.undeclare()
+    os.close(master)
+    assert len(got) == 100
+    err = proc.stderr.read().decode()
+    assert "paused" in err and "resumed" in err
+
+
+def test_replay_under_another_prefix_and_a_time_window(bus, tmp_path):
+    f = tmp_path / "syn.mcap"
+    sink = McapSink(f, KEYS)
+    t0 = 1_700_000_000.0
+    for i in range(40):
+        p = Pose("fish1", i + 1, t0 + 0.01 * i, 1.0, 1.0, 0.0, "sim")
+        sink.add("koi/fish1/pose", encode(p), int(p.stamp * 1e9), int(p.stamp * 1e9), i + 1)
+    sink.close()
+    s = bus.client()
+    got = []
+    sub = s.declare_subscriber("lab2/fish1/pose", lambda smp: got.append(decode("pose", smp.payload.to_bytes()).seq))
+    player = bus.client()
+    time.sleep(0.5)
+    out = replay(player, Recording(f), fast=True, prefix="lab2", start=0.1, end=0.195)
+    time.sleep(0.3)
+    sub.undeclare()
+    assert out["messages"] == 10 and got == list(range(11, 21))
