@@ -13,6 +13,7 @@ COMMANDS = {
     "policy": ("services.policy.service", "observation in, action out (koi policy push PATH: send a policy)"),
     "train": ("services.policy.learn.train", "train a policy on the batched surrogate (A2C or PPO)"),
     "eval": ("services.policy.learn.evaluate", "the paper's Table 2: a policy against the LOS baseline"),
+    "experiment": ("services.sim.experiment", "the paper's experiment: fit a surrogate table to a fish or a recording"),
     "record": ("services.record.recorder", "record the bus to MCAP"),
     "recover": ("services.record.recover", "rewrite a crashed recording with a full summary and index"),
     "replay": ("services.record.replay", "publish a recording back onto the bus"),

@@ -7,6 +7,7 @@ import signal
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from proto import Keys, Pose, decode, encode
@@ -240,3 +241,22 @@ def test_replay_under_another_prefix_and_a_time_window(bus, tmp_path):
     time.sleep(0.3)
     sub.undeclare()
     assert out["messages"] == 10 and got == list(range(11, 21))
+
+
+def test_experiment_fits_a_recorded_session(tmp_path, koi):
+    p = koi("up", "--sim", "--episodes", "2", "--record", "--out", str(tmp_path / "up"), "--no-plots")
+    assert p.returncode == 0, p.stderr
+    p = koi("experiment", "--from", str(tmp_path / "up" / "session.mcap"), "--out", str(tmp_path / "exp"))
+    assert p.returncode == 0, p.stderr
+    from services.sim.surrogate import SurrogateModel
+
+    fitted = SurrogateModel.load(tmp_path / "exp" / "surrogate.json")
+    paper = SurrogateModel.default()
+    assert fitted.ramp_base == pytest.approx(1.15, abs=1e-6)
+    seen = np.array(fitted.extra["fit"]["unobserved"]).reshape(-1, 2)
+    mask = np.ones((7, 2), dtype=bool)
+    for m, t in seen:
+        mask[m, t] = False
+    assert mask.any()
+    np.testing.assert_allclose(fitted.D[mask], paper.D[mask], atol=1e-9)
+    np.testing.assert_allclose(fitted.A[mask], paper.A[mask], atol=1e-12)
