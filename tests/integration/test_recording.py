@@ -91,15 +91,19 @@ def test_sigkill_loses_at_most_the_last_second(bus, tmp_path, koi):
     assert fixed.has_footer and len(list(fixed.messages())) == len(got)
 
 
-def test_replay_keeps_order_and_rate(bus, tmp_path):
-    f = tmp_path / "syn.mcap"
-    sink = McapSink(f, KEYS)
+def synthetic(path, n: int, dt: float):
+    """A recording of n poses on koi/fish1/pose, dt seconds apart (seq 1..n)."""
+    sink = McapSink(path, KEYS)
     t0 = 1_700_000_000.0
-    for i in range(50):
-        p = Pose("fish1", i + 1, t0 + 0.02 * i, 1.0, 1.0, 0.0, "sim")
+    for i in range(n):
+        p = Pose("fish1", i + 1, t0 + dt * i, 1.0, 1.0, 0.0, "sim")
         sink.add("koi/fish1/pose", encode(p), int(p.stamp * 1e9), int(p.stamp * 1e9), i + 1)
     sink.close()
-    rec = Recording(f)
+    return Recording(path)
+
+
+def test_replay_keeps_order_and_rate(bus, tmp_path):
+    rec = synthetic(tmp_path / "syn.mcap", 50, 0.02)
     s = bus.client()
     for rate, expected in ((1.0, 0.98), (10.0, 0.098)):
         got = []
@@ -193,13 +197,7 @@ def test_replay_pauses_on_the_space_bar(bus, tmp_path):
     import subprocess
     import sys
 
-    f = tmp_path / "long.mcap"
-    sink = McapSink(f, KEYS)
-    t0 = 1_700_000_000.0
-    for i in range(100):
-        p = Pose("fish1", i + 1, t0 + 0.05 * i, 1.0, 1.0, 0.0, "sim")
-        sink.add("koi/fish1/pose", encode(p), int(p.stamp * 1e9), int(p.stamp * 1e9), i + 1)
-    sink.close()
+    f = synthetic(tmp_path / "long.mcap", 100, 0.05).path
     s = bus.client()
     got = []
     sub = s.declare_subscriber("koi/fish1/pose", lambda smp: got.append(time.perf_counter()))
@@ -225,19 +223,13 @@ def test_replay_pauses_on_the_space_bar(bus, tmp_path):
 
 
 def test_replay_under_another_prefix_and_a_time_window(bus, tmp_path):
-    f = tmp_path / "syn.mcap"
-    sink = McapSink(f, KEYS)
-    t0 = 1_700_000_000.0
-    for i in range(40):
-        p = Pose("fish1", i + 1, t0 + 0.01 * i, 1.0, 1.0, 0.0, "sim")
-        sink.add("koi/fish1/pose", encode(p), int(p.stamp * 1e9), int(p.stamp * 1e9), i + 1)
-    sink.close()
+    rec = synthetic(tmp_path / "syn.mcap", 40, 0.01)
     s = bus.client()
     got = []
     sub = s.declare_subscriber("lab2/fish1/pose", lambda smp: got.append(decode("pose", smp.payload.to_bytes()).seq))
     player = bus.client()
     time.sleep(0.5)
-    out = replay(player, Recording(f), fast=True, prefix="lab2", start=0.1, end=0.195)
+    out = replay(player, rec, fast=True, prefix="lab2", start=0.1, end=0.195)
     time.sleep(0.3)
     sub.undeclare()
     assert out["messages"] == 10 and got == list(range(11, 21))
