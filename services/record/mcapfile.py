@@ -133,6 +133,24 @@ class RecordedMessage:
         return decode(self.type, self.payload)
 
 
+def _topic_filter(keys):
+    """A predicate on topics: does the topic intersect the key expression (or any of a list)?"""
+    import zenoh
+
+    try:
+        kes = [zenoh.KeyExpr(k) for k in ([keys] if isinstance(keys, str) else keys)]
+    except Exception as exc:
+        raise RecordingError(f"bad key expression {keys!r}: {exc}") from None
+    cache: dict[str, bool] = {}
+
+    def match(topic: str) -> bool:
+        if topic not in cache:
+            cache[topic] = any(ke.intersects(zenoh.KeyExpr(topic)) for ke in kes)
+        return cache[topic]
+
+    return match
+
+
 class Recording:
     """A Koi recording opened for reading (complete, or truncated by a crash)."""
 
@@ -212,21 +230,7 @@ class Recording:
         """Messages in file order (the receive order), optionally those whose topic intersects the
         key expression `keys` (a string, or a list: any of them) and whose log time lies in
         [start, end] (Unix seconds)."""
-        match = None
-        if keys:
-            import zenoh
-
-            try:
-                kes = [zenoh.KeyExpr(k) for k in ([keys] if isinstance(keys, str) else keys)]
-            except Exception as exc:
-                raise RecordingError(f"bad key expression {keys!r}: {exc}") from None
-            cache: dict[str, bool] = {}
-
-            def match(topic: str) -> bool:
-                if topic not in cache:
-                    cache[topic] = any(ke.intersects(zenoh.KeyExpr(topic)) for ke in kes)
-                return cache[topic]
-
+        match = _topic_filter(keys) if keys else None
         channels: dict[int, Channel] = {}
         for rec in self._records():
             if isinstance(rec, Channel):

@@ -21,7 +21,6 @@ import zenoh
 
 import services
 from proto import Keys
-from services.guidance import metrics
 from services.guidance.curves import CURVE_KINDS, CurveError, episode_curve, start_near
 from services.guidance.pathfile import PathFileError
 from services.guidance.pathfile import load as load_path

@@ -7,7 +7,6 @@ import time
 
 import msgpack
 import pytest
-import zenoh
 
 from proto import Action, Keys, Path, Reset, decode, encode
 from services.guidance.curves import episode_curve

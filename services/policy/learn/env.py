@@ -26,7 +26,7 @@ import array_api_compat.torch as xt
 import numpy as np
 import torch
 
-from services.guidance import geometry, path, task
+from services.guidance import path, task
 from services.guidance.curves import CurveSpec, degree_of, random_curve
 from services.guidance.geometry import R_E
 from services.guidance.task import TIME_LIMIT

@@ -1,7 +1,6 @@
 """The batched env runs the services' code: same poses, observations and rewards as the single-fish
 path (SurrogateFish + Tracker) under the same actions; and the Gymnasium env passes check_env."""
 
-import math
 
 import gymnasium as gym
 import numpy as np
