@@ -67,9 +67,12 @@ def rename(topic: str, old: str, new: str | None) -> str:
 
 
 def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool = False, loop: bool = False,
-           start: float | None = None, end: float | None = None, keys: str | None = None, prefix: str | None = None,
-           pause: Pause | None = None, stop: threading.Event | None = None) -> dict:
-    """Publish the recording; returns {"messages", "wall_s", "lateness": [s per message]}."""
+           start: float | None = None, end: float | None = None, keys=None, prefix: str | None = None,
+           pause: Pause | None = None, stop: threading.Event | None = None, settle: float = 0.5) -> dict:
+    """Publish the recording; returns {"messages", "wall_s", "lateness": [s per message]}.
+
+    Every publisher is declared first and given `settle` seconds to learn who subscribes (a
+    publisher declared at its first put can miss the subscribers for a moment)."""
     rng = rec.time_range()
     if rng is None:
         return {"messages": 0, "wall_s": 0.0, "lateness": []}
@@ -78,6 +81,11 @@ def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool
     b = None if end is None else t_first + end
     old_prefix = rec.session().get("prefix") or "koi"
     pubs: dict[str, zenoh.Publisher] = {}
+    for topic in sorted({m.topic for m in rec.messages(keys, a, b)}):
+        key = rename(topic, old_prefix, prefix)
+        pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                              reliability=zenoh.Reliability.RELIABLE, express=True)
+    time.sleep(settle)
     n, lateness = 0, []
     t_begin = time.perf_counter()
     while True:
@@ -98,13 +106,7 @@ def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool
                 if delay > 0:
                     time.sleep(delay)
                 lateness.append(time.perf_counter() - due)
-            key = rename(m.topic, old_prefix, prefix)
-            pub = pubs.get(key)
-            if pub is None:
-                pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                reliability=zenoh.Reliability.RELIABLE, express=True)
-                pubs[key] = pub
-            pub.put(m.payload)
+            pubs[rename(m.topic, old_prefix, prefix)].put(m.payload)
             n += 1
         if not loop:
             break
@@ -123,7 +125,8 @@ def main(argv=None) -> int:
     ap.add_argument("--keys", metavar="PATTERN", action="append",
                     help="key expression of the channels to replay (repeatable: any of them)")
     ap.add_argument("--fast", action="store_true", help="as fast as the receivers take it")
-    ap.add_argument("--wait", type=float, default=0.5, help="seconds to let subscribers connect first (default 0.5)")
+    ap.add_argument("--wait", type=float, default=0.5,
+                    help="seconds between declaring the publishers and the first message (default 0.5)")
     add_zenoh_flags(ap, fish=False)
     # the shared --prefix flag here means: publish under this prefix instead of the recorded one
     ap.set_defaults(prefix=None)
@@ -144,8 +147,7 @@ def main(argv=None) -> int:
     session = open_session(a)
     pause = Pause()
     try:
-        time.sleep(a.wait)
-        out = replay(session, rec, a.rate, a.fast, a.loop, a.start, a.end, a.keys, a.prefix, pause)
+        out = replay(session, rec, a.rate, a.fast, a.loop, a.start, a.end, a.keys, a.prefix, pause, settle=a.wait)
         time.sleep(0.2)
     except KeyboardInterrupt:
         out = None

@@ -1,5 +1,8 @@
 """A service's shell: session, liveliness token, info queryable, typed pub/sub, one event loop.
 
+The liveliness token is declared when the loop starts, after the service's subscriptions, so a
+service seen alive is one that receives.
+
 Zenoh delivers samples on its own threads; the node decodes them there (a bad payload is counted
 and dropped, with one log line) and queues the message. All handlers, timers included, run one
 at a time on the node's loop, so service code needs no locks. SIGINT and SIGTERM stop the loop;
@@ -46,11 +49,8 @@ class Node:
         self._timers: list[threading.Thread] = []
         self._at_close: list[Callable[[], None]] = []
         self.session = open_session(args)
-        token_key = self.keys.token(service, self.instance)
-        self._declared.append(self.session.liveliness().declare_token(token_key))
         self._info_key = self.keys.info(service, self.instance)
         self._declared.append(self.session.declare_queryable(self._info_key, self._on_info))
-        self.log.info("up as %s (zenoh %s, id %s)", token_key, args.mode, self.session.info.zid())
 
     # --- info -------------------------------------------------------------------------------
     def info(self) -> Info:
@@ -140,6 +140,10 @@ class Node:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, self.stop)
             signal.signal(signal.SIGTERM, self.stop)
+        # the token goes last: whoever sees this service alive knows its subscriptions are declared
+        token_key = self.keys.token(self.service, self.instance)
+        self._declared.append(self.session.liveliness().declare_token(token_key))
+        self.log.info("up as %s (zenoh %s, id %s)", token_key, self.args.mode, self.session.info.zid())
         status = 0
         try:
             while True:
