@@ -172,7 +172,8 @@ def test_step_clock_guidance_numbers_steps_itself(bus):
     ks = [o.k for _, o in obs]
     assert ks[:3] == [0, 1, 2] and all(o.run == 2 for _, o in obs)
     gaps = [b[0] - a[0] for a, b in zip(obs, obs[1:])]
-    assert all(abs(g - 0.5) < 0.1 for g in gaps), gaps
+    # obs 0 comes with the first pose after the reset; from then on the clock ticks every h from the reset
+    assert 0.0 < gaps[0] <= 0.6 and all(abs(g - 0.5) < 0.1 for g in gaps[1:]), gaps
     assert obs[0][1].d == pytest.approx(0.1, abs=1e-9) and obs[1][1].v > 0.0
 
 
