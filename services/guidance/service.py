@@ -6,8 +6,9 @@ the reward of pose k and termination. With `--step-clock` (for pose sources that
 steps, such as a tracker), guidance numbers the steps itself: a `reset` starts run `run` at
 k = 0 on the next pose, and every h seconds after it the latest pose becomes observation k+1.
 
-A pose of a run that has already ended, or one that arrives before any path, is ignored and
-counted (`ignored.pose`, `nopath.pose`).
+A pose of a run that has already ended (until a pose 0 starts that run number again), a k
+already observed, or a pose that arrives before any path, is ignored and counted
+(`ignored.pose`, `nopath.pose`).
 """
 
 from __future__ import annotations
@@ -67,6 +68,10 @@ class GuidanceService:
         if self.tracker is None:
             self.node.counters["nopath.pose"] += 1
             return
+        if k == 0:  # pose 0 starts the run afresh, also a run number seen before
+            self.ended.discard(run)
+            if self.last is not None and self.last[0] == run:
+                self.last = None
         if run in self.ended or (self.last is not None and self.last[0] == run and k <= self.last[1]):
             self.node.counters["ignored.pose"] += 1
             return

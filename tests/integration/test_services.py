@@ -67,7 +67,14 @@ def test_own_client_replaces_the_policy(bus):
     s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, *start)))
     assert done.wait(20), "run did not finish"
     ref = run_episode(model, P, start, LOSPolicy())
-    assert [poses[k] for k in range(len(ref["steps"]))] == [(st["x"], st["y"], st["yaw"]) for st in ref["steps"]]
+    expected = [(st["x"], st["y"], st["yaw"]) for st in ref["steps"]]
+    assert [poses[k] for k in range(len(ref["steps"]))] == expected
+    # the same run number again starts afresh
+    done.clear()
+    poses.clear()
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, *start)))
+    assert done.wait(20), "the repeated run did not finish"
+    assert [poses[k] for k in range(len(ref["steps"]))] == expected
     for sub in subs:
         sub.undeclare()
 
