@@ -2,7 +2,11 @@
 
 Work in progress toward the physics-fish issue (the model is here and checked for sanity; its
 calibration against Table 1, the switchable effects, the camera model and the service engine are
-not done yet; see the issue's note).
+not done yet; see the issue's note). Known flaw, to fix before calibrating: a strongly bent body
+swims much faster than a straight one (held u = -0.26 rad: about 0.27 m per step against 0.04 for
+u = 0), which real fish do not; the trailing-edge force, applied to a tail at large angles, is the
+first suspect (Lighthill's small-amplitude form), and a search that raised the trailing-edge depth
+to match Table 1's straight speed made it worse.
 
 Model (all SI; angles counter-clockwise):
 - Bodies: link 0 is the head, links 1..3 follow it tail-ward; link 3 carries the caudal fin.
