@@ -107,7 +107,10 @@ class _Ranks:
                 self.dist.broadcast(p.data, src=0)
 
     def close(self) -> None:
+        """Wait for every rank (rank 0 writes the outputs last), then leave the group together:
+        a rank that tears its group down while another still works can abort the process."""
         if self.world > 1:
+            self.dist.barrier()
             self.dist.destroy_process_group()
 
 
