@@ -52,6 +52,11 @@ def _specs(cls: type) -> tuple[_FieldSpec, ...]:
 
 
 _SPECS = {name: _specs(cls) for name, cls in MESSAGE_TYPES.items()}
+
+
+def field_specs(type_name: str) -> tuple[_FieldSpec, ...]:
+    """Each field of a message type: name, base type, nullable, required (from its dataclass)."""
+    return _SPECS[type_name]
 _NAME_OF = {cls: name for name, cls in MESSAGE_TYPES.items()}
 
 

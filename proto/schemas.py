@@ -8,10 +8,9 @@ field, and both allow extra fields (receivers ignore unknown fields).
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import typing
 
+from proto.codec import field_specs
 from proto.messages import MESSAGE_TYPES, POLICY_FORMATS, POSE_SOURCES, REASONS, SCHEMA_VERSION
 
 _ENUMS = {("pose", "source"): list(POSE_SOURCES), ("obs", "reason"): list(REASONS),
@@ -47,21 +46,16 @@ def _field_schema(type_name: str, name: str, base: type, json_form: bool) -> dic
 def schema(type_name: str, json_form: bool = False) -> dict:
     """The JSON Schema (a dict) of message type `type_name`."""
     cls = MESSAGE_TYPES[type_name]
-    hints = typing.get_type_hints(cls)
     props: dict = {"schema": {"const": SCHEMA_VERSION}}
     required = ["schema"]
-    for f in dataclasses.fields(cls):
-        hint = hints[f.name]
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
-        nullable = len(args) < len(typing.get_args(hint))
-        base = args[0] if args else hint
-        s = _field_schema(type_name, f.name, base, json_form)
-        if nullable:
+    for f in field_specs(type_name):
+        s = _field_schema(type_name, f.name, f.base, json_form)
+        if f.nullable:
             if "enum" in s:
                 s["enum"] = s["enum"] + [None]
             s = {"anyOf": [s, {"type": "null"}]}
         props[f.name] = s
-        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+        if f.required:
             required.append(f.name)
     title = cls.__doc__.strip().splitlines()[0] if cls.__doc__ else type_name
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"koi.{type_name}",
