@@ -41,17 +41,19 @@ class PathTable:
     def n_samples(self) -> int:
         return int(self.px.shape[1])
 
-    def to(self, xp, device=None) -> "PathTable":
-        """The same table as arrays of namespace xp (numpy or array_api_compat.torch)."""
+    def to(self, xp, device=None, dtype=None) -> "PathTable":
+        """The same table as arrays of namespace xp (numpy or array_api_compat.torch), reals in
+        dtype (default float64)."""
         kw = {} if device is None else {"device": device}
+        real = xp.float64 if dtype is None else dtype
         return replace(
             self,
-            P=xp.asarray(self.P, dtype=xp.float64, **kw),
-            px=xp.asarray(self.px, dtype=xp.float64, **kw),
-            py=xp.asarray(self.py, dtype=xp.float64, **kw),
-            w=xp.asarray(self.w, dtype=xp.float64, **kw),
+            P=xp.asarray(self.P, dtype=real, **kw),
+            px=xp.asarray(self.px, dtype=real, **kw),
+            py=xp.asarray(self.py, dtype=real, **kw),
+            w=xp.asarray(self.w, dtype=real, **kw),
             n_valid=xp.asarray(self.n_valid, dtype=xp.int64, **kw),
-            length=xp.asarray(self.length, dtype=xp.float64, **kw),
+            length=xp.asarray(self.length, dtype=real, **kw),
         )
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from services.guidance import path, task
+from services.guidance.bezier import evaluate
 from services.guidance.curves import CurveSpec, degree_of, random_curve
 from services.guidance.geometry import R_E
 from services.guidance.task import TIME_LIMIT
@@ -73,13 +74,10 @@ class FishEnv:
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
         if paths is None:
             paths = [LINE] if cfg.curve == "line" else self._curve_pool(cfg)
-        self.end_counts = not (cfg.curve == "line" and paths is not None and len(paths) == 1 and np.array_equal(paths[0], LINE))
-        self.table = path.build(paths).to(xt, self.device)
-        self.table = _cast(self.table, self.dtype)
-        P = np.asarray(self.table.P.cpu().numpy())
-        from services.guidance.bezier import evaluate
-
-        B0, dB0 = evaluate(P, np.zeros(len(paths)), 1)
+        self.end_counts = not (cfg.curve == "line" and len(paths) == 1 and np.array_equal(paths[0], LINE))
+        table = path.build(paths)
+        self.table = table.to(xt, self.device, self.dtype)
+        B0, dB0 = evaluate(table.P, np.zeros(len(paths)), 1)
         self._start_xy = torch.as_tensor(B0, dtype=self.dtype, device=self.device)
         self._start_theta = torch.as_tensor(np.arctan2(dB0[:, 1], dB0[:, 0]), dtype=self.dtype, device=self.device)
         if cfg.curve == "line":
@@ -209,10 +207,3 @@ then their new obs 0."""
             self.obs_raw = final_obs.clone()  # the reset overwrites rows of obs_raw in place
             self.reset(torch.nonzero(done)[:, 0])
         return self.observations(), reward, done, info
-
-
-def _cast(table, dtype):
-    from dataclasses import replace
-
-    return replace(table, P=table.P.to(dtype), px=table.px.to(dtype), py=table.py.to(dtype), w=table.w.to(dtype),
-                   length=table.length.to(dtype))
