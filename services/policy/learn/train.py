@@ -202,13 +202,15 @@ def main(argv=None) -> int:
         else:
             losses = algo.iteration()
         it += 1
-        merged = ranks.gather(pending)
+        elapsed = time.perf_counter() - t0
+        # one collective a round: every rank's finished episodes and whether its clock ran out
+        merged = ranks.gather((pending, elapsed > a.max_seconds))
         before = stop.episodes
         for step in range(len(pending)):
             for r in range(ranks.world):
-                stop.add(merged[r][step])
+                stop.add(merged[r][0][step])
         pending.clear()
-        elapsed = time.perf_counter() - t0
+        out_of_time = any(m[1] for m in merged)
         if bar is not None:
             bar.update(stop.episodes - before)
             bar.set_postfix(mean50=f"{stop.mean:.3f}", s=f"{elapsed:.0f}")
@@ -216,10 +218,9 @@ def main(argv=None) -> int:
             writer.add_scalar("reward/mean_last_window", stop.mean, stop.episodes)
             for k, v in losses.items():
                 writer.add_scalar(f"loss/{k}", v, it)
-        stop_now = elapsed > a.max_seconds or (a.max_episodes and stop.episodes >= a.max_episodes)
-        stop_now = any(ranks.gather(bool(stop_now)))
-        if stop_now and not stop.reached:
-            reason = "max_seconds" if elapsed > a.max_seconds else "max_episodes"
+        # stop.episodes is the same on every rank, so the episode budget needs no collective
+        if (out_of_time or (a.max_episodes and stop.episodes >= a.max_episodes)) and not stop.reached:
+            reason = "max_seconds" if out_of_time else "max_episodes"
             break
     wall = time.perf_counter() - t0
     if bar is not None:
