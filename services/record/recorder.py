@@ -46,6 +46,7 @@ class Recorder:
         self.paths: dict[str, list] = {}
         self.policies: set[str] = set()
         self.started = time.time()
+        self.git_revision = git_revision() or ""
         self.services: dict = {}
         self._refresh_services()
         self.sink: McapSink | None = None
@@ -63,12 +64,15 @@ class Recorder:
         self.services.update(self._services())
         self.refreshed = time.monotonic()
 
+    def _models(self) -> list[str]:
+        """The surrogate tables the services seen use ("embedded" or a file path), each once."""
+        return sorted({str(s["config"]["model"]) for s in self.services.values() if s["config"].get("model")})
+
     def _session(self, final: bool) -> dict:
-        models = sorted({str(s["config"].get("model")) for s in self.services.values() if s["config"].get("model")})
         return {
             "prefix": self.node.keys.prefix, "keys": self.key_expr, "host": socket.gethostname(),
             "platform": platform.platform(), "start_time": self.started, "koi_version": services.__version__,
-            "git_revision": git_revision() or "", "services": self.services, "models": models,
+            "git_revision": self.git_revision, "services": self.services, "models": self._models(),
             "paths": self.paths, "policies": sorted(self.policies), "files": [p.name for p in self.files],
             "complete": final, "counters": dict(self.node.counters),
         }
@@ -82,15 +86,11 @@ class Recorder:
         self.sink.metadata(SESSION_METADATA, self._session(final=False))
         for f in self.attach_files:
             self.sink.attach(f.name, f.read_bytes())
-        for s in self.services.values():
-            model = s["config"].get("model")
+        for model in self._models():  # each table once, however many services use it
             if model == "embedded":
                 self.sink.attach("surrogate.json (embedded)",
                                  resources.files("services.sim").joinpath("surrogate.json").read_bytes(), "application/json")
-                break
-        for s in self.services.values():
-            model = s["config"].get("model")
-            if model and model != "embedded" and Path(model).is_file():
+            elif Path(model).is_file():
                 self.sink.attach(Path(model).name, Path(model).read_bytes(), "application/json")
         self.node.log.info("recording %s to %s", self.key_expr, path)
 
