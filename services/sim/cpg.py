@@ -64,10 +64,11 @@ def x_target(t_in_step, u, h: float):
     return xp.where(xp.asarray(t_in_step < h / 2), u, xp.zeros_like(u))
 
 
-def derivatives(state: CPGState, X_c, params: CPGParams, bias):
+def derivatives(state: CPGState, X_c, params: CPGParams, bias, xp=None):
     """Time derivatives of (r, x, phi, phi_dot) under eq. 1 for a common offset target X_c (rad),
-    X_c shaped like the batch (it applies to all three joints)."""
-    xp = array_namespace(state.r)
+    X_c shaped like the batch (it applies to all three joints). `xp`: the array namespace, found
+    from the state when not given."""
+    xp = xp or array_namespace(state.r)
     R = xp.asarray(params.R, dtype=state.r.dtype)
     dr = params.zeta_r * (R - state.r)
     dx = params.zeta_x * (X_c[..., None] - state.x)
@@ -83,10 +84,11 @@ def step_rk4(state: CPGState, X_c, dt: float, params: CPGParams, bias) -> CPGSta
     def add(s: CPGState, d, a: float) -> CPGState:
         return CPGState(s.r + a * d[0], s.x + a * d[1], s.phi + a * d[2], s.phi_dot + a * d[3])
 
-    k1 = derivatives(state, X_c, params, bias)
-    k2 = derivatives(add(state, k1, dt / 2), X_c, params, bias)
-    k3 = derivatives(add(state, k2, dt / 2), X_c, params, bias)
-    k4 = derivatives(add(state, k3, dt), X_c, params, bias)
+    xp = array_namespace(state.r)
+    k1 = derivatives(state, X_c, params, bias, xp)
+    k2 = derivatives(add(state, k1, dt / 2), X_c, params, bias, xp)
+    k3 = derivatives(add(state, k2, dt / 2), X_c, params, bias, xp)
+    k4 = derivatives(add(state, k3, dt), X_c, params, bias, xp)
     d = [(a + 2 * b + 2 * c + e) / 6.0 for a, b, c, e in zip(k1, k2, k3, k4)]
     return add(state, d, dt)
 

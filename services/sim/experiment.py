@@ -10,8 +10,9 @@ Writes DIR/surrogate.json (the shipped default's format), DIR/table.txt (the fit
 the paper's Table 1, V_max by the project's rule and the paper's), DIR/speed.png (measured speed
 curves of the random-input runs with the fitted eq. 5) and DIR/experiment.json (the runs).
 
-Engines: `surrogate` (a surrogate table, `--model FILE`). The physics engine of the physics-fish
-issue is not part of this build.
+Engines: `surrogate` (a surrogate table, `--model FILE`) and `physics` (the physics fish of
+`--fish-model FILE`, driven by the inputs X^m of `--model` or Table 1; its poses are the centre of
+gravity and the head's heading at the step boundaries, the truth without camera noise).
 """
 
 from __future__ import annotations
@@ -24,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from services.sim.fishmodel import FishModel, FishModelError
 from services.sim.fit import Fit, Run, fit
+from services.sim.physics import PhysicsFish
 from services.sim.surrogate import N_ACTIONS, ModelError, SurrogateModel, arc_pose, step_increments, wrap_angle
 
 M, G_R, K_R, G_C, K_C = 7, 5, 23, 3, 59
@@ -40,6 +43,20 @@ def surrogate_runs(model: SurrogateModel, actions: np.ndarray) -> np.ndarray:
         x, y, yaw = arc_pose(x, y, yaw, s, dyaw, 1.0)
         yaw = wrap_angle(yaw)
         out[:, k + 1] = np.stack([x, y, yaw], axis=-1)
+    return out
+
+
+def physics_runs(fish_model: FishModel, X, actions: np.ndarray) -> np.ndarray:
+    """Poses [N, K+1, 3] of N physics fish from rest at the origin (heading +x) under actions
+    [N, K] (indices into the inputs X, rad), all in one batch."""
+    n, K = actions.shape
+    fish = PhysicsFish(n, fish_model)
+    out = np.zeros((n, K + 1, 3))
+    out[:, 0] = np.stack(fish.pose(), -1)
+    for k in range(K):
+        fish.step(np.asarray(X)[actions[:, k]])
+        out[:, k + 1] = np.stack(fish.pose(), -1)
+    out[..., 2] = wrap_angle(out[..., 2])
     return out
 
 
@@ -127,8 +144,10 @@ def speed_plot(runs: list[Run], f: Fit, out: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="koi experiment", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--engine", choices=("surrogate",), default="surrogate", help="the fish to run the experiment on")
-    ap.add_argument("--model", metavar="FILE", help="surrogate table of the surrogate engine (default: Table 1)")
+    ap.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate", help="the fish to run the experiment on")
+    ap.add_argument("--model", metavar="FILE", help="surrogate table of the surrogate engine, or the inputs X^m of the "
+                    "physics engine (default: Table 1)")
+    ap.add_argument("--fish-model", metavar="FILE", help="physics engine: the fish model (default: the shipped one)")
     ap.add_argument("--from", dest="from_file", metavar="FILE.mcap", help="fit to a recorded session instead of running")
     ap.add_argument("--fish", help="with --from: only this fish")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random inputs (default 0)")
@@ -137,7 +156,10 @@ def main(argv=None) -> int:
     paper = SurrogateModel.default()
     try:
         model = SurrogateModel.load(a.model) if a.model else paper
-    except ModelError as exc:
+        if a.fish_model and a.engine != "physics":
+            raise FishModelError("--fish-model needs --engine physics")
+        fish_model = (FishModel.load(a.fish_model) if a.fish_model else FishModel.default()) if a.engine == "physics" else None
+    except (ModelError, FishModelError) as exc:
         ap.exit(2, f"koi experiment: error: {exc}\n")
     if a.from_file:
         from services.record.mcapfile import RecordingError
@@ -147,6 +169,9 @@ def main(argv=None) -> int:
         except RecordingError as exc:
             ap.exit(2, f"koi experiment: error: {exc}\n")
         source = f"fitted to the recording {Path(a.from_file).name}"
+    elif a.engine == "physics":
+        runs = protocol(lambda acts: physics_runs(fish_model, model.X, acts), a.seed)
+        source = f"fitted by koi experiment on the physics engine ({fish_model.name}, {fish_model.source})"
     else:
         runs = protocol(lambda acts: surrogate_runs(model, acts), a.seed)
         source = f"fitted by koi experiment on the surrogate engine ({model.source or a.model})"

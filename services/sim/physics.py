@@ -1,101 +1,120 @@
-"""A physics fish: a planar swimmer of a head and three links, driven by the CPG through servos.
+"""The physics fish: a planar swimmer of a head and three links, driven by the CPG through servos.
 
-Work in progress toward the physics-fish issue (the model is here and checked for sanity; its
-calibration against Table 1, the switchable effects, the camera model and the service engine are
-not done yet; see the issue's note). Known flaw, to fix before calibrating: a strongly bent body
-swims much faster than a straight one (held u = -0.26 rad: about 0.27 m per step against 0.04 for
-u = 0), which real fish do not; the trailing-edge force, applied to a tail at large angles, is the
-first suspect (Lighthill's small-amplitude form), and a search that raised the trailing-edge depth
-to match Table 1's straight speed made it worse.
+Pure numpy, batched over N fish (every state array has the fish first). A fish model (body,
+servos, calibration, switchable effects) comes from one JSON file (`services.sim.fishmodel`); the
+shipped default is `physics_fish.json`, calibrated against Table 1 (see its "calibration" block
+and bench/physics_calibration.py).
 
-Model (all SI; angles counter-clockwise):
-- Bodies: link 0 is the head, links 1..3 follow it tail-ward; link 3 carries the caudal fin.
-  Joint i (1..3) sits between link i-1 and link i; its angle phi_i is link i's angle relative to
-  link i-1, so link i points along theta + sum_{j<=i} phi_j (theta: the head's heading).
-- Actuation: the CPG (`services.sim.cpg`, eq. 1-2) gives the commanded joint angles; each servo
-  tracks its command as a critically damped second-order system of natural frequency `servo_w`
-  with its rate limited to `servo_rate` (rad/s).
-- Free motion: the head's (X, Y, theta) follow from Newton-Euler for the whole body with the joint
-  angles prescribed: the three equations (total force, total moment about the head) are linear in
-  (X'', Y'', theta'') and solved per fish, batched over fish.
-- Fluid forces per link, with the link's velocity relative to the water split into its tangential
-  part v_t and normal part v_n:
-  * resistive drag: F_t = -1/2 rho C_f A_wet |v_t| v_t, F_n = -1/2 rho C_N h l |v_n| v_n, and a
-    rotational damping moment -(1/64) rho C_N h l^4 |omega| omega (physics NOTES.md);
-  * reactive (added-mass) forces in the spirit of Lighthill's elongated-body theory: each link
-    carries a lateral added mass m_n = (pi/4) rho h^2 l beta, an axial one 0.07 m_n and a
-    rotational one m_n l^2 / 12 (physics NOTES.md); the fluid's momentum p = M_a v (M_a in the link
-    frame) and angular momentum I_a omega act back on the body as -dp/dt and -(dh/dt + v x p).
+Model (SI units; angles counter-clockwise; the tank frame of the project, origin at a corner):
+- Bodies: link 0 is the head, links 1..3 follow it tail-ward; link 3 is the peduncle and the
+  caudal fin. Joint i (1..3) sits between link i-1 and link i; its angle phi_i is link i's angle
+  relative to link i-1. A positive joint angle deflects the tail to the left of the head, so a
+  positive u turns the fish left, as in Table 1.
+- Actuation: the CPG (`services.sim.cpg`, eq. 1-2, u(k) applied as eq. 2) gives the commanded
+  joint angles; the calibrated actuator asymmetry scales commands to the right (negative) by
+  1 + `servo.asymmetry` and adds the rest angles `servo.bias` (plus the joint-bias effect); each
+  servo tracks that as a critically damped second-order system of natural frequency `servo.w`
+  (rad/s), its rate limited to `servo.rate` (rad/s).
+- Free motion: the head's (X, Y, theta) follow from Newton-Euler for the whole body with the
+  joint angles prescribed (Boyer, Porez & Khalil 2006): total force and total moment about the
+  head's centre are linear in (X'', Y'', theta'') and solved per fish (a 3 x 3 system).
+- Fluid forces per link, with the link's velocity relative to the water (the current subtracted)
+  split into its tangential part v_t and normal part v_n:
+  * resistive: F_t = -1/2 rho C_f A_wet |v_t| v_t (skin friction, A_wet = 2 h l),
+    F_n = -1/2 rho C_N h l |v_n| v_n, a rotational damping moment -(1/64) rho C_N h l^4 |w| w,
+    and the head's form drag -1/2 rho C_D A_front |v_t| v_t;
+  * reactive, in the spirit of Lighthill's elongated-body theory: each link carries a lateral
+    added mass m_n = (pi/4) rho h^2 l beta, an axial one 0.07 m_n and a rotational one
+    m_n l^2 / 12; the fluid's momentum p = m_a v_t t + m_n v_n n and its angular momentum act
+    back on the link as -dp/dt (this is the -d/dt integral(m w n) of the theory), and at the
+    trailing edge the shed-momentum force F_TE = 1/2 m_TE w^2 t - m_TE u w n (m_TE = (pi/4) rho
+    s^2 beta with s the fin's span, t the tail tangent toward the head, u and w the tip's
+    tangential and normal velocity relative to the water);
+  * flow separation at the fin: the theory assumes attached flow at the trailing edge. A fin
+    swept sideways faster than it moves forward stalls; the model lets the normal velocity that
+    feeds F_TE saturate smoothly, w_eff = w_sep tanh(w / w_sep) (`w_sep`, m/s, calibrated), and the
+    resistive normal force of the fin link carries the rest. Without it the one-sided strokes
+    that eq. 2's offsets make (the whole tail swings by 3 u every step) out-swim the CPG's own
+    beat several times over, which the real robot (Table 1: the same D for every input) does not.
   Thrust and turning come out of these forces on the bending body: nothing is prescribed.
+- Effects (each off by default, `Effects`): a water current (uniform or the circulation cell a
+  pump drives in the tank; every fluid force sees the relative velocity, and a non-uniform flow
+  adds (m + M_a) Du_c/Dt, Froude-Krylov plus added mass, the body being neutrally buoyant); a
+  command delay (the CPG sees u(k) that many seconds late); battery fade (the CPG's amplitudes
+  and frequency fall linearly over a session); a joint bias; added drag (an extra drag area on
+  the head); tank walls (see `Walls`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from services.sim import cpg
+from services.sim.fishmodel import FishModel
 
 RHO = 1000.0
 """Water density, kg/m^3."""
 
 
-@dataclass(frozen=True)
-class Body:
-    """The fish's body: per link 0 (head) .. 3 (tail with fin). Lengths and heights in m, masses
-    in kg, inertias about each link's centre in kg m^2 (a uniform rod's m l^2 / 12 by default)."""
-
-    length: tuple = (0.20, 0.065, 0.065, 0.113)  # sums to 0.443 m
-    mass: tuple = (0.61, 0.09, 0.08, 0.07)  # sums to 0.85 kg
-    height: tuple = (0.075, 0.055, 0.045, 0.09)  # depth incl. fins: the caudal fin is tallest
-    C_N: tuple = (1.0, 1.0, 1.0, 1.0)  # normal drag coefficients (fitted ~1.0 for body and fin)
-    C_f: float = 0.006  # skin friction at Re ~ 1.3e5 (laminar 0.0036 .. turbulent 0.0070)
-    beta: float = 1.0  # Lighthill's added-mass factor
-    axial_ratio: float = 0.07  # axial over lateral added mass (a 5:1 prolate body)
-
-    def arrays(self):
-        l, m, h = (np.asarray(v, dtype=np.float64) for v in (self.length, self.mass, self.height))
-        I = m * l**2 / 12.0
-        m_n = math.pi / 4 * RHO * h**2 * l * self.beta
-        m_a = self.axial_ratio * m_n
-        I_a = m_n * l**2 / 12.0
-        A_side = h * l
-        A_wet = 2.0 * h * l
-        return l, m, I, m_n, m_a, I_a, A_side, A_wet, np.asarray(self.C_N, dtype=np.float64)
+def pump_field(xy, speed: float, sense: float, tank):
+    """The circulation cell of a pump in the tank: stream function
+    psi = A sin(pi x / Lx) sin(pi y / Ly), no flow through the walls, largest speed `speed` (m/s)
+    at the middle of the long walls; sense +1 counter-clockwise. xy [..., 2] (m) -> [..., 2] m/s."""
+    Lx, Ly = tank
+    A = sense * speed * Ly / math.pi
+    x, y = xy[..., 0], xy[..., 1]
+    u = -A * (math.pi / Ly) * np.sin(math.pi * x / Lx) * np.cos(math.pi * y / Ly)
+    v = A * (math.pi / Lx) * np.cos(math.pi * x / Lx) * np.sin(math.pi * y / Ly)
+    return np.stack([u, v], axis=-1)
 
 
-@dataclass(frozen=True)
-class Servo:
-    w: float = 40.0  # natural frequency, rad/s (a hobby servo: ~0.04 s to settle)
-    rate: float = 8.0  # rate limit, rad/s
-
-
-@dataclass(frozen=True)
-class FishModel:
-    body: Body = field(default_factory=Body)
-    servo: Servo = field(default_factory=Servo)
-    cpg: cpg.CPGParams = field(default_factory=cpg.CPGParams)
-    dt: float = 0.005  # integration step, s (divides h/2)
-
-
-def _e(a):
-    return np.cos(a), np.sin(a)
+def solve3(A, b):
+    """x with A x = b for a batch of 3 x 3 systems, A [N, 3, 3], b [N, 3] (Cramer's rule written
+    out: on small batches it is several times faster than numpy.linalg.solve)."""
+    a00, a01, a02 = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    a10, a11, a12 = A[:, 1, 0], A[:, 1, 1], A[:, 1, 2]
+    a20, a21, a22 = A[:, 2, 0], A[:, 2, 1], A[:, 2, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    m0 = a11 * a22 - a12 * a21
+    m1 = a12 * a20 - a10 * a22
+    m2 = a10 * a21 - a11 * a20
+    det = a00 * m0 + a01 * m1 + a02 * m2
+    x0 = b0 * m0 + a01 * (b2 * a12 - b1 * a22) + a02 * (b1 * a21 - b2 * a11)
+    x1 = a00 * (b1 * a22 - b2 * a12) + b0 * m1 + a02 * (b2 * a10 - b1 * a20)
+    x2 = a00 * (b2 * a11 - b1 * a21) + a01 * (b1 * a20 - b2 * a10) + b0 * m2
+    return np.stack([x0, x1, x2], axis=-1) / det[:, None]
 
 
 class PhysicsFish:
-    """N physics fish integrated together. State: head pose (X, Y, theta) and rates, servo angles
-    phi [N, 3] and rates, and the CPG state."""
+    """N physics fish integrated together.
 
-    def __init__(self, n: int, model: FishModel = FishModel()):
-        self.n, self.model = n, model
+    State: head centre and heading q = (X, Y, theta) [N, 3] (m, rad) and its rates qd, servo angles
+    phi [N, 3] (rad) and rates phid, the CPG state, the time within the current step tau [N] and
+    the session time t_session [N] (s, for battery fade). `u_prev` [N] is the last step's input
+    (for the command delay)."""
+
+    def __init__(self, n: int, model: FishModel | None = None):
+        self.n = n
+        self.model = model = model or FishModel.default()
         b = model.body
-        (self.l, self.m, self.I, self.m_n, self.m_a, self.I_a, self.A_side, self.A_wet, self.C_N) = b.arrays()
-        self.C_f = b.C_f
-        self.m_te = math.pi / 4 * RHO * b.height[-1] ** 2 * b.beta  # added mass per length at the trailing edge, kg/m
+        self.l = np.asarray(b.length, dtype=np.float64)
+        self.m = np.asarray(b.mass, dtype=np.float64)
+        self.h = np.asarray(b.height, dtype=np.float64)
+        self.C_N = np.asarray(b.C_N, dtype=np.float64)
+        self.I = self.m * self.l**2 / 12.0
+        self.m_n = math.pi / 4 * RHO * self.h**2 * self.l * b.beta
+        self.m_a = b.axial_ratio * self.m_n
+        self.I_a = self.m_n * self.l**2 / 12.0
+        self.A_side = self.h * self.l
+        self.A_wet = 2.0 * self.h * self.l
+        self.m_te = math.pi / 4 * RHO * b.fin_span**2 * b.beta
+        e = model.effects
+        self.CdA_head = b.C_D_head * b.A_front + (e.added_drag or 0.0)
         L = len(self.l)
-        # r_i = R + sum_j a[i, j] e(theta_j): centres of links, R the head's centre
+        # link centres r_i = R + sum_j a[i, j] e(theta_j), R the head's centre
         a = np.zeros((L, L))
         for i in range(1, L):
             a[i, 0] = -self.l[0] / 2
@@ -103,170 +122,286 @@ class PhysicsFish:
                 a[i, j] = -self.l[j]
             a[i, i] = -self.l[i] / 2
         self.a = a
-        self.bias = model.cpg.bias()
+        # contact points (walls): the nose, the three joints and the tail tip, each on a link at
+        # an offset along it from its centre
+        self.pt_link = np.array([0, 1, 2, 3, 3])
+        self.pt_off = np.array([self.l[0] / 2, self.l[1] / 2, self.l[2] / 2, self.l[3] / 2, -self.l[3] / 2])
+        self.bias_cpg = model.cpg.bias()
+        self.joint_bias = np.asarray(model.servo.bias, dtype=np.float64) + np.asarray(e.joint_bias or (0.0, 0.0, 0.0))
+        self.t_session = np.zeros(n)
         self.reset()
 
+    # --- state ------------------------------------------------------------------------------------
     def reset(self, x=0.0, y=0.0, yaw=0.0, ids=None) -> None:
+        """Put fish `ids` (all by default) at rest, straight, centre of gravity at (x, y) (m),
+        heading yaw (rad); CPG at rest. The session clock (battery) keeps running."""
         n = self.n
         if ids is None:
+            ids = np.arange(n)
             self.q = np.zeros((n, 3))
             self.qd = np.zeros((n, 3))
             self.phi = np.zeros((n, 3))
             self.phid = np.zeros((n, 3))
             self.cpg = cpg.CPGState.rest((n,))
-            self.t = np.zeros(n)
-            ids = np.arange(n)
-        # place the centre of gravity (straight body) at (x, y)
-        off = np.asarray(self.m) @ self.a[:, 0] / np.sum(self.m)  # along the heading, from the head's centre
-        x, y, yaw = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float), np.asarray(yaw, float))
+            self.tau = np.zeros(n)
+            self.u_prev = np.zeros(n)
+        ids = np.asarray(ids)
+        off = self.m @ self.a[:, 0] / self.m.sum()  # centre of gravity along the heading from R
+        x, y, yaw = (np.broadcast_to(np.asarray(v, dtype=np.float64), ids.shape) for v in (x, y, yaw))
         self.q[ids] = np.stack([x - off * np.cos(yaw), y - off * np.sin(yaw), yaw], -1)
-        self.qd[ids] = 0.0
-        self.phi[ids] = 0.0
-        self.phid[ids] = 0.0
-        for f in ("r", "x", "phi", "phi_dot"):
-            getattr(self.cpg, f)[ids] = 0.0
-        self.t[ids] = 0.0
+        for arr in (self.qd, self.phi, self.phid, self.cpg.r, self.cpg.x, self.cpg.phi, self.cpg.phi_dot):
+            arr[ids] = 0.0
+        self.tau[ids] = 0.0
+        self.u_prev[ids] = 0.0
+
+    def snapshot(self) -> tuple:
+        """A copy of the whole state (for re-planning a step)."""
+        c = self.cpg
+        return tuple(np.copy(v) for v in (self.q, self.qd, self.phi, self.phid, c.r, c.x, c.phi, c.phi_dot,
+                                          self.tau, self.u_prev, self.t_session))
+
+    def restore(self, snap: tuple) -> None:
+        (self.q, self.qd, self.phi, self.phid, r, x, ph, phd, self.tau, self.u_prev, self.t_session) = (
+            np.copy(v) for v in snap)
+        self.cpg = cpg.CPGState(r, x, ph, phd)
 
     # --- kinematics -------------------------------------------------------------------------------
     def link_angles(self, q, phi):
-        """Absolute angles theta_i [N, 4] of the links (the head first). A positive joint angle
-        deflects the tail to the LEFT (the body's link i points along -e(theta + ...), so that is a
-        clockwise rotation of the link): then a positive u turns the fish left, as in Table 1."""
+        """Absolute link angles [N, 4] (rad); link i points from its tail end toward its head end
+        along e(theta_i)."""
         cum = np.concatenate([np.zeros((q.shape[0], 1)), -np.cumsum(phi, axis=1)], axis=1)
         return q[:, 2:3] + cum
 
     def centres(self, q, phi):
         """Link centres [N, 4, 2] (m)."""
         th = self.link_angles(q, phi)
-        c, s = _e(th)
-        x = q[:, 0:1] + c @ self.a.T
-        y = q[:, 1:2] + s @ self.a.T
-        return np.stack([x, y], axis=-1)
+        return np.stack([q[:, 0:1] + np.cos(th) @ self.a.T, q[:, 1:2] + np.sin(th) @ self.a.T], axis=-1)
 
-    def centre_of_mass(self, q, phi):
-        r = self.centres(q, phi)
-        return np.einsum("nld,l->nd", r, self.m) / self.m.sum()
+    def centre_of_mass(self, q=None, phi=None):
+        """Centre of gravity [N, 2] (m)."""
+        q = self.q if q is None else q
+        phi = self.phi if phi is None else phi
+        return np.einsum("nld,l->nd", self.centres(q, phi), self.m) / self.m.sum()
 
-    # --- dynamics --------------------------------------------------------------------------------
-    def accelerations(self, q, qd, phi, phid, phidd, current=None):
-        """(X'', Y'', theta'') [N, 3] from Newton-Euler with prescribed joint motion."""
+    def points(self, q=None, phi=None):
+        """The contact points [N, 5, 2] (m): nose, joints 1-3, tail tip."""
+        q = self.q if q is None else q
+        phi = self.phi if phi is None else phi
+        th = self.link_angles(q, phi)[:, self.pt_link]
+        r = self.centres(q, phi)[:, self.pt_link]
+        return r + self.pt_off[:, None] * np.stack([np.cos(th), np.sin(th)], -1)
+
+    def pose(self):
+        """(x, y, yaw) [N] each: the centre of gravity (m) and the head's heading (rad, unwrapped)."""
+        com = self.centre_of_mass()
+        return com[:, 0], com[:, 1], self.q[:, 2].copy()
+
+    # --- the flow ---------------------------------------------------------------------------------
+    def current_at(self, xy):
+        """Water velocity [..., 2] (m/s) at points xy [..., 2], or None without a current."""
+        c = self.model.effects.current
+        if c is None:
+            return None
+        if c.kind == "uniform":
+            return np.broadcast_to(np.asarray(c.velocity, dtype=np.float64), xy.shape)
+        return pump_field(xy, c.speed, c.sense, self.model.effects.tank)
+
+    def current_accel(self, xy):
+        """Du_c/Dt = (u_c . grad) u_c [..., 2] (m/s^2) of the steady current at xy (central
+        differences, 0.1 mm); zero for a uniform current."""
+        c = self.model.effects.current
+        if c is None or c.kind == "uniform":
+            return None
+        eps = 1e-4
+        u = self.current_at(xy)
+        dx = (self.current_at(xy + [eps, 0.0]) - self.current_at(xy - [eps, 0.0])) / (2 * eps)
+        dy = (self.current_at(xy + [0.0, eps]) - self.current_at(xy - [0.0, eps])) / (2 * eps)
+        return u[..., 0:1] * dx + u[..., 1:2] * dy
+
+    # --- dynamics ---------------------------------------------------------------------------------
+    def accelerations(self, q, qd, phi, phid, phidd):
+        """(X'', Y'', theta'') [N, 3] from Newton-Euler with the joint motion prescribed."""
         n = q.shape[0]
         th = self.link_angles(q, phi)  # [N, L]
         cum_d = np.concatenate([np.zeros((n, 1)), -np.cumsum(phid, axis=1)], axis=1)
         cum_dd = np.concatenate([np.zeros((n, 1)), -np.cumsum(phidd, axis=1)], axis=1)
-        om = qd[:, 2:3] + cum_d  # link angular rates
-        c, s = _e(th)
-        # e = (c, s), e_perp = (-s, c)
-        # velocity v_i = R' + sum_j a_ij om_j e_perp_j
+        om = qd[:, 2:3] + cum_d  # link angular rates, rad/s
+        c, s = np.cos(th), np.sin(th)  # tangent e = (c, s) toward the head, normal n = (-s, c)
+        rx, ry = c @ self.a.T, s @ self.a.T  # link centre relative to R
+        # link centre velocity v_i = R' + sum_j a_ij om_j n_j
         vx = qd[:, 0:1] + (-s * om) @ self.a.T
         vy = qd[:, 1:2] + (c * om) @ self.a.T
-        # acceleration a_i = R'' + theta'' w_i + b_i with w_i = sum_j a_ij e_perp_j and
-        # b_i = sum_j a_ij (cum_dd_j e_perp_j - om_j^2 e_j)
+        # link centre acceleration a_i = R'' + theta'' w_i + b_i
         wx, wy = (-s) @ self.a.T, c @ self.a.T
         bx = (-s * cum_dd - c * om**2) @ self.a.T
         by = (c * cum_dd - s * om**2) @ self.a.T
-        # fluid velocity relative to the link
-        ux, uy = vx, vy
-        if current is not None:
-            ux, uy = vx - current[..., 0], vy - current[..., 1]
-        # link-frame axes of each link: tangent e_i (toward the head) and normal
-        ex, ey = c, s
-        nx, ny = -s, c
-        vt = ux * ex + uy * ey
-        vn = ux * nx + uy * ny
+        centres = np.stack([q[:, 0:1] + rx, q[:, 1:2] + ry], -1)
+        ux, uy = vx, vy  # velocity relative to the water
+        flow = self.current_at(centres)
+        if flow is not None:
+            ux, uy = vx - flow[..., 0], vy - flow[..., 1]
+        vt = ux * c + uy * s
+        vn = -ux * s + uy * c
         # resistive forces
-        Ft = -0.5 * RHO * self.C_f * self.A_wet * np.abs(vt) * vt
+        Ft = -0.5 * RHO * self.C_f_wet() * np.abs(vt) * vt
+        Ft[:, 0] -= 0.5 * RHO * self.CdA_head * np.abs(vt[:, 0]) * vt[:, 0]
         Fn = -0.5 * RHO * self.C_N * self.A_side * np.abs(vn) * vn
-        Fx = Ft * ex + Fn * nx
-        Fy = Ft * ey + Fn * ny
-        tau = -(1.0 / 64.0) * RHO * self.C_N * self.height_arr() * self.l**4 * np.abs(om) * om
-        # Lighthill's reactive force at the trailing edge (the tip of the last link), with t the tail
-        # tangent toward the head and n its normal: F_TE = 1/2 m_TE w^2 t - m_TE u w n
-        lt = self.l[-1] / 2
-        tip_x = (c @ self.a[-1:].T)[:, 0] - lt * c[:, -1]  # tip relative to R
-        tip_y = (s @ self.a[-1:].T)[:, 0] - lt * s[:, -1]
-        vtx = ux[:, -1] + lt * s[:, -1] * om[:, -1]  # v_tip = v_3 + om x (-lt e_3)
-        vty = uy[:, -1] - lt * c[:, -1] * om[:, -1]
-        u_te = vtx * c[:, -1] + vty * s[:, -1]
-        w_te = vtx * nx[:, -1] + vty * ny[:, -1]
-        F_te_x = 0.5 * self.m_te * w_te**2 * c[:, -1] - self.m_te * u_te * w_te * nx[:, -1]
-        F_te_y = 0.5 * self.m_te * w_te**2 * s[:, -1] - self.m_te * u_te * w_te * ny[:, -1]
-        # added mass: the fluid's momentum p = m_a vt e + m_n vn n. With e' = om n, n' = -om e,
-        # vt' = a.e + om vn and vn' = a.n - om vt:  dp/dt = M_a a + om (m_a - m_n)(vn e + vt n)
+        Fx = Ft * c - Fn * s
+        Fy = Ft * s + Fn * c
+        tau = -(1.0 / 64.0) * RHO * self.C_N * self.h * self.l**4 * np.abs(om) * om
+        # added mass: p = m_a vt e + m_n vn n; with e' = om n and n' = -om e, the velocity part of
+        # dp/dt is om (m_a - m_n)(vn e + vt n); the fluid's moment on the link is -(v x p)
         k = om * (self.m_a - self.m_n)
-        gx = k * (vn * ex + vt * nx)  # the velocity-dependent part of dp/dt
-        gy = k * (vn * ey + vt * ny)
-        munk = (self.m_n - self.m_a) * vt * vn  # v x p = vt vn (m_n - m_a)
-        # effective mass matrix of each link in the world frame: m I + M_a
-        Mxx = self.m + self.m_a * ex * ex + self.m_n * nx * nx
-        Mxy = self.m_a * ex * ey + self.m_n * nx * ny
-        Myy = self.m + self.m_a * ey * ey + self.m_n * ny * ny
+        gx = k * (vn * c - vt * s)
+        gy = k * (vn * s + vt * c)
+        munk = (self.m_n - self.m_a) * vt * vn
+        Mxx = self.m + self.m_a * c * c + self.m_n * s * s
+        Mxy = (self.m_a - self.m_n) * c * s
+        Myy = self.m + self.m_a * s * s + self.m_n * c * c
         Itot = self.I + self.I_a
-        # unknowns z = (X'', Y'', theta''); link accel a_i = (1,0)X'' + (0,1)Y'' + w_i theta'' + b_i
-        # force on link i needed: f_i = M_i a_i + g_i ; must equal fluid resistive F_i
-        # total force: sum_i M_i a_i = sum_i (F_i - g_i)
-        # moment about R: sum_i [ (r_i - R) x (M_i a_i + g_i) + Itot_i (theta'' + cum_dd_i) + munk_i ] = sum_i [(r_i - R) x F_i + tau_i]
-        rx, ry = c @ self.a.T, s @ self.a.T  # r_i - R
-        A = np.zeros((n, 3, 3))
-        rhs = np.zeros((n, 3))
-        # rows 0, 1: force balance
+        acc = self.current_accel(centres)
+        if acc is not None:  # Froude-Krylov and added mass of the accelerating flow
+            Fx = Fx + Mxx * acc[..., 0] + Mxy * acc[..., 1]
+            Fy = Fy + Mxy * acc[..., 0] + Myy * acc[..., 1]
+        # the trailing edge: the tip of the last link
+        lt = self.l[-1] / 2
+        tip_rx, tip_ry = rx[:, -1] - lt * c[:, -1], ry[:, -1] - lt * s[:, -1]
+        tvx = vx[:, -1] + lt * s[:, -1] * om[:, -1]
+        tvy = vy[:, -1] - lt * c[:, -1] * om[:, -1]
+        if flow is not None:
+            tf = self.current_at(np.stack([q[:, 0] + tip_rx, q[:, 1] + tip_ry], -1))
+            tvx, tvy = tvx - tf[:, 0], tvy - tf[:, 1]
+        u_te = tvx * c[:, -1] + tvy * s[:, -1]
+        w_te = -tvx * s[:, -1] + tvy * c[:, -1]
+        w_sep = self.model.body.w_sep
+        if w_sep > 0:
+            w_te = w_sep * np.tanh(w_te / w_sep)
+        gain = self.m_te * self.wall_gain(q[:, 0] + tip_rx, q[:, 1] + tip_ry)
+        f_t = gain * 0.5 * w_te**2
+        f_n = -gain * u_te * w_te
+        F_te_x = f_t * c[:, -1] - f_n * s[:, -1]
+        F_te_y = f_t * s[:, -1] + f_n * c[:, -1]
+        # force balance: sum_i M_i a_i = sum_i (F_i - g_i) + F_TE + contact
+        # moment about R: sum_i [r_i x (M_i a_i + g_i) + Itot_i (theta'' + cum_dd_i) + munk_i]
+        #                 = sum_i [r_i x F_i + tau_i] + r_tip x F_TE + contact moments
+        A = np.empty((n, 3, 3))
+        rhs = np.empty((n, 3))
         A[:, 0, 0] = Mxx.sum(1)
         A[:, 0, 1] = Mxy.sum(1)
         A[:, 0, 2] = (Mxx * wx + Mxy * wy).sum(1)
-        A[:, 1, 0] = Mxy.sum(1)
+        A[:, 1, 0] = A[:, 0, 1]
         A[:, 1, 1] = Myy.sum(1)
         A[:, 1, 2] = (Mxy * wx + Myy * wy).sum(1)
-        Mbx = Mxx * bx + Mxy * by
-        Mby = Mxy * bx + Myy * by
-        rhs[:, 0] = (Fx - gx - Mbx).sum(1) + F_te_x
-        rhs[:, 1] = (Fy - gy - Mby).sum(1) + F_te_y
-        # row 2: moment balance about R; (r x f) = rx fy - ry fx
         A[:, 2, 0] = (rx * Mxy - ry * Mxx).sum(1)
         A[:, 2, 1] = (rx * Myy - ry * Mxy).sum(1)
         A[:, 2, 2] = (rx * (Mxy * wx + Myy * wy) - ry * (Mxx * wx + Mxy * wy) + Itot).sum(1)
-        rhs[:, 2] = (rx * (Fy - gy - Mby) - ry * (Fx - gx - Mbx) + tau - Itot * cum_dd - munk).sum(1) \
-            + tip_x * F_te_y - tip_y * F_te_x
-        return np.linalg.solve(A, rhs[..., None])[..., 0]
+        ex = Fx - gx - (Mxx * bx + Mxy * by)
+        ey = Fy - gy - (Mxy * bx + Myy * by)
+        rhs[:, 0] = ex.sum(1) + F_te_x
+        rhs[:, 1] = ey.sum(1) + F_te_y
+        rhs[:, 2] = (rx * ey - ry * ex + tau - Itot * cum_dd - munk).sum(1) + tip_rx * F_te_y - tip_ry * F_te_x
+        if self.model.effects.walls is not None:
+            fx, fy, mz = self.contact(q, th, rx, ry, vx, vy, om)
+            rhs[:, 0] += fx
+            rhs[:, 1] += fy
+            rhs[:, 2] += mz
+        return solve3(A, rhs)
 
-    def height_arr(self):
-        return np.asarray(self.model.body.height, dtype=np.float64)
+    def C_f_wet(self):
+        return self.model.body.C_f * self.A_wet
+
+    def wall_gain(self, x, y):
+        """Factor on the trailing-edge force near a wall (1 away from walls or without them)."""
+        w = self.model.effects.walls
+        if w is None or w.thrust_gain == 0:
+            return 1.0
+        Lx, Ly = self.model.effects.tank
+        d = np.minimum(np.minimum(x, Lx - x), np.minimum(y, Ly - y))
+        return 1.0 + w.thrust_gain * np.exp(-np.maximum(d, 0.0) / self.model.body.fin_span)
+
+    def contact(self, q, th, rx, ry, vx, vy, om):
+        """Wall contact: each contact point closer to a wall than the body's half width is pushed
+        back by a spring-damper normal force (no friction); returns the total force (N) and its
+        moment about R (N m), each [N]."""
+        w = self.model.effects.walls
+        Lx, Ly = self.model.effects.tank
+        li = self.pt_link
+        c, s = np.cos(th[:, li]), np.sin(th[:, li])
+        prx = rx[:, li] + self.pt_off * c
+        pry = ry[:, li] + self.pt_off * s
+        px, py = q[:, 0:1] + prx, q[:, 1:2] + pry
+        pvx = vx[:, li] - self.pt_off * s * om[:, li]
+        pvy = vy[:, li] + self.pt_off * c * om[:, li]
+        r0 = w.half_width
+        fx = np.zeros_like(px)
+        fy = np.zeros_like(py)
+        for pen, vel, sign, out in ((r0 - px, pvx, 1.0, fx), (px - (Lx - r0), pvx, -1.0, fx),
+                                    (r0 - py, pvy, 1.0, fy), (py - (Ly - r0), pvy, -1.0, fy)):
+            f = np.where(pen > 0, w.stiffness * pen - w.damping * sign * vel, 0.0)
+            out += sign * np.maximum(f, 0.0)
+        return fx.sum(1), fy.sum(1), (prx * fy - pry * fx).sum(1)
 
     # --- integration ------------------------------------------------------------------------------
-    def servo_acc(self, phi, phid, cmd):
-        w = self.model.servo.w
-        return w * w * (cmd - phi) - 2.0 * w * phid
+    def x_command(self, tau, u):
+        """Eq. 2 with the command delay d: the CPG's offset target X_c (rad) at time tau into the
+        step. It sees u(k) from tau = d to d + h/2; before d, the previous step's late tail."""
+        h = self.model.cpg.h
+        d = self.model.effects.delay
+        s = tau - d
+        prev = (s + h) < h / 2
+        return np.where(s >= 0, np.where(s < h / 2, u, 0.0), np.where(prev, self.u_prev, 0.0))
 
-    def substep(self, u, t_in_step, current=None) -> None:
-        """Advance every fish by dt with its step input u [N] (rad) at time t_in_step into the step."""
+    def cpg_params(self) -> cpg.CPGParams:
+        """The CPG's parameters now: battery fade scales amplitudes and frequency per fish."""
+        p = self.model.cpg
+        bat = self.model.effects.battery
+        if bat is None:
+            return p
+        frac = np.clip(self.t_session / bat.over_s, 0.0, 1.0)[:, None]
+        return dataclasses.replace(p, R=np.asarray(p.R) * (1.0 - bat.amplitude_drop * frac),
+                                   f=p.f * (1.0 - bat.frequency_drop * frac))
+
+    def substep(self, u) -> None:
+        """Advance every fish by dt (s) under its step input u [N] (rad)."""
         dt = self.model.dt
-        X_c = cpg.x_target(np.asarray(t_in_step), u, self.model.cpg.h)
-        self.cpg = cpg.step_rk4(self.cpg, X_c, dt, self.model.cpg, self.bias)
+        X_c = self.x_command(self.tau, u)
+        self.cpg = cpg.step_rk4(self.cpg, X_c, dt, self.cpg_params(), self.bias_cpg)
         cmd = cpg.joint_angles(self.cpg)
-        rate = self.model.servo.rate
+        asym = self.model.servo.asymmetry
+        if asym:
+            cmd = np.where(cmd < 0, cmd * (1.0 + asym), cmd)
+        cmd = cmd + self.joint_bias
+        w, rate = self.model.servo.w, self.model.servo.rate
 
         def deriv(q, qd, phi, phid):
-            phidd = self.servo_acc(phi, phid, cmd)
-            over = np.abs(phid) >= rate
-            phidd = np.where(over & (np.sign(phidd) == np.sign(phid)), 0.0, phidd)
-            qdd = self.accelerations(q, qd, phi, phid, phidd, current)
-            return qd, qdd, phid, phidd
+            phidd = w * w * (cmd - phi) - 2.0 * w * phid
+            phidd = np.where((np.abs(phid) >= rate) & (phidd * phid > 0), 0.0, phidd)
+            return qd, self.accelerations(q, qd, phi, phid, phidd), phid, phidd
 
-        s = (self.q, self.qd, self.phi, self.phid)
-        k1 = deriv(*s)
-        k2 = deriv(*(x + dt / 2 * d for x, d in zip(s, k1)))
-        k3 = deriv(*(x + dt / 2 * d for x, d in zip(s, k2)))
-        k4 = deriv(*(x + dt * d for x, d in zip(s, k3)))
-        self.q, self.qd, self.phi, self.phid = (x + dt / 6 * (a + 2 * b + 2 * c_ + d)
-                                               for x, a, b, c_, d in zip(s, k1, k2, k3, k4))
-        self.t = self.t + dt
+        s0 = (self.q, self.qd, self.phi, self.phid)
+        k1 = deriv(*s0)
+        k2 = deriv(*(x + dt / 2 * d for x, d in zip(s0, k1)))
+        k3 = deriv(*(x + dt / 2 * d for x, d in zip(s0, k2)))
+        k4 = deriv(*(x + dt * d for x, d in zip(s0, k3)))
+        self.q, self.qd, self.phi, self.phid = (x + dt / 6 * (a + 2 * b + 2 * c + d)
+                                               for x, a, b, c, d in zip(s0, k1, k2, k3, k4))
+        self.tau = self.tau + dt
+        self.t_session = self.t_session + dt
+
+    def advance(self, u, until: float) -> None:
+        """Integrate the current step under u [N] (rad) up to `until` seconds into it."""
+        u = np.asarray(u, dtype=np.float64)
+        dt = self.model.dt
+        while self.tau[0] < until - dt / 2:
+            self.substep(u)
 
     def step(self, u) -> None:
-        """One control step h with input u [N] (rad), eq. 2."""
-        h, dt = self.model.cpg.h, self.model.dt
-        for j in range(int(round(h / dt))):
-            self.substep(np.asarray(u, dtype=np.float64), j * dt)
+        """One control step h (s) with inputs u [N] (rad), eq. 2; the next step starts after it."""
+        u = np.broadcast_to(np.asarray(u, dtype=np.float64), (self.n,))
+        self.advance(u, self.model.cpg.h)
+        self.end_step(u)
 
-    def pose(self):
-        """(x, y, yaw) [N] of each fish: its centre of gravity and the head's heading."""
-        com = self.centre_of_mass(self.q, self.phi)
-        return com[:, 0], com[:, 1], self.q[:, 2]
+    def end_step(self, u) -> None:
+        """Close the current step (taken under u [N], rad): the next one starts at tau = 0."""
+        self.tau = np.zeros(self.n)
+        self.u_prev = np.array(np.broadcast_to(np.asarray(u, dtype=np.float64), (self.n,)))

@@ -2,16 +2,22 @@
 
 Subscribes `<prefix>/<fish>/reset` and `<prefix>/<fish>/action`, publishes `<prefix>/<fish>/pose`.
 
-Lockstep (`--lockstep`): a reset places the fish at rest and publishes pose 0 of the run; action k
-of the current run moves the fish to pose k+1, published at once. Actions of another run or of a
-k already taken (or not yet reached) are ignored and counted (`ignored.action`).
+Engines (`--engine`): `surrogate` (Table 1 or `--model FILE`, poses are the simulator's truth,
+source "sim") and `physics` (the physics fish of `--fish-model FILE`, seen through the camera
+model: noise, latency, dropped frames, source "camera-sim"; `--camera-*` set it, `--camera-off`
+publishes the truth with source "sim"). The physics fish's inputs are the surrogate table's X^m.
 
-Real-time (default): the fish steps every h = 0.5 s from the reset. Step k moves along the arc of
-the action in force: action k if it has arrived, else the latest one of the run (u = 0, m = 3,
+Lockstep (`--lockstep`): a reset places the fish at rest and publishes pose 0 of the run; action k
+of the current run moves the fish to pose k+1, published at once (with the camera's noise but
+never dropped or delayed). Actions of another run or of a k already taken (or not yet reached)
+are ignored and counted (`ignored.action`).
+
+Real-time (default): the fish steps every h = 0.5 s from the reset. Step k moves under the
+action in force: action k if it has arrived, else the latest one of the run (u = 0, m = 3,
 before the first). An action arriving mid-step re-plans the rest of the step from the step's
-start pose, so with a latency under h the boundary poses equal lockstep's. Poses are published
-at 25 Hz along the arc, as a camera would see them, and at every step boundary, that one
-carrying `k`.
+start state, so with a latency under h the boundary poses equal lockstep's. Poses are published
+at 25 Hz, as a camera sees them (dropped frames counted in `camera.dropped`), and at every step
+boundary, that one carrying `k`; each is published `latency` seconds after its exposure.
 """
 
 from __future__ import annotations
@@ -19,26 +25,32 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections import deque
 
 from proto import Pose
 from services.runtime import Node, add_zenoh_flags
-from services.sim.fish import SurrogateFish
+from services.sim.camera import FRAME_PERIOD, PHYSICS_DEFAULT, SOURCE, Camera, CameraSpec
+from services.sim.engines import ENGINES, make_fish
+from services.sim.fishmodel import FishModel, FishModelError
 from services.sim.surrogate import ModelError, SurrogateModel
 
-FRAME_PERIOD = 0.04
-"""Seconds between real-time poses (the camera's 25 Hz)."""
 IDLE_M = 3
 """Action in force before a run's first action: u = 0."""
 
 
 class SimService:
-    def __init__(self, node: Node, model: SurrogateModel, lockstep: bool):
+    def __init__(self, node: Node, model: SurrogateModel, lockstep: bool, engine: str = "surrogate",
+                 fish_model: FishModel | None = None, camera: Camera | None = None):
         self.node, self.model, self.lockstep = node, model, lockstep
-        self.fish = SurrogateFish(model)
+        self.engine = engine
+        self.fish = make_fish(engine, model, fish_model)
+        self.camera = camera
+        self.source = SOURCE if camera else "sim"
         self.seq = 0
         self.m_in_force = IDLE_M
         self.t0: float | None = None  # real-time: Unix time of the reset
         self.next_frame = 0
+        self.pending: deque = deque()  # real-time: (due Unix time, Pose) waiting out the latency
         node.subscribe("reset", self.on_reset)
         node.subscribe("action", self.on_action)
         if not lockstep:
@@ -46,16 +58,30 @@ class SimService:
 
     def state(self) -> dict:
         f = self.fish
-        return {"run": f.run, "k": f.k, "x": f.x, "y": f.y, "yaw": f.yaw, "lockstep": self.lockstep}
+        return {"run": f.run, "k": f.k, "x": f.x, "y": f.y, "yaw": f.yaw, "lockstep": self.lockstep,
+                "engine": self.engine}
 
     def publish_pose(self, x: float, y: float, yaw: float, t: float, k: int | None) -> None:
+        """Publish the pose seen at simulated time t (through the camera if there is one)."""
+        delay = 0.0
+        if self.camera:
+            if k is None and self.camera.dropped():
+                self.node.counters["camera.dropped"] += 1
+                return
+            x, y, yaw = self.camera.observe(x, y, yaw)
+            delay = 0.0 if self.lockstep else self.camera.spec.latency
         self.seq += 1
-        self.node.publish("pose", Pose(self.node.fish, self.seq, time.time(), x, y, yaw, "sim",
-                                       k=k, run=self.fish.run, t=t))
+        stamp = (self.t0 + t) if (self.t0 is not None and not self.lockstep) else time.time()
+        pose = Pose(self.node.fish, self.seq, stamp, x, y, yaw, self.source, k=k, run=self.fish.run, t=t)
+        if delay > 0:
+            self.pending.append((stamp + delay, pose))
+        else:
+            self.node.publish("pose", pose)
 
     def on_reset(self, msg, _key) -> None:
         self.fish.reset(msg.run, msg.x, msg.y, msg.yaw)
         self.m_in_force = IDLE_M
+        self.pending.clear()
         self.node.log.info("reset: run %d at (%.3f, %.3f, %.3f)", msg.run, msg.x, msg.y, msg.yaw)
         if not self.lockstep:
             self.t0, self.next_frame = time.time(), 1
@@ -74,6 +100,8 @@ class SimService:
 
     def on_tick(self, now: float) -> None:
         """Real-time: publish the frames and step boundaries that are due."""
+        while self.pending and self.pending[0][0] <= now:
+            self.node.publish("pose", self.pending.popleft()[1])
         if self.t0 is None:
             return
         h, f = self.model.h, self.fish
@@ -95,25 +123,68 @@ class SimService:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="koi sim", description="The simulated fish (surrogate of Table 1): "
-                                 "subscribes reset and action, publishes pose.")
+    ap = argparse.ArgumentParser(prog="koi sim", description="The simulated fish (surrogate of Table 1, or the "
+                                 "physics fish seen by a simulated camera): subscribes reset and action, publishes pose.")
     ap.add_argument("--lockstep", action="store_true",
                     help="step on each action instead of every h seconds of wall time")
-    ap.add_argument("--model", metavar="FILE", help="surrogate table (surrogate.json format; default: Table 1)")
+    add_engine_flags(ap)
     add_zenoh_flags(ap)
     return ap
+
+
+def add_engine_flags(ap: argparse.ArgumentParser, camera: bool = True) -> None:
+    """--engine, --model, --fish-model (and the camera's flags): shared by sim, up, experiment, eval."""
+    ap.add_argument("--engine", choices=ENGINES, default="surrogate",
+                    help="surrogate (a table) or physics (the physics fish; default surrogate)")
+    ap.add_argument("--model", metavar="FILE", help="surrogate table (surrogate.json format; default: Table 1); "
+                    "with --engine physics its inputs X^m drive the fish")
+    ap.add_argument("--fish-model", metavar="FILE", help="physics fish model (default: the shipped physics_fish.json)")
+    if camera:
+        d = PHYSICS_DEFAULT
+        ap.add_argument("--camera-pos-noise", type=float, default=d.pos_sigma, metavar="M",
+                        help=f"physics engine: camera position noise, m (default {d.pos_sigma})")
+        ap.add_argument("--camera-yaw-noise", type=float, default=d.yaw_sigma, metavar="RAD",
+                        help=f"physics engine: camera heading noise, rad (default {d.yaw_sigma})")
+        ap.add_argument("--camera-latency", type=float, default=d.latency, metavar="S",
+                        help=f"physics engine: camera latency in real-time mode, s (default {d.latency})")
+        ap.add_argument("--camera-drop", type=float, default=d.drop, metavar="P",
+                        help=f"physics engine: share of 25 Hz frames lost in real-time mode (default {d.drop})")
+        ap.add_argument("--camera-seed", type=int, default=0, help="seed of the camera's noise (default 0)")
+        ap.add_argument("--camera-off", action="store_true", help="physics engine: publish the truth (source sim)")
+
+
+def load_engine(args) -> tuple[SurrogateModel, FishModel | None, CameraSpec | None]:
+    """The table, the fish model and the camera the flags ask for; raises ValueError (ModelError,
+    FishModelError) naming the problem."""
+    table = SurrogateModel.load(args.model) if args.model else SurrogateModel.default()
+    if args.engine != "physics":
+        if args.fish_model:
+            raise FishModelError("--fish-model needs --engine physics")
+        return table, None, None
+    fish_model = FishModel.load(args.fish_model) if args.fish_model else FishModel.default()
+    spec = None
+    if hasattr(args, "camera_off") and not args.camera_off:
+        spec = CameraSpec(args.camera_pos_noise, args.camera_yaw_noise, args.camera_latency, args.camera_drop)
+        problems = spec.check()
+        if problems:
+            raise FishModelError("; ".join(problems))
+    return table, fish_model, spec
 
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
-        model = SurrogateModel.load(args.model) if args.model else SurrogateModel.default()
-    except ModelError as exc:
+        model, fish_model, spec = load_engine(args)
+    except (ModelError, FishModelError) as exc:
         print(f"koi sim: error: {exc}", file=sys.stderr)
         return 2
-    config = {"lockstep": args.lockstep, "model": args.model or "embedded", "model_source": model.source,
-              "fish": args.fish, "prefix": args.prefix}
+    config = {"lockstep": args.lockstep, "engine": args.engine, "model": args.model or "embedded",
+              "model_source": model.source, "fish": args.fish, "prefix": args.prefix}
+    if fish_model is not None:
+        config.update(fish_model=args.fish_model or "embedded", fish_model_name=fish_model.name,
+                      effects=fish_model.effects.on(), camera=spec.__dict__ if spec else None)
     node = Node("sim", args, config)
-    svc = SimService(node, model, args.lockstep)
+    camera = Camera(spec, args.camera_seed) if spec else None
+    svc = SimService(node, model, args.lockstep, args.engine, fish_model, camera)
     node.state = svc.state
     return node.run()

@@ -31,6 +31,8 @@ from services.runtime.version import git_revision
 from services.up import procs
 from services.up.driver import Driver, steps_of
 from services.up.plots import plot_episode
+from services.sim.engines import ENGINES
+from services.sim.fishmodel import FishModel, FishModelError
 from services.up.procs import UpError
 
 SERVICES = ("sim", "guidance", "policy")
@@ -38,7 +40,7 @@ SERVICES = ("sim", "guidance", "policy")
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="koi up", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sim", action="store_true", help="everything in simulation (the surrogate fish)")
+    ap.add_argument("--sim", action="store_true", help="everything in simulation (the surrogate fish, or --engine physics)")
     ap.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
     ap.add_argument("--curve", choices=CURVE_KINDS, default="paper",
                     help="curve of each episode; paper = degrees 6, 10, 8 in turn as in Table 2 (default)")
@@ -47,6 +49,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--policy", default="los", metavar="los|PATH",
                     help="policy to serve: los (default) or a learned policy.pt / policy.onnx")
     ap.add_argument("--model", metavar="FILE", help="surrogate table for the sim and the policy (default: Table 1)")
+    ap.add_argument("--engine", choices=ENGINES, default="surrogate",
+                    help="the sim's fish: surrogate (a table) or physics (the physics fish seen by the camera model)")
+    ap.add_argument("--fish-model", metavar="FILE", help="with --engine physics: the fish model file (default: shipped)")
+    ap.add_argument("--camera-off", action="store_true", help="with --engine physics: no camera model (the truth)")
     ap.add_argument("--out", metavar="DIR", help="output folder (default: runs/<timestamp>/)")
     ap.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
     ap.add_argument("--realtime", action="store_true", help="run the sim in real time (h = 0.5 s a step)")
@@ -117,6 +123,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.sim:
         ap.error("only --sim is available: the tank services (tracker, radio) are not part of this build")
+    if args.fish_model and args.engine != "physics":
+        ap.error("--fish-model needs --engine physics")
+    if args.fish_model:
+        try:
+            FishModel.load(args.fish_model)
+        except FishModelError as exc:
+            print(f"koi up: error: {exc}", file=sys.stderr)
+            return 2
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
     if args.policy != "los" and not Path(args.policy).is_file():
@@ -142,7 +156,8 @@ def main(argv=None) -> int:
         router = procs.start("router", "services.router", ["--listen", endpoint, "--instance", "up"], out / "logs")
         children.append(router)
         procs.wait_port(router, port, 10.0)
-        sim_flags = [] if args.realtime else ["--lockstep"]
+        sim_flags = ([] if args.realtime else ["--lockstep"]) + ["--engine", args.engine]
+        sim_flags += (["--fish-model", args.fish_model] if args.fish_model else []) + (["--camera-off"] if args.camera_off else [])
         children.append(procs.start("sim", "services.sim", common + sim_flags + extra, out / "logs"))
         children.append(procs.start("guidance", "services.guidance", common, out / "logs"))
         if args.policy == "los":
