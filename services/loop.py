@@ -47,3 +47,52 @@ def run_episode(model: SurrogateModel, control_points, start, policy: Policy, ru
         m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
         step["m"], step["u"] = m, float(model.X[m])
         fish.step(m)
+
+
+def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=None, camera_seed: int = 0,
+                         k_max: int = K_MAX) -> list[dict]:
+    """Episodes on the physics fish, all in one batch: tasks = [(control_points, start, policy)].
+
+    Each fish is seen through the camera model (`camera_spec`, None for the truth) as the tracker
+    would see it; guidance and the policy work on what the camera reports, as in the tank. A fish
+    whose episode has ended swims on with u = 0 until the last one ends. Returns one metrics.json
+    record per task (poses in it are the camera's)."""
+    from services.sim.camera import Camera
+    from services.sim.physics import PhysicsFish
+    from services.sim.surrogate import wrap_angle
+
+    n = len(tasks)
+    fish = PhysicsFish(n, fish_model)
+    starts = np.array([t[1] for t in tasks], dtype=np.float64)
+    fish.reset(starts[:, 0], starts[:, 1], starts[:, 2])
+    camera = Camera(camera_spec, camera_seed) if camera_spec else None
+    trackers = [Tracker(cp, h=table.h, k_max=k_max) for cp, _, _ in tasks]
+    for _, _, policy in tasks:
+        policy.reset()
+    steps: list[list[dict]] = [[] for _ in range(n)]
+    records: list[dict | None] = [None] * n
+    k = 0
+    while any(r is None for r in records):
+        x, y, yaw = fish.pose()
+        yaw = wrap_angle(yaw)
+        if camera:
+            x, y, yaw = camera.observe(x, y, yaw)
+        u = np.zeros(n)
+        for i, (cp, start, policy) in enumerate(tasks):
+            if records[i] is not None:
+                continue
+            o = trackers[i].observe(i, k, float(x[i]), float(y[i]), float(yaw[i]))
+            step = {"k": k, "x": float(x[i]), "y": float(y[i]), "yaw": float(yaw[i]), "v": o.v, "d": o.d,
+                    "alpha": o.alpha, "beta": o.beta, "reward": o.reward, "m": None, "u": None}
+            steps[i].append(step)
+            if o.done:
+                records[i] = episode_record(np.asarray(cp), tuple(start), steps[i], o.reason)
+                continue
+            m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
+            step["m"], step["u"] = m, float(table.X[m])
+            u[i] = table.X[m]
+        if all(r is not None for r in records):
+            break
+        fish.step(u)
+        k += 1
+    return records

@@ -155,6 +155,9 @@ class FishModel:
             out = {}
             for k, v in value.items():
                 default = getattr(kind(), k)
+                if v is None and default is None:  # an optional effect, off
+                    out[k] = None
+                    continue
                 if isinstance(default, tuple) or (k == "joint_bias"):
                     if not isinstance(v, list) or not all(isinstance(x, (int, float)) for x in v):
                         fail(f"{name}.{k} must be a list of numbers")

@@ -66,8 +66,8 @@ def pump_field(xy, speed: float, sense: float, tank):
     Lx, Ly = tank
     A = sense * speed * Ly / math.pi
     x, y = xy[..., 0], xy[..., 1]
-    u = -A * (math.pi / Ly) * np.sin(math.pi * x / Lx) * np.cos(math.pi * y / Ly)
-    v = A * (math.pi / Lx) * np.cos(math.pi * x / Lx) * np.sin(math.pi * y / Ly)
+    u = A * (math.pi / Ly) * np.sin(math.pi * x / Lx) * np.cos(math.pi * y / Ly)  # d psi / dy
+    v = -A * (math.pi / Lx) * np.cos(math.pi * x / Lx) * np.sin(math.pi * y / Ly)  # -d psi / dx
     return np.stack([u, v], axis=-1)
 
 

@@ -94,3 +94,24 @@ def test_a_service_that_dies_is_reported(tmp_path, koi):
     p = koi("up", "--sim", "--model", str(bad), "--out", str(tmp_path / "o"))
     assert p.returncode == 1
     assert "exited with status 2" in p.stderr and "h must be a positive number" in p.stderr
+
+
+def test_up_on_the_physics_fish_through_the_camera(tmp_path, koi):
+    """The whole loop over Zenoh on the physics engine: the sim publishes camera-sim poses and
+    the episode runs to its end; the same seed gives the same metrics (the camera is seeded)."""
+    import json
+
+    out = tmp_path / "phys"
+    p = koi("up", "--sim", "--engine", "physics", "--episodes", "1", "--seed", "3", "--out", str(out), "--no-plots",
+            "--record", timeout=180)
+    assert p.returncode == 0, p.stderr
+    ep = json.loads((out / "metrics.json").read_text())["episodes"][0]
+    assert ep["reached_end"] and 0.005 < ep["e_bar"] < 0.2
+    from services.record.mcapfile import Recording
+
+    sources = {m.decode().source for m in Recording(str(out / "session.mcap")).messages(["**/pose"])}
+    assert sources == {"camera-sim"}
+    run_doc = json.loads((out / "run.json").read_text())
+    assert "physics" in json.dumps(run_doc)
+    p = koi("up", "--sim", "--fish-model", str(out / "metrics.json"), "--out", str(tmp_path / "x"))
+    assert p.returncode == 2 and "--fish-model needs --engine physics" in p.stderr

@@ -8,6 +8,11 @@ each curve it reports e_bar, e_max and k_o averaged over the runs (as Table 2) a
 
 The runs use the in-process loop (`services.loop`): the same cores as the services. POLICY is a
 policy.pt, a policy.onnx, or `los`.
+
+`--engine physics` deploys on the physics fish (`--fish-model FILE`, default the shipped one),
+seen through the camera model (`--camera-*`, as `koi sim`), all runs of a curve in one batch:
+the paper's sim-to-real step. The LOS baseline's actuator model is the surrogate table
+(`--model`, default Table 1), as is the policy's.
 """
 
 from __future__ import annotations
@@ -21,9 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from services.guidance.curves import CurveError, random_curve, start_near
-from services.loop import run_episode
+from services.loop import run_episode, run_episodes_physics
 from services.policy.learned import PolicyLoadError, load_policy_file
 from services.policy.los import LOSPolicy
+from services.sim.fishmodel import FishModelError
+from services.sim.service import add_engine_flags, load_engine
 from services.sim.surrogate import ModelError, SurrogateModel
 
 DEGREES = (6, 10, 8)
@@ -43,13 +50,22 @@ def eval_curves(seed: int, n_curves: int, repeats: int):
     return out
 
 
-def evaluate(policies: dict, model: SurrogateModel, curves) -> dict:
-    """{"curves": [{label, degree, control_points, <policy>: {e_bar, e_max, k_o, completion, runs}}], "summary"}"""
+def evaluate(policies: dict, model: SurrogateModel, curves, fish_model=None, camera=None, camera_seed: int = 0) -> dict:
+    """{"curves": [{label, degree, control_points, <policy>: {e_bar, e_max, k_o, completion, runs}}], "summary"}
+
+    On the surrogate `model`, or with `fish_model` on the physics fish through `camera` (a
+    CameraSpec or None)."""
     rows = []
-    for label, P, starts in curves:
+    for ci, (label, P, starts) in enumerate(curves):
         row = {"label": label, "degree": len(P) - 1, "control_points": P.tolist()}
+        batch = {}
+        if fish_model is not None:
+            tasks = [(P, st, make()) for make in policies.values() for st in starts]
+            recs_all = run_episodes_physics(fish_model, model, tasks, camera, camera_seed + ci)
+            for j, name in enumerate(policies):
+                batch[name] = recs_all[j * len(starts):(j + 1) * len(starts)]
         for name, make in policies.items():
-            recs = [run_episode(model, P, st, make(), run=r) for r, st in enumerate(starts)]
+            recs = batch.get(name) or [run_episode(model, P, st, make(), run=r) for r, st in enumerate(starts)]
             row[name] = {
                 "e_bar": float(np.mean([r["e_bar"] for r in recs])), "e_max": float(np.mean([r["e_max"] for r in recs])),
                 "k_o": float(np.mean([r["k_o"] for r in recs])), "completion": float(np.mean([r["reached_end"] for r in recs])),
@@ -118,15 +134,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5, help="runs per curve (default 5)")
     ap.add_argument("--curves", type=int, default=1, help="curves of each degree (default 1)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the curves and starts (default 0)")
-    ap.add_argument("--model", metavar="FILE", help="surrogate table the fish runs on (default: Table 1)")
+    add_engine_flags(ap)
     ap.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
     ap.add_argument("--out", metavar="DIR", help="folder for eval.json and the PNGs (default runs/eval-<time>)")
     a = ap.parse_args(argv)
     if a.repeats < 1 or a.curves < 1:
         ap.error("--repeats and --curves must be at least 1")
     try:
-        model = SurrogateModel.load(a.model) if a.model else SurrogateModel.default()
-    except ModelError as exc:
+        model, fish_model, camera = load_engine(a)
+    except (ModelError, FishModelError) as exc:
         ap.exit(2, f"koi eval: error: {exc}\n")
     policies = {}
     if a.policy != "los":
@@ -140,9 +156,11 @@ def main(argv=None) -> int:
         curves = eval_curves(a.seed, a.curves, a.repeats)
     except CurveError as exc:
         ap.exit(2, f"koi eval: error: {exc}\n")
-    result = evaluate(policies, model, curves)
+    result = evaluate(policies, model, curves, fish_model, camera, a.camera_seed)
     result["config"] = {"policy": a.policy, "repeats": a.repeats, "curves": a.curves, "seed": a.seed,
-                        "model": a.model or "embedded"}
+                        "model": a.model or "embedded", "engine": a.engine,
+                        "fish_model": (a.fish_model or "embedded") if fish_model else None,
+                        "camera": camera.__dict__ if camera else None}
     out = Path(a.out or f"runs/eval-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval.json").write_text(json.dumps(result, indent=1))

@@ -59,3 +59,17 @@ def test_command_writes_its_outputs(tmp_path):
     assert (tmp_path / "speed.png").read_bytes()[:4] == b"\x89PNG"
     runs = json.loads((tmp_path / "experiment.json").read_text())["runs"]
     assert sum(r["kind"] == "random" for r in runs) == 3
+
+
+def test_experiment_on_the_physics_engine(tmp_path, koi):
+    import json
+
+    p = koi("experiment", "--engine", "physics", "--out", str(tmp_path), timeout=180)
+    assert p.returncode == 0, p.stderr
+    table = json.loads((tmp_path / "surrogate.json").read_text())
+    assert "physics engine" in table["source"]
+    assert (tmp_path / "speed.png").stat().st_size > 1000 and "Table 1" in (tmp_path / "table.txt").read_text()
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"schema": 1, "body": {"lenght": [1, 2, 3, 4]}}')
+    p = koi("experiment", "--engine", "physics", "--fish-model", str(bad), "--out", str(tmp_path / "b"))
+    assert p.returncode == 2 and "unknown key(s) lenght" in p.stderr and "Traceback" not in p.stderr
