@@ -6,11 +6,12 @@ JSON, either `{"control_points": [[x, y], ...]}` (other keys ignored) or a bare 
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
+
+from services.jsonfile import read_json
 
 
 class PathFileError(ValueError):
@@ -19,12 +20,7 @@ class PathFileError(ValueError):
 
 def load(path: str | Path) -> np.ndarray:
     """Control points [n+1, 2] from a path file."""
-    try:
-        body = json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise PathFileError(f"{path}: cannot read ({exc.strerror})") from None
-    except json.JSONDecodeError as exc:
-        raise PathFileError(f"{path}: not JSON ({exc})") from None
+    body = read_json(path, PathFileError)
     pts = body.get("control_points") if isinstance(body, dict) else body
     if not isinstance(pts, list) or len(pts) < 2:
         raise PathFileError(f"{path}: expected control_points, a list of at least 2 [x, y] points")

@@ -16,8 +16,8 @@ import json
 import math
 from dataclasses import dataclass, field
 from importlib import resources
-from pathlib import Path
 
+from services.jsonfile import read_json
 from services.sim import cpg
 from services.guidance.curves import TANK
 
@@ -123,15 +123,7 @@ class FishModel:
 
     @classmethod
     def load(cls, path) -> "FishModel":
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise FishModelError(f"{path}: cannot read fish model ({exc.strerror})") from None
-        try:
-            body = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise FishModelError(f"{path}: not JSON ({exc})") from None
-        return cls.from_dict(body, str(path))
+        return cls.from_dict(read_json(path, FishModelError, "fish model"), str(path))
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "fish model") -> "FishModel":

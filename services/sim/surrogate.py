@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 from array_api_compat import array_namespace
 
+from services.jsonfile import read_json
+
 N_ACTIONS = 7
 MODEL_SCHEMA = 1
 
@@ -58,15 +60,7 @@ class SurrogateModel:
     @classmethod
     def load(cls, path: str | Path) -> "SurrogateModel":
         """Read a surrogate.json file; raises ModelError naming the problem."""
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise ModelError(f"{path}: cannot read surrogate table ({exc.strerror})") from None
-        try:
-            body = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ModelError(f"{path}: not JSON ({exc})") from None
-        return cls.from_dict(body, str(path))
+        return cls.from_dict(read_json(path, ModelError, "surrogate table"), str(path))
 
     @classmethod
     def from_dict(cls, body: dict, where: str = "surrogate table") -> "SurrogateModel":
