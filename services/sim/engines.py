@@ -1,16 +1,21 @@
-"""The sim's fish engines behind one interface (`SurrogateFish` and `PhysicsSingleFish`).
+"""The sim's fish engines behind one interface (`SurrogateFish` and `PhysicsSingleFish`), and the
+flags that choose one (shared by `koi sim`, `koi experiment` and `koi eval`; `koi up` checks
+its --fish-model here).
 
-Both have `reset(run, x, y, yaw)`, `step(m)`, `pose_along(m, tau)` (the pose a fraction tau of
+Both engines have `reset(run, x, y, yaw)`, `step(m)`, `pose_along(m, tau)` (the pose a fraction tau of
 the current step under action m), and the state `x, y` (m), `yaw` (rad, wrapped), `k`, `run`, `t`
 (s). The sim service, the in-process loop and `koi eval` use them.
 """
 
 from __future__ import annotations
 
+import argparse
+
 import numpy as np
 
+from services.sim.camera import PHYSICS_DEFAULT, CameraSpec
 from services.sim.fish import SurrogateFish
-from services.sim.fishmodel import FishModel
+from services.sim.fishmodel import FishModel, FishModelError
 from services.sim.physics import PhysicsFish
 from services.sim.surrogate import SurrogateModel, wrap_angle
 
@@ -73,3 +78,53 @@ def make_fish(engine: str, table: SurrogateModel, fish_model: FishModel | None =
     if engine == "physics":
         return PhysicsSingleFish(fish_model or FishModel.default(), table.X)
     raise ValueError(f"unknown engine {engine!r} (known: {', '.join(ENGINES)})")
+
+
+def add_engine_flags(ap: argparse.ArgumentParser, camera: bool = True) -> None:
+    """--engine, --model, --fish-model, and with `camera` the camera model's flags."""
+    ap.add_argument("--engine", choices=ENGINES, default="surrogate",
+                    help="surrogate (a table) or physics (the physics fish; default surrogate)")
+    ap.add_argument("--model", metavar="FILE", help="surrogate table (surrogate.json format; default: Table 1); "
+                    "with --engine physics its inputs X^m drive the fish")
+    ap.add_argument("--fish-model", metavar="FILE", help="physics fish model (default: the shipped physics_fish.json)")
+    if camera:
+        d = PHYSICS_DEFAULT
+        ap.add_argument("--camera-pos-noise", type=float, default=d.pos_sigma, metavar="M",
+                        help=f"physics engine: camera position noise, m (default {d.pos_sigma})")
+        ap.add_argument("--camera-yaw-noise", type=float, default=d.yaw_sigma, metavar="RAD",
+                        help=f"physics engine: camera heading noise, rad (default {d.yaw_sigma})")
+        ap.add_argument("--camera-latency", type=float, default=d.latency, metavar="S",
+                        help=f"physics engine: camera latency in real-time mode, s (default {d.latency})")
+        ap.add_argument("--camera-drop", type=float, default=d.drop, metavar="P",
+                        help=f"physics engine: share of 25 Hz frames lost in real-time mode (default {d.drop})")
+        ap.add_argument("--camera-seed", type=int, default=0, help="seed of the camera's noise (default 0)")
+        ap.add_argument("--camera-off", action="store_true", help="physics engine: publish the truth (source sim)")
+
+
+def fish_model_for(engine: str, path: str | None) -> FishModel | None:
+    """The physics engine's fish model (`path`, or the shipped one); None for the surrogate engine.
+    Raises FishModelError naming the problem (also for --fish-model without --engine physics)."""
+    if engine != "physics":
+        if path:
+            raise FishModelError("--fish-model needs --engine physics")
+        return None
+    return FishModel.load(path) if path else FishModel.default()
+
+
+def load_engine(args) -> tuple[SurrogateModel, FishModel | None]:
+    """The table and the fish model the flags of `add_engine_flags` ask for; raises ModelError or
+    FishModelError naming the problem."""
+    table = SurrogateModel.load(args.model) if args.model else SurrogateModel.default()
+    return table, fish_model_for(args.engine, args.fish_model)
+
+
+def camera_spec(args) -> CameraSpec | None:
+    """The camera the flags of `add_engine_flags(camera=True)` ask for: None on the surrogate engine
+    or with --camera-off. Raises FishModelError for values out of range."""
+    if args.engine != "physics" or args.camera_off:
+        return None
+    spec = CameraSpec(args.camera_pos_noise, args.camera_yaw_noise, args.camera_latency, args.camera_drop)
+    problems = spec.check()
+    if problems:
+        raise FishModelError("; ".join(problems))
+    return spec

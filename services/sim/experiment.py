@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.sim.engines import add_engine_flags, load_engine
 from services.sim.fishmodel import FishModel, FishModelError
 from services.sim.fit import Fit, Run, fit
 from services.sim.physics import PhysicsFish
@@ -144,10 +145,7 @@ def speed_plot(runs: list[Run], f: Fit, out: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="koi experiment", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate", help="the fish to run the experiment on")
-    ap.add_argument("--model", metavar="FILE", help="surrogate table of the surrogate engine, or the inputs X^m of the "
-                    "physics engine (default: Table 1)")
-    ap.add_argument("--fish-model", metavar="FILE", help="physics engine: the fish model (default: the shipped one)")
+    add_engine_flags(ap, camera=False)
     ap.add_argument("--from", dest="from_file", metavar="FILE.mcap", help="fit to a recorded session instead of running")
     ap.add_argument("--fish", help="with --from: only this fish")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random inputs (default 0)")
@@ -155,10 +153,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     paper = SurrogateModel.default()
     try:
-        model = SurrogateModel.load(a.model) if a.model else paper
-        if a.fish_model and a.engine != "physics":
-            raise FishModelError("--fish-model needs --engine physics")
-        fish_model = (FishModel.load(a.fish_model) if a.fish_model else FishModel.default()) if a.engine == "physics" else None
+        model, fish_model = load_engine(a)
     except (ModelError, FishModelError) as exc:
         ap.exit(2, f"koi experiment: error: {exc}\n")
     if a.from_file:

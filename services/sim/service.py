@@ -29,8 +29,8 @@ from collections import deque
 
 from proto import Pose
 from services.runtime import Node, add_zenoh_flags
-from services.sim.camera import FRAME_PERIOD, PHYSICS_DEFAULT, SOURCE, Camera, CameraSpec
-from services.sim.engines import ENGINES, make_fish
+from services.sim.camera import FRAME_PERIOD, SOURCE, Camera
+from services.sim.engines import add_engine_flags, camera_spec, load_engine, make_fish
 from services.sim.fishmodel import FishModel, FishModelError
 from services.sim.surrogate import ModelError, SurrogateModel
 
@@ -132,49 +132,11 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def add_engine_flags(ap: argparse.ArgumentParser, camera: bool = True) -> None:
-    """--engine, --model, --fish-model (and the camera's flags): shared by sim, up, experiment, eval."""
-    ap.add_argument("--engine", choices=ENGINES, default="surrogate",
-                    help="surrogate (a table) or physics (the physics fish; default surrogate)")
-    ap.add_argument("--model", metavar="FILE", help="surrogate table (surrogate.json format; default: Table 1); "
-                    "with --engine physics its inputs X^m drive the fish")
-    ap.add_argument("--fish-model", metavar="FILE", help="physics fish model (default: the shipped physics_fish.json)")
-    if camera:
-        d = PHYSICS_DEFAULT
-        ap.add_argument("--camera-pos-noise", type=float, default=d.pos_sigma, metavar="M",
-                        help=f"physics engine: camera position noise, m (default {d.pos_sigma})")
-        ap.add_argument("--camera-yaw-noise", type=float, default=d.yaw_sigma, metavar="RAD",
-                        help=f"physics engine: camera heading noise, rad (default {d.yaw_sigma})")
-        ap.add_argument("--camera-latency", type=float, default=d.latency, metavar="S",
-                        help=f"physics engine: camera latency in real-time mode, s (default {d.latency})")
-        ap.add_argument("--camera-drop", type=float, default=d.drop, metavar="P",
-                        help=f"physics engine: share of 25 Hz frames lost in real-time mode (default {d.drop})")
-        ap.add_argument("--camera-seed", type=int, default=0, help="seed of the camera's noise (default 0)")
-        ap.add_argument("--camera-off", action="store_true", help="physics engine: publish the truth (source sim)")
-
-
-def load_engine(args) -> tuple[SurrogateModel, FishModel | None, CameraSpec | None]:
-    """The table, the fish model and the camera the flags ask for; raises ValueError (ModelError,
-    FishModelError) naming the problem."""
-    table = SurrogateModel.load(args.model) if args.model else SurrogateModel.default()
-    if args.engine != "physics":
-        if args.fish_model:
-            raise FishModelError("--fish-model needs --engine physics")
-        return table, None, None
-    fish_model = FishModel.load(args.fish_model) if args.fish_model else FishModel.default()
-    spec = None
-    if hasattr(args, "camera_off") and not args.camera_off:
-        spec = CameraSpec(args.camera_pos_noise, args.camera_yaw_noise, args.camera_latency, args.camera_drop)
-        problems = spec.check()
-        if problems:
-            raise FishModelError("; ".join(problems))
-    return table, fish_model, spec
-
-
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     try:
-        model, fish_model, spec = load_engine(args)
+        model, fish_model = load_engine(args)
+        spec = camera_spec(args)
     except (ModelError, FishModelError) as exc:
         print(f"koi sim: error: {exc}", file=sys.stderr)
         return 2

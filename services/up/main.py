@@ -31,8 +31,8 @@ from services.runtime.version import git_revision
 from services.up import procs
 from services.up.driver import Driver, steps_of
 from services.up.plots import plot_episode
-from services.sim.engines import ENGINES
-from services.sim.fishmodel import FishModel, FishModelError
+from services.sim.engines import ENGINES, fish_model_for
+from services.sim.fishmodel import FishModelError
 from services.up.procs import UpError
 
 SERVICES = ("sim", "guidance", "policy")
@@ -123,14 +123,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.sim:
         ap.error("only --sim is available: the tank services (tracker, radio) are not part of this build")
-    if args.fish_model and args.engine != "physics":
-        ap.error("--fish-model needs --engine physics")
-    if args.fish_model:
-        try:
-            FishModel.load(args.fish_model)
-        except FishModelError as exc:
-            print(f"koi up: error: {exc}", file=sys.stderr)
-            return 2
+    try:
+        fish_model_for(args.engine, args.fish_model)  # fail here, not in the sim's log
+    except FishModelError as exc:
+        print(f"koi up: error: {exc}", file=sys.stderr)
+        return 2
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
     if args.policy != "los" and not Path(args.policy).is_file():

@@ -30,7 +30,7 @@ from services.loop import run_episode, run_episodes_physics
 from services.policy.learned import PolicyLoadError, load_policy_file
 from services.policy.los import LOSPolicy
 from services.sim.fishmodel import FishModelError
-from services.sim.service import add_engine_flags, load_engine
+from services.sim.engines import add_engine_flags, camera_spec, load_engine
 from services.sim.surrogate import ModelError, SurrogateModel
 
 DEGREES = (6, 10, 8)
@@ -141,7 +141,8 @@ def main(argv=None) -> int:
     if a.repeats < 1 or a.curves < 1:
         ap.error("--repeats and --curves must be at least 1")
     try:
-        model, fish_model, camera = load_engine(a)
+        model, fish_model = load_engine(a)
+        camera = camera_spec(a)
     except (ModelError, FishModelError) as exc:
         ap.exit(2, f"koi eval: error: {exc}\n")
     policies = {}
