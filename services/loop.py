@@ -30,6 +30,13 @@ def episode_record(control_points, start, steps: list[dict], reason: str | None)
     }
 
 
+def observe_step(tracker: Tracker, run: int, k: int, x: float, y: float, yaw: float):
+    """Guidance's observation of pose k and its metrics.json step (action not yet decided)."""
+    o = tracker.observe(run, k, x, y, yaw)
+    return o, {"k": k, "x": x, "y": y, "yaw": yaw, "v": o.v, "d": o.d, "alpha": o.alpha, "beta": o.beta,
+               "reward": o.reward, "m": None, "u": None}
+
+
 def run_episode(model: SurrogateModel, control_points, start, policy: Policy, run: int = 0, k_max: int = K_MAX) -> dict:
     """Run one episode from `start` = (x, y, yaw) on the path and return its metrics.json record."""
     fish = SurrogateFish(model)
@@ -38,9 +45,7 @@ def run_episode(model: SurrogateModel, control_points, start, policy: Policy, ru
     policy.reset()
     steps = []
     while True:
-        o = tracker.observe(run, fish.k, fish.x, fish.y, fish.yaw)
-        step = {"k": fish.k, "x": fish.x, "y": fish.y, "yaw": fish.yaw, "v": o.v, "d": o.d,
-                "alpha": o.alpha, "beta": o.beta, "reward": o.reward, "m": None, "u": None}
+        o, step = observe_step(tracker, run, fish.k, fish.x, fish.y, fish.yaw)
         steps.append(step)
         if o.done:
             return episode_record(np.asarray(control_points), start, steps, o.reason)
@@ -72,7 +77,7 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
     steps: list[list[dict]] = [[] for _ in range(n)]
     records: list[dict | None] = [None] * n
     k = 0
-    while any(r is None for r in records):
+    while True:
         x, y, yaw = fish.pose()
         yaw = wrap_angle(yaw)
         if camera:
@@ -81,9 +86,7 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
         for i, (cp, start, policy) in enumerate(tasks):
             if records[i] is not None:
                 continue
-            o = trackers[i].observe(i, k, float(x[i]), float(y[i]), float(yaw[i]))
-            step = {"k": k, "x": float(x[i]), "y": float(y[i]), "yaw": float(yaw[i]), "v": o.v, "d": o.d,
-                    "alpha": o.alpha, "beta": o.beta, "reward": o.reward, "m": None, "u": None}
+            o, step = observe_step(trackers[i], i, k, float(x[i]), float(y[i]), float(yaw[i]))
             steps[i].append(step)
             if o.done:
                 records[i] = episode_record(np.asarray(cp), tuple(start), steps[i], o.reason)

@@ -6,7 +6,7 @@ Bounds (the physics-fish issue):
 - the speed ramp from rest reaches 90 % within 8 to 25 steps: ln 10 / ln b of the fitted ramp base;
 - for every input with |u| >= 0.18 rad the heading change over a full beat (A[m][0] + A[m][1]) has
   the sign of u, grows with |u| on each side, and lies within a factor of 1.5 of Table 1's.
-Used by the calibration test, bench/physics_calibration.py and `koi experiment`'s report.
+Used by the calibration test and bench/physics_calibration.py.
 """
 
 from __future__ import annotations

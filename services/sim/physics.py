@@ -110,6 +110,7 @@ class PhysicsFish:
         self.I_a = self.m_n * self.l**2 / 12.0
         self.A_side = self.h * self.l
         self.A_wet = 2.0 * self.h * self.l
+        self.CfA_wet = b.C_f * self.A_wet  # skin friction C_f A_wet per link, m^2
         self.m_te = math.pi / 4 * RHO * b.fin_span**2 * b.beta
         e = model.effects
         self.CdA_head = b.C_D_head * b.A_front + (e.added_drag or 0.0)
@@ -243,7 +244,7 @@ class PhysicsFish:
         vt = ux * c + uy * s
         vn = -ux * s + uy * c
         # resistive forces
-        Ft = -0.5 * RHO * self.C_f_wet() * np.abs(vt) * vt
+        Ft = -0.5 * RHO * self.CfA_wet * np.abs(vt) * vt
         Ft[:, 0] -= 0.5 * RHO * self.CdA_head * np.abs(vt[:, 0]) * vt[:, 0]
         Fn = -0.5 * RHO * self.C_N * self.A_side * np.abs(vn) * vn
         Fx = Ft * c - Fn * s
@@ -306,9 +307,6 @@ class PhysicsFish:
             rhs[:, 1] += fy
             rhs[:, 2] += mz
         return solve3(A, rhs)
-
-    def C_f_wet(self):
-        return self.model.body.C_f * self.A_wet
 
     def wall_gain(self, x, y):
         """Factor on the trailing-edge force near a wall (1 away from walls or without them)."""
