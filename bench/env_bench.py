@@ -24,8 +24,8 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from services.policy.learn.env import EnvConfig, FishEnv  # noqa: E402
-from services.policy.learn.gym_env import ENV_ID  # noqa: E402
+from koi.services.policy.learn.env import EnvConfig, FishEnv  # noqa: E402
+from koi.services.policy.learn.gym_env import ENV_ID  # noqa: E402
 
 
 def time_fish_env(n: int, curve: str, dtype: str, budget: int, repeats: int = 3, compile: bool = False) -> float:

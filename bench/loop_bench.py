@@ -24,12 +24,12 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from proto import Keys  # noqa: E402
-from services.guidance.curves import episode_curve  # noqa: E402
-from services.runtime.flags import zenoh_config  # noqa: E402
-from services.up import procs  # noqa: E402
-from services.up.driver import Driver  # noqa: E402
-from services.up.main import wait_alive  # noqa: E402
+from koi.proto import Keys  # noqa: E402
+from koi.services.guidance.curves import episode_curve  # noqa: E402
+from koi.services.runtime.flags import zenoh_config  # noqa: E402
+from koi.services.up import procs  # noqa: E402
+from koi.services.up.driver import Driver  # noqa: E402
+from koi.services.up.main import wait_alive  # noqa: E402
 
 
 def main() -> int:
@@ -41,13 +41,13 @@ def main() -> int:
     port = procs.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     logs = Path(tempfile.mkdtemp(prefix="koi-bench-"))
-    children = [procs.start("router", "services.router", ["--listen", endpoint], logs)]
+    children = [procs.start("router", "koi.services.router", ["--listen", endpoint], logs)]
     try:
         procs.wait_port(children[0], port, 10)
         common = ["--connect", endpoint]
-        children.append(procs.start("sim", "services.sim", common + ["--lockstep"], logs))
-        children.append(procs.start("guidance", "services.guidance", common, logs))
-        children.append(procs.start("policy", "services.policy", common, logs))
+        children.append(procs.start("sim", "koi.services.sim", common + ["--lockstep"], logs))
+        children.append(procs.start("guidance", "koi.services.guidance", common, logs))
+        children.append(procs.start("policy", "koi.services.policy", common, logs))
         s = zenoh.open(zenoh_config(_ap.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])))
         keys = Keys()
         wait_alive(s, keys, children, 20)

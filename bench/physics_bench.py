@@ -19,9 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.sim.fishmodel import FishModel  # noqa: E402
-from services.sim.physics import PhysicsFish  # noqa: E402
-from services.sim.surrogate import SurrogateModel  # noqa: E402
+from koi.services.sim.fishmodel import FishModel  # noqa: E402
+from koi.services.sim.physics import PhysicsFish  # noqa: E402
+from koi.services.sim.surrogate import SurrogateModel  # noqa: E402
 
 
 def main() -> int:

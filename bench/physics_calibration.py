@@ -22,10 +22,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.sim.calibration import check_bounds, experiment_fit, summary_line  # noqa: E402
-from services.sim.experiment import table_text  # noqa: E402
-from services.sim.fishmodel import FishModel  # noqa: E402
-from services.sim.surrogate import SurrogateModel  # noqa: E402
+from koi.services.sim.calibration import check_bounds, experiment_fit, summary_line  # noqa: E402
+from koi.services.sim.experiment import table_text  # noqa: E402
+from koi.services.sim.fishmodel import FishModel  # noqa: E402
+from koi.services.sim.surrogate import SurrogateModel  # noqa: E402
 
 
 def main() -> int:

@@ -30,12 +30,12 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from proto import Action, Keys, Obs, Pose, encode  # noqa: E402
-from services.record.mcapfile import Recording  # noqa: E402
-from services.record.replay import replay  # noqa: E402
-from services.runtime import query_info  # noqa: E402
-from services.runtime.flags import zenoh_config  # noqa: E402
-from services.up import procs  # noqa: E402
+from koi.proto import Action, Keys, Obs, Pose, encode  # noqa: E402
+from koi.services.record.mcapfile import Recording  # noqa: E402
+from koi.services.record.replay import replay  # noqa: E402
+from koi.services.runtime import query_info  # noqa: E402
+from koi.services.runtime.flags import zenoh_config  # noqa: E402
+from koi.services.up import procs  # noqa: E402
 
 FISH = 50
 
@@ -78,13 +78,13 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="koi-record-bench-"))
     port = procs.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = procs.start("router", "services.router", ["--listen", endpoint], tmp)
+    router = procs.start("router", "koi.services.router", ["--listen", endpoint], tmp)
     procs.wait_port(router, port, 10)
     print(f"machine: {platform.node()} {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     try:
         # 1. throughput
         out = tmp / "throughput.mcap"
-        rec = procs.start("record", "services.record", ["--connect", endpoint, "--out", str(out)], tmp)
+        rec = procs.start("record", "koi.services.record", ["--connect", endpoint, "--out", str(out)], tmp)
         s = client(endpoint)
         time.sleep(1.5)
         t0 = time.perf_counter()
@@ -102,7 +102,7 @@ def main() -> int:
         losses = []
         for i in range(a.kills):
             f = tmp / f"kill{i}.mcap"
-            r = procs.start(f"record{i}", "services.record", ["--connect", endpoint, "--out", str(f)], tmp)
+            r = procs.start(f"record{i}", "koi.services.record", ["--connect", endpoint, "--out", str(f)], tmp)
             time.sleep(1.5)
             stop = threading.Event()
             th = threading.Thread(target=publish, args=(s, 0, stop))

@@ -32,7 +32,7 @@ def main() -> int:
         rows = []
         for seed in range(a.seeds):
             out = tmp / f"{algo}-{seed}"
-            subprocess.run([sys.executable, "-m", "services.cli", "train", "--algo", algo, "--seed", str(seed),
+            subprocess.run([sys.executable, "-m", "koi.services.cli", "train", "--algo", algo, "--seed", str(seed),
                             "--max-seconds", str(a.max_seconds), "--no-progress", "--out", str(out)],
                            cwd=ROOT, check=True, capture_output=True)
             t = json.loads((out / "train.json").read_text())["train"]

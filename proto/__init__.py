@@ -4,9 +4,9 @@
 this package implements exactly that document.
 """
 
-from proto.codec import MAX_PAYLOAD_BYTES, DecodeError, decode, decode_any, encode
-from proto.keys import Keys
-from proto.messages import (
+from koi.proto.codec import MAX_PAYLOAD_BYTES, DecodeError, decode, decode_any, encode
+from koi.proto.keys import Keys
+from koi.proto.messages import (
     MESSAGE_TYPES,
     POSE_SOURCES,
     REASONS,

@@ -1,4 +1,4 @@
-"""msgpack codec for the message types in `proto.messages`.
+"""msgpack codec for the message types in `koi.proto.messages`.
 
 A payload is a msgpack map with string keys and an integer `schema` field. Decoding ignores
 unknown fields and rejects a missing or mistyped required field with a `DecodeError` that names
@@ -15,7 +15,7 @@ from typing import Any
 
 import msgpack
 
-from proto.messages import MESSAGE_TYPES, POLICY_FORMATS, POSE_SOURCES, REASONS, SCHEMA_VERSION, Path
+from koi.proto.messages import MESSAGE_TYPES, POLICY_FORMATS, POSE_SOURCES, REASONS, SCHEMA_VERSION, Path
 
 MAX_PAYLOAD_BYTES = 1 << 20
 """Largest payload the decoder accepts (1 MiB); anything larger is rejected unread."""

@@ -5,7 +5,7 @@ tank frame (origin at a corner, x along the 3 m side, y along the 2 m side). `st
 time in seconds when the content was true. `proto/README.md` documents every field.
 
 A field with no default is required on the wire; a field whose type admits None may be sent as
-nil. The codec (`proto.codec`) checks every field against these annotations.
+nil. The codec (`koi.proto.codec`) checks every field against these annotations.
 """
 
 from __future__ import annotations

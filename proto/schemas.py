@@ -1,4 +1,4 @@
-"""JSON Schemas of the message types, made from their definitions in `proto.messages`.
+"""JSON Schemas of the message types, made from their definitions in `koi.proto.messages`.
 
 Two dialects of the same schema: `wire_schema` describes the msgpack map on the bus (binary
 fields are msgpack bin), `json_schema` the JSON form that `koi export --format foxglove` writes
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import json
 
-from proto.codec import field_specs
-from proto.messages import MESSAGE_TYPES, POLICY_FORMATS, POSE_SOURCES, REASONS, SCHEMA_VERSION
+from koi.proto.codec import field_specs
+from koi.proto.messages import MESSAGE_TYPES, POLICY_FORMATS, POSE_SOURCES, REASONS, SCHEMA_VERSION
 
 _ENUMS = {("pose", "source"): list(POSE_SOURCES), ("obs", "reason"): list(REASONS),
           ("policy", "format"): list(POLICY_FORMATS)}

@@ -6,21 +6,21 @@ import importlib
 import sys
 
 COMMANDS = {
-    "up": ("services.up.main", "start the router and services and run episodes (koi up --sim)"),
-    "router": ("services.router.service", "run a Zenoh router"),
-    "sim": ("services.sim.service", "the simulated fish: reset + action in, pose out"),
-    "guidance": ("services.guidance.service", "path + pose in, observation out"),
-    "policy": ("services.policy.service", "observation in, action out (koi policy push PATH: send a policy)"),
-    "train": ("services.policy.learn.train", "train a policy on the batched surrogate (A2C or PPO)"),
-    "eval": ("services.policy.learn.evaluate", "the paper's Table 2: a policy against the LOS baseline"),
-    "experiment": ("services.sim.experiment", "the paper's experiment: fit a surrogate table to a fish or a recording"),
-    "record": ("services.record.recorder", "record the bus to MCAP"),
-    "recover": ("services.record.recover", "rewrite a crashed recording with a full summary and index"),
-    "replay": ("services.record.replay", "publish a recording back onto the bus"),
-    "report": ("services.record.report", "metrics, plots and an HTML page from a recording"),
-    "export": ("services.record.export", "a recording as Foxglove-readable JSON MCAP, or CSV"),
-    "status": ("services.tools.status", "list the services alive on the bus"),
-    "echo": ("services.tools.echo", "print decoded messages on a key expression"),
+    "up": ("koi.services.up.main", "start the router and services and run episodes (koi up --sim)"),
+    "router": ("koi.services.router.service", "run a Zenoh router"),
+    "sim": ("koi.services.sim.service", "the simulated fish: reset + action in, pose out"),
+    "guidance": ("koi.services.guidance.service", "path + pose in, observation out"),
+    "policy": ("koi.services.policy.service", "observation in, action out (koi policy push PATH: send a policy)"),
+    "train": ("koi.services.policy.learn.train", "train a policy on the batched surrogate (A2C or PPO)"),
+    "eval": ("koi.services.policy.learn.evaluate", "the paper's Table 2: a policy against the LOS baseline"),
+    "experiment": ("koi.services.sim.experiment", "the paper's experiment: fit a surrogate table to a fish or a recording"),
+    "record": ("koi.services.record.recorder", "record the bus to MCAP"),
+    "recover": ("koi.services.record.recover", "rewrite a crashed recording with a full summary and index"),
+    "replay": ("koi.services.record.replay", "publish a recording back onto the bus"),
+    "report": ("koi.services.record.report", "metrics, plots and an HTML page from a recording"),
+    "export": ("koi.services.record.export", "a recording as Foxglove-readable JSON MCAP, or CSV"),
+    "status": ("koi.services.tools.status", "list the services alive on the bus"),
+    "echo": ("koi.services.tools.echo", "print decoded messages on a key expression"),
 }
 
 
@@ -37,9 +37,9 @@ def main(argv=None) -> int:
         print(usage())
         return 0
     if argv[0] == "--version":
-        import services
+        import koi.services
 
-        print(f"koi {services.__version__}")
+        print(f"koi {koi.services.__version__}")
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:

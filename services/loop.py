@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.guidance import metrics
-from services.guidance.task import K_MAX
-from services.guidance.tracker import Tracker
-from services.policy.base import Policy
-from services.sim.fish import SurrogateFish
-from services.sim.surrogate import SurrogateModel
+from koi.services.guidance import metrics
+from koi.services.guidance.task import K_MAX
+from koi.services.guidance.tracker import Tracker
+from koi.services.policy.base import Policy
+from koi.services.sim.fish import SurrogateFish
+from koi.services.sim.surrogate import SurrogateModel
 
 
 def episode_record(control_points, start, steps: list[dict], reason: str | None) -> dict:
@@ -62,9 +62,9 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
     would see it; guidance and the policy work on what the camera reports, as in the tank. A fish
     whose episode has ended swims on with u = 0 until the last one ends. Returns one metrics.json
     record per task (poses in it are the camera's)."""
-    from services.sim.camera import Camera
-    from services.sim.physics import PhysicsFish
-    from services.sim.surrogate import wrap_angle
+    from koi.services.sim.camera import Camera
+    from koi.services.sim.physics import PhysicsFish
+    from koi.services.sim.surrogate import wrap_angle
 
     n = len(tasks)
     fish = PhysicsFish(n, fish_model)

@@ -10,8 +10,8 @@ import time
 import pytest
 import zenoh
 
-from services.runtime.flags import zenoh_config
-from services.up import procs
+from koi.services.runtime.flags import zenoh_config
+from koi.services.up import procs
 
 
 class Bus:
@@ -23,11 +23,11 @@ class Bus:
         self.log_dir = tmp_path
         self.children: list[procs.Child] = []
         self.sessions: list[zenoh.Session] = []
-        router = self.start("router", "services.router", ["--listen", self.endpoint])
+        router = self.start("router", "koi.services.router", ["--listen", self.endpoint])
         procs.wait_port(router, self.port, 10.0)
 
     def start(self, name: str, module: str, args: list[str] | None = None) -> procs.Child:
-        flags = [] if module == "services.router" else ["--connect", self.endpoint]
+        flags = [] if module == "koi.services.router" else ["--connect", self.endpoint]
         child = procs.start(name, module, flags + (args or []), self.log_dir)
         self.children.append(child)
         return child
@@ -69,7 +69,7 @@ def koi():
     import subprocess
 
     def run(*args, timeout=120):
-        return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+        return subprocess.run([sys.executable, "-m", "koi.services.cli", *args], capture_output=True, text=True,
                               timeout=timeout)
 
     return run

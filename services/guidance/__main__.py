@@ -1,5 +1,5 @@
 import sys
 
-from services.guidance.service import main
+from koi.services.guidance.service import main
 
 sys.exit(main())

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.guidance.bezier import curvature, evaluate
-from services.guidance.path import arc_length_table
+from koi.services.guidance.bezier import curvature, evaluate
+from koi.services.guidance.path import arc_length_table
 
 TANK = (3.0, 2.0)
 """Tank size (x along the 3 m side, y along the 2 m side), metres; origin at a corner."""

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.guidance.bezier import elevate, evaluate
+from koi.services.guidance.bezier import elevate, evaluate
 
 DS = 0.01
 """Spacing of the path samples along the arc, metres. The sample polygon sags by at most

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.jsonfile import read_json
+from koi.services.jsonfile import read_json
 
 
 class PathFileError(ValueError):

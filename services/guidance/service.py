@@ -16,10 +16,10 @@ from __future__ import annotations
 import argparse
 import time
 
-from proto import Obs
-from services.guidance.task import K_MAX
-from services.guidance.tracker import Tracker
-from services.runtime import Node, add_zenoh_flags
+from koi.proto import Obs
+from koi.services.guidance.task import K_MAX
+from koi.services.guidance.tracker import Tracker
+from koi.services.runtime import Node, add_zenoh_flags
 
 
 class GuidanceService:

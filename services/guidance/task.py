@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 from array_api_compat import array_namespace
 
-from services.guidance import geometry
-from services.guidance.geometry import R_E
-from services.guidance.path import PathTable
+from koi.services.guidance import geometry
+from koi.services.guidance.geometry import R_E
+from koi.services.guidance.path import PathTable
 
 R_B = R_E
 """Reward boundary of eq. 9, metres (the paper uses R_B and R_E for the same boundary)."""

@@ -1,7 +1,7 @@
 """The guidance of one fish on one path: the pure core the guidance service wraps.
 
 It holds the path and the run's progress and turns each pose that starts a step into the
-observation of `services.guidance.task.observe`.
+observation of `koi.services.guidance.task.observe`.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.guidance import path as path_mod
-from services.guidance.task import K_MAX, REASON_NAMES, observe
+from koi.services.guidance import path as path_mod
+from koi.services.guidance.task import K_MAX, REASON_NAMES, observe
 
 
 @dataclass

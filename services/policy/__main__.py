@@ -1,5 +1,5 @@
 import sys
 
-from services.policy.service import main
+from koi.services.policy.service import main
 
 sys.exit(main())

@@ -53,7 +53,7 @@ def load_policy_bytes(blob: bytes, fmt: str) -> LearnedPolicy:
     if fmt == "koi-checkpoint":
         import torch
 
-        from services.policy.learn.nets import CheckpointError, load_checkpoint
+        from koi.services.policy.learn.nets import CheckpointError, load_checkpoint
 
         try:
             actor, ck = load_checkpoint(bytes(blob))
@@ -67,7 +67,7 @@ def load_policy_bytes(blob: bytes, fmt: str) -> LearnedPolicy:
         return _check(LearnedPolicy(logits, f"{ck['algo']}/{ck['version']}", fmt))
     if fmt == "onnx":
         try:
-            from services.policy.learn.export import OnnxPolicyRunner
+            from koi.services.policy.learn.export import OnnxPolicyRunner
 
             runner = OnnxPolicyRunner(bytes(blob))
         except Exception as exc:

@@ -10,8 +10,8 @@ e = wrap(alpha_d - alpha) asks for a turn of K * e over the coming step, and the
 one whose heading change A[m][t_a] in the surrogate table is closest to that turn: the table is
 the controller's model of the actuator, so the two halves of a beat (t_a) are told apart.
 
-The default gains come from the sweep in `services.policy.los_sweep` (run it with
-`python -m services.policy.los_sweep`); its table is in that module's docstring.
+The default gains come from the sweep in `koi.services.policy.los_sweep` (run it with
+`python -m koi.services.policy.los_sweep`); its table is in that module's docstring.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.sim.surrogate import SurrogateModel, wrap_angle
+from koi.services.sim.surrogate import SurrogateModel, wrap_angle
 
 
 @dataclass(frozen=True)

@@ -2,10 +2,10 @@
 
 Runs the ILOS policy over a grid of gains on a fixed, seeded set of curves (degrees 6, 8 and 10,
 `--curves` of each, sweep seed 1000: disjoint from `koi up`'s default seed 0) on the surrogate of
-Table 1, in process (`services.loop`), and ranks the gains by mean e_bar over all runs, counting
+Table 1, in process (`koi.services.loop`), and ranks the gains by mean e_bar over all runs, counting
 a run that leaves the path as e_bar = R_E. Prints the table; `--json FILE` writes it.
 
-    python -m services.policy.los_sweep
+    python -m koi.services.policy.los_sweep
 
 Result on the shipped Table 1 (4 curves of each degree, 84 gain sets, 2026-12-13), best first
 and a few others (score = mean e_bar with off-path runs counted as R_E; every run of every gain
@@ -34,11 +34,11 @@ import sys
 
 import numpy as np
 
-from services.guidance.curves import episode_curve
-from services.guidance.geometry import R_E
-from services.loop import run_episode
-from services.policy.los import LOSGains, LOSPolicy
-from services.sim.surrogate import SurrogateModel
+from koi.services.guidance.curves import episode_curve
+from koi.services.guidance.geometry import R_E
+from koi.services.loop import run_episode
+from koi.services.policy.los import LOSGains, LOSPolicy
+from koi.services.sim.surrogate import SurrogateModel
 
 GRID = {"Delta": (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0), "K": (0.5, 1.0, 1.25, 1.5, 2.0, 3.0), "sigma": (0.0, 0.2)}
 SWEEP_SEED = 1000
@@ -65,7 +65,7 @@ def sweep(model: SurrogateModel, n_curves: int = 4, seed: int = SWEEP_SEED, grid
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m services.policy.los_sweep", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m koi.services.policy.los_sweep", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", help="surrogate table (default: the paper's Table 1)")
     ap.add_argument("--curves", type=int, default=4, help="curves of each degree (6, 8, 10)")
     ap.add_argument("--seed", type=int, default=SWEEP_SEED)

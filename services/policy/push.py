@@ -15,9 +15,9 @@ import sys
 import time
 from pathlib import Path
 
-from proto import Keys, PolicyUpdate, encode
-from services.policy.learned import PolicyLoadError, load_policy_bytes
-from services.runtime import add_zenoh_flags, open_session
+from koi.proto import Keys, PolicyUpdate, encode
+from koi.services.policy.learned import PolicyLoadError, load_policy_bytes
+from koi.services.runtime import add_zenoh_flags, open_session
 
 
 def policy_update(path: Path, name: str) -> PolicyUpdate:

@@ -21,11 +21,11 @@ import sys
 import threading
 import time
 
-from proto import Action
-from services.policy.learned import PolicyLoadError, load_policy_bytes, load_policy_file
-from services.policy.los import LOSGains, LOSPolicy
-from services.runtime import Node, add_zenoh_flags
-from services.sim.surrogate import ModelError, SurrogateModel
+from koi.proto import Action
+from koi.services.policy.learned import PolicyLoadError, load_policy_bytes, load_policy_file
+from koi.services.policy.los import LOSGains, LOSPolicy
+from koi.services.runtime import Node, add_zenoh_flags
+from koi.services.sim.surrogate import ModelError, SurrogateModel
 
 POLICIES = ("los",)
 
@@ -107,7 +107,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["push"]:
-        from services.policy.push import main as push_main
+        from koi.services.policy.push import main as push_main
 
         return push_main(argv[1:])
     ap = parser()

@@ -1,5 +1,5 @@
 import sys
 
-from services.record.recorder import main
+from koi.services.record.recorder import main
 
 sys.exit(main())

@@ -1,7 +1,7 @@
 """`koi export FILE --format foxglove -o OUT.mcap` or `--format csv -o DIR`.
 
 foxglove: the same session with JSON messages (message encoding `json`) and JSON schemas (encoding
-`jsonschema`, `proto.schemas` in its JSON form: binary fields as base64 strings), which Foxglove
+`jsonschema`, `koi.proto.schemas` in its JSON form: binary fields as base64 strings), which Foxglove
 and similar viewers decode (they do not decode msgpack). Times, channels, metadata and
 attachments are kept. csv: one CSV per key (file name = the key with '/' as '.'), a row per
 message: log_time, publish_time, then the message's fields (arrays as JSON).
@@ -19,8 +19,8 @@ from pathlib import Path
 import msgpack
 from mcap.writer import Writer
 
-from services.record.mcapfile import Recording, RecordingError
-from proto.schemas import schema_bytes
+from koi.services.record.mcapfile import Recording, RecordingError
+from koi.proto.schemas import schema_bytes
 
 
 def to_json_value(v):

@@ -2,7 +2,7 @@
 
 A Koi recording has one channel per key expression (the channel topic is the full key), the exact
 wire bytes as each message (message encoding `msgpack`), one schema per message type (encoding
-`jsonschema`, from `proto.schemas`), log time = receive time and publish time = the message's
+`jsonschema`, from `koi.proto.schemas`), log time = receive time and publish time = the message's
 `stamp`. Session metadata is an MCAP metadata record named `koi.session` (written at the start and
 again, complete, at the end; the last one wins). Files and models used are attachments.
 
@@ -27,8 +27,8 @@ from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from proto import Keys, decode
-from proto.schemas import schema_bytes
+from koi.proto import Keys, decode
+from koi.proto.schemas import schema_bytes
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -129,7 +129,7 @@ class RecordedMessage:
     sequence: int = 0
 
     def decode(self):
-        """The typed message (proto dataclass); raises proto.DecodeError."""
+        """The typed message (proto dataclass); raises koi.proto.DecodeError."""
         return decode(self.type, self.payload)
 
 

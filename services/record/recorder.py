@@ -24,10 +24,10 @@ from pathlib import Path
 
 import msgpack
 
-import services
-from services.record.mcapfile import SESSION_METADATA, McapSink, stamp_and_seq
-from services.runtime import Node, add_zenoh_flags, query_info
-from services.runtime.version import git_revision
+import koi.services
+from koi.services.record.mcapfile import SESSION_METADATA, McapSink, stamp_and_seq
+from koi.services.runtime import Node, add_zenoh_flags, query_info
+from koi.services.runtime.version import git_revision
 
 
 SERVICES_EVERY = 5.0
@@ -71,7 +71,7 @@ class Recorder:
     def _session(self, final: bool) -> dict:
         return {
             "prefix": self.node.keys.prefix, "keys": self.key_expr, "host": socket.gethostname(),
-            "platform": platform.platform(), "start_time": self.started, "koi_version": services.__version__,
+            "platform": platform.platform(), "start_time": self.started, "koi_version": koi.services.__version__,
             "git_revision": self.git_revision, "services": self.services, "models": self._models(),
             "paths": self.paths, "policies": sorted(self.policies), "files": [p.name for p in self.files],
             "complete": final, "counters": dict(self.node.counters),
@@ -89,7 +89,7 @@ class Recorder:
         for model in self._models():  # each table once, however many services use it
             if model == "embedded":
                 self.sink.attach("surrogate.json (embedded)",
-                                 resources.files("services.sim").joinpath("surrogate.json").read_bytes(), "application/json")
+                                 resources.files("koi.services.sim").joinpath("surrogate.json").read_bytes(), "application/json")
             elif Path(model).is_file():
                 self.sink.attach(Path(model).name, Path(model).read_bytes(), "application/json")
         self.node.log.info("recording %s to %s", self.key_expr, path)

@@ -10,8 +10,8 @@ import os
 import sys
 from pathlib import Path
 
-from proto import Keys
-from services.record.mcapfile import McapSink, Recording, RecordingError
+from koi.proto import Keys
+from koi.services.record.mcapfile import McapSink, Recording, RecordingError
 
 
 def recover(src: Path, dst: Path) -> tuple[int, Recording]:

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import zenoh
 
-from services.record.mcapfile import Recording, RecordingError
-from services.runtime import add_zenoh_flags, open_session
+from koi.services.record.mcapfile import Recording, RecordingError
+from koi.services.runtime import add_zenoh_flags, open_session
 
 
 class Pause:

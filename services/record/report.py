@@ -2,7 +2,7 @@
 
 For each run (fish, run) it takes the observations (d, reward, termination), the poses that
 started steps, the actions and the path they were computed on, and gives e_bar / e_max / k_o
-(`services.guidance.metrics`), a trajectory plot with the path, the error over time, the actions
+(`koi.services.guidance.metrics`), a trajectory plot with the path, the error over time, the actions
 taken and a short text summary; `report.html` shows them together with the images embedded, so
 it reads offline; `report.json` has the numbers.
 """
@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from proto import DecodeError
-from services.guidance import metrics
-from services.record.mcapfile import Recording, RecordingError
+from koi.proto import DecodeError
+from koi.services.guidance import metrics
+from koi.services.record.mcapfile import Recording, RecordingError
 
 
 def runs_of(rec: Recording) -> tuple[list[dict], int]:
@@ -82,9 +82,9 @@ def figures(run: dict) -> dict[str, str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from services.guidance.bezier import evaluate
-    from services.guidance.curves import TANK
-    from services.guidance.metrics import R_STAR
+    from koi.services.guidance.bezier import evaluate
+    from koi.services.guidance.curves import TANK
+    from koi.services.guidance.metrics import R_STAR
 
     out = {}
     fig, ax = plt.subplots(figsize=(6.5, 4.5), dpi=90)

@@ -1,5 +1,5 @@
 import sys
 
-from services.router.service import main
+from koi.services.router.service import main
 
 sys.exit(main())

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.runtime import Node, add_zenoh_flags
+from koi.services.runtime import Node, add_zenoh_flags
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 

@@ -16,7 +16,7 @@ import sys
 
 import zenoh
 
-from proto.keys import check_chunk
+from koi.proto.keys import check_chunk
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 

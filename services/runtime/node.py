@@ -21,9 +21,9 @@ from typing import Any, Callable
 
 import zenoh
 
-import services
-from proto import DecodeError, Info, Keys, decode, encode
-from services.runtime.flags import default_instance, open_session, setup_logging
+import koi.services
+from koi.proto import DecodeError, Info, Keys, decode, encode
+from koi.services.runtime.flags import default_instance, open_session, setup_logging
 
 _STOP = object()
 _DROP_LOG_EVERY = 100  # after the first, log every 100th drop of a key
@@ -54,7 +54,7 @@ class Node:
 
     # --- info -------------------------------------------------------------------------------
     def info(self) -> Info:
-        return Info(self.service, self.instance, services.__version__, self.config,
+        return Info(self.service, self.instance, koi.services.__version__, self.config,
                     dict(self.counters), self.state())
 
     def _on_info(self, query: zenoh.Query) -> None:

@@ -1,5 +1,5 @@
 import sys
 
-from services.sim.service import main
+from koi.services.sim.service import main
 
 sys.exit(main())

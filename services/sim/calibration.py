@@ -1,5 +1,5 @@
 """The physics fish against Table 1: the issue's calibration bounds, checked on the table that
-`koi experiment --engine physics` measures (the paper's protocol and fit, `services.sim.fit`).
+`koi experiment --engine physics` measures (the paper's protocol and fit, `koi.services.sim.fit`).
 
 Bounds (the physics-fish issue):
 - steady speed 0.25-0.35 m/s at f = 1 Hz: the fitted table's V_max (the project's rule, mean D~/h);
@@ -15,9 +15,9 @@ import math
 
 import numpy as np
 
-from services.sim.fishmodel import FishModel
-from services.sim.fit import Fit
-from services.sim.surrogate import SurrogateModel
+from koi.services.sim.fishmodel import FishModel
+from koi.services.sim.fit import Fit
+from koi.services.sim.surrogate import SurrogateModel
 
 SPEED = (0.25, 0.35)
 RAMP = (8.0, 25.0)
@@ -26,8 +26,8 @@ TURN_FACTOR = 1.5
 
 def experiment_fit(fish_model: FishModel, seed: int = 0) -> Fit:
     """The table the paper's experiment measures on the physics fish (Table 1's inputs)."""
-    from services.sim.experiment import physics_runs, protocol
-    from services.sim.fit import fit
+    from koi.services.sim.experiment import physics_runs, protocol
+    from koi.services.sim.fit import fit
 
     paper = SurrogateModel.default()
     runs = protocol(lambda acts: physics_runs(fish_model, paper.X, acts), seed)

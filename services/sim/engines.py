@@ -13,11 +13,11 @@ import argparse
 
 import numpy as np
 
-from services.sim.camera import PHYSICS_DEFAULT, CameraSpec
-from services.sim.fish import SurrogateFish
-from services.sim.fishmodel import FishModel, FishModelError
-from services.sim.physics import PhysicsFish
-from services.sim.surrogate import SurrogateModel, wrap_angle
+from koi.services.sim.camera import PHYSICS_DEFAULT, CameraSpec
+from koi.services.sim.fish import SurrogateFish
+from koi.services.sim.fishmodel import FishModel, FishModelError
+from koi.services.sim.physics import PhysicsFish
+from koi.services.sim.surrogate import SurrogateModel, wrap_angle
 
 ENGINES = ("surrogate", "physics")
 

@@ -3,7 +3,7 @@
 For each of the M = 7 inputs, G_r = 5 runs of K_r = 23 steps from rest with that input held; then
 G_C = 3 runs of K_C = 59 steps with inputs drawn at random (uniformly over the 7, seeded). All runs
 of a kind go in one batch. The table is fitted from the poses at step boundaries and the actions
-(`services.sim.fit`), so `--from FILE.mcap` fits the same way to a recorded session (its runs from
+(`koi.services.sim.fit`), so `--from FILE.mcap` fits the same way to a recorded session (its runs from
 rest, whatever their inputs).
 
 Writes DIR/surrogate.json (the shipped default's format), DIR/table.txt (the fitted table beside
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from services.sim.engines import add_engine_flags, load_engine
-from services.sim.fishmodel import FishModel, FishModelError
-from services.sim.fit import Fit, Run, fit
-from services.sim.physics import PhysicsFish
-from services.sim.surrogate import N_ACTIONS, ModelError, SurrogateModel, arc_pose, step_increments, wrap_angle
+from koi.services.sim.engines import add_engine_flags, load_engine
+from koi.services.sim.fishmodel import FishModel, FishModelError
+from koi.services.sim.fit import Fit, Run, fit
+from koi.services.sim.physics import PhysicsFish
+from koi.services.sim.surrogate import N_ACTIONS, ModelError, SurrogateModel, arc_pose, step_increments, wrap_angle
 
 M, G_R, K_R, G_C, K_C = 7, 5, 23, 3, 59
 
@@ -73,7 +73,7 @@ def protocol(run_batch, seed: int = 0) -> list[Run]:
 def runs_from_recording(path: str, fish: str | None = None) -> list[Run]:
     """Runs from rest in a recording: the poses that start steps (k = 0, 1, ...) and the actions
     decided on them, per (fish, run), up to the first missing step."""
-    from services.record.mcapfile import Recording
+    from koi.services.record.mcapfile import Recording
 
     rec = Recording(path)
     poses: dict = {}
@@ -157,7 +157,7 @@ def main(argv=None) -> int:
     except (ModelError, FishModelError) as exc:
         ap.exit(2, f"koi experiment: error: {exc}\n")
     if a.from_file:
-        from services.record.mcapfile import RecordingError
+        from koi.services.record.mcapfile import RecordingError
 
         try:
             runs = runs_from_recording(a.from_file, a.fish)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.sim.surrogate import SurrogateModel, arc_pose, step_increments, wrap_angle
+from koi.services.sim.surrogate import SurrogateModel, arc_pose, step_increments, wrap_angle
 
 
 @dataclass

@@ -17,9 +17,9 @@ import math
 from dataclasses import dataclass, field
 from importlib import resources
 
-from services.jsonfile import read_json
-from services.sim import cpg
-from services.guidance.curves import TANK
+from koi.services.jsonfile import read_json
+from koi.services.sim import cpg
+from koi.services.guidance.curves import TANK
 
 FISH_SCHEMA = 1
 
@@ -118,7 +118,7 @@ class FishModel:
 
     @classmethod
     def default(cls) -> "FishModel":
-        text = resources.files("services.sim").joinpath("physics_fish.json").read_text()
+        text = resources.files("koi.services.sim").joinpath("physics_fish.json").read_text()
         return cls.from_dict(json.loads(text), "embedded physics_fish.json")
 
     @classmethod

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.sim.surrogate import N_ACTIONS, SurrogateModel, wrap_angle
+from koi.services.sim.surrogate import N_ACTIONS, SurrogateModel, wrap_angle
 
 
 @dataclass

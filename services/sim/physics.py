@@ -1,7 +1,7 @@
 """The physics fish: a planar swimmer of a head and three links, driven by the CPG through servos.
 
 Pure numpy, batched over N fish (every state array has the fish first). A fish model (body,
-servos, calibration, switchable effects) comes from one JSON file (`services.sim.fishmodel`); the
+servos, calibration, switchable effects) comes from one JSON file (`koi.services.sim.fishmodel`); the
 shipped default is `physics_fish.json`, calibrated against Table 1 (see its "calibration" block
 and bench/physics_calibration.py).
 
@@ -10,7 +10,7 @@ Model (SI units; angles counter-clockwise; the tank frame of the project, origin
   caudal fin. Joint i (1..3) sits between link i-1 and link i; its angle phi_i is link i's angle
   relative to link i-1. A positive joint angle deflects the tail to the left of the head, so a
   positive u turns the fish left, as in Table 1.
-- Actuation: the CPG (`services.sim.cpg`, eq. 1-2, u(k) applied as eq. 2) gives the commanded
+- Actuation: the CPG (`koi.services.sim.cpg`, eq. 1-2, u(k) applied as eq. 2) gives the commanded
   joint angles; the calibrated actuator asymmetry scales commands to the right (negative) by
   1 + `servo.asymmetry` and adds the rest angles `servo.bias` (plus the joint-bias effect); each
   servo tracks that as a critically damped second-order system of natural frequency `servo.w`
@@ -52,8 +52,8 @@ import math
 
 import numpy as np
 
-from services.sim import cpg
-from services.sim.fishmodel import FishModel
+from koi.services.sim import cpg
+from koi.services.sim.fishmodel import FishModel
 
 RHO = 1000.0
 """Water density, kg/m^3."""

@@ -27,12 +27,12 @@ import sys
 import time
 from collections import deque
 
-from proto import Pose
-from services.runtime import Node, add_zenoh_flags
-from services.sim.camera import FRAME_PERIOD, SOURCE, Camera
-from services.sim.engines import add_engine_flags, camera_spec, load_engine, make_fish
-from services.sim.fishmodel import FishModel, FishModelError
-from services.sim.surrogate import ModelError, SurrogateModel
+from koi.proto import Pose
+from koi.services.runtime import Node, add_zenoh_flags
+from koi.services.sim.camera import FRAME_PERIOD, SOURCE, Camera
+from koi.services.sim.engines import add_engine_flags, camera_spec, load_engine, make_fish
+from koi.services.sim.fishmodel import FishModel, FishModelError
+from koi.services.sim.surrogate import ModelError, SurrogateModel
 
 IDLE_M = 3
 """Action in force before a run's first action: u = 0."""

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from array_api_compat import array_namespace
 
-from services.jsonfile import read_json
+from koi.services.jsonfile import read_json
 
 N_ACTIONS = 7
 MODEL_SCHEMA = 1
@@ -54,7 +54,7 @@ class SurrogateModel:
     @classmethod
     def default(cls) -> "SurrogateModel":
         """The shipped default: the paper's Table 1."""
-        text = resources.files("services.sim").joinpath("surrogate.json").read_text()
+        text = resources.files("koi.services.sim").joinpath("surrogate.json").read_text()
         return cls.from_dict(json.loads(text), "embedded surrogate.json")
 
     @classmethod

@@ -10,8 +10,8 @@ import signal
 import sys
 import time
 
-from proto import DecodeError, Keys, decode, decode_any
-from services.runtime import add_zenoh_flags, open_session
+from koi.proto import DecodeError, Keys, decode, decode_any
+from koi.services.runtime import add_zenoh_flags, open_session
 
 
 def render(keys: Keys, key: str, payload: bytes) -> dict:

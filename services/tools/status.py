@@ -6,8 +6,8 @@ import argparse
 import json
 import sys
 
-from proto import Keys
-from services.runtime import add_zenoh_flags, open_session, query_info
+from koi.proto import Keys
+from koi.services.runtime import add_zenoh_flags, open_session, query_info
 
 
 def collect(session, keys, timeout: float = 2.0) -> list[dict]:

@@ -1,5 +1,5 @@
 import sys
 
-from services.up.main import main
+from koi.services.up.main import main
 
 sys.exit(main())

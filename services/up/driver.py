@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from proto import DecodeError, Keys, Path, Reset, decode, encode
-from services.runtime.node import query_info
-from services.up.procs import UpError
+from koi.proto import DecodeError, Keys, Path, Reset, decode, encode
+from koi.services.runtime.node import query_info
+from koi.services.up.procs import UpError
 
 
 @dataclass

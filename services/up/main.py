@@ -19,21 +19,21 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-import services
-from proto import Keys
-from services.guidance.curves import CURVE_KINDS, CurveError, episode_curve, start_near
-from services.guidance.pathfile import PathFileError
-from services.guidance.pathfile import load as load_path
-from services.loop import episode_record
-from services.runtime.flags import FlagError, zenoh_config
-from services.runtime.node import query_info
-from services.runtime.version import git_revision
-from services.up import procs
-from services.up.driver import Driver, steps_of
-from services.up.plots import plot_episode
-from services.sim.engines import ENGINES, fish_model_for
-from services.sim.fishmodel import FishModelError
-from services.up.procs import UpError
+import koi.services
+from koi.proto import Keys
+from koi.services.guidance.curves import CURVE_KINDS, CurveError, episode_curve, start_near
+from koi.services.guidance.pathfile import PathFileError
+from koi.services.guidance.pathfile import load as load_path
+from koi.services.loop import episode_record
+from koi.services.runtime.flags import FlagError, zenoh_config
+from koi.services.runtime.node import query_info
+from koi.services.runtime.version import git_revision
+from koi.services.up import procs
+from koi.services.up.driver import Driver, steps_of
+from koi.services.up.plots import plot_episode
+from koi.services.sim.engines import ENGINES, fish_model_for
+from koi.services.sim.fishmodel import FishModelError
+from koi.services.up.procs import UpError
 
 SERVICES = ("sim", "guidance", "policy")
 
@@ -150,18 +150,18 @@ def main(argv=None) -> int:
     children = []
     t_start = time.time()
     try:
-        router = procs.start("router", "services.router", ["--listen", endpoint, "--instance", "up"], out / "logs")
+        router = procs.start("router", "koi.services.router", ["--listen", endpoint, "--instance", "up"], out / "logs")
         children.append(router)
         procs.wait_port(router, port, 10.0)
         sim_flags = ([] if args.realtime else ["--lockstep"]) + ["--engine", args.engine]
         sim_flags += (["--fish-model", args.fish_model] if args.fish_model else []) + (["--camera-off"] if args.camera_off else [])
-        children.append(procs.start("sim", "services.sim", common + sim_flags + extra, out / "logs"))
-        children.append(procs.start("guidance", "services.guidance", common, out / "logs"))
+        children.append(procs.start("sim", "koi.services.sim", common + sim_flags + extra, out / "logs"))
+        children.append(procs.start("guidance", "koi.services.guidance", common, out / "logs"))
         if args.policy == "los":
             policy_flags = ["--policy", "los"]
         else:
             policy_flags = ["--onnx" if args.policy.endswith(".onnx") else "--checkpoint", args.policy]
-        children.append(procs.start("policy", "services.policy", common + policy_flags + extra, out / "logs"))
+        children.append(procs.start("policy", "koi.services.policy", common + policy_flags + extra, out / "logs"))
         ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])
         try:
             session = zenoh.open(zenoh_config(ns))
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
         try:
             wait_alive(session, keys, children, 20.0)
             if args.record:
-                recorder = procs.start("record", "services.record", common + ["--out", str(out / "session.mcap")],
+                recorder = procs.start("record", "koi.services.record", common + ["--out", str(out / "session.mcap")],
                                        out / "logs")
                 children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
                 wait_alive(session, keys, children, 20.0, ("record",))
@@ -209,7 +209,7 @@ def main(argv=None) -> int:
     metrics_doc = {"episodes": records, "summary": summary(records)}
     (out / "metrics.json").write_text(json.dumps(metrics_doc, indent=1))
     run_doc = {
-        "koi_version": services.__version__, "git_revision": git_revision(), "seed": args.seed,
+        "koi_version": koi.services.__version__, "git_revision": git_revision(), "seed": args.seed,
         "args": vars(args), "router": endpoint, "services": infos, "python": platform.python_version(),
         "host": platform.node(), "started": t_start, "wall_s": time.time() - t_start,
         "loop_s": loop_s, "steps": n_steps, "steps_per_s": n_steps / loop_s if loop_s > 0 else None,

@@ -10,8 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from services.guidance.bezier import evaluate  # noqa: E402
-from services.guidance.curves import TANK  # noqa: E402
+from koi.services.guidance.bezier import evaluate  # noqa: E402
+from koi.services.guidance.curves import TANK  # noqa: E402
 
 
 def plot_episode(rec: dict, out: Path, title: str = "") -> None:

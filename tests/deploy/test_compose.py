@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from services.cli import COMMANDS
+from koi.services.cli import COMMANDS
 
 COMPOSE = Path(__file__).resolve().parents[2] / "deploy" / "compose.yaml"
 

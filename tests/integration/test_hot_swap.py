@@ -8,10 +8,10 @@ import time
 import pytest
 import torch
 
-from proto import Keys, Path, PolicyUpdate, Reset, decode, encode
-from services.policy.learn.nets import PolicyNet, make_checkpoint
-from services.runtime import query_info
-from services.sim.surrogate import SurrogateModel
+from koi.proto import Keys, Path, PolicyUpdate, Reset, decode, encode
+from koi.services.policy.learn.nets import PolicyNet, make_checkpoint
+from koi.services.runtime import query_info
+from koi.services.sim.surrogate import SurrogateModel
 
 KEYS = Keys()
 
@@ -37,9 +37,9 @@ def save(tmp_path, name, m):
 def test_hot_swap_in_real_time(bus, tmp_path, koi):
     a_path, a_name = save(tmp_path, "a", 3)
     b_path, b_name = save(tmp_path, "b", 4)
-    bus.start("sim", "services.sim")  # real time: a late action would cost a step
-    bus.start("guidance", "services.guidance", ["--k-max", "14"])
-    bus.start("policy", "services.policy", ["--checkpoint", str(a_path)])
+    bus.start("sim", "koi.services.sim")  # real time: a late action would cost a step
+    bus.start("guidance", "koi.services.guidance", ["--k-max", "14"])
+    bus.start("policy", "koi.services.policy", ["--checkpoint", str(a_path)])
     s = bus.client()
     bus.wait_alive(s, {"sim", "guidance", "policy"})
     poses, actions, obs = {}, {}, {}
@@ -108,7 +108,7 @@ def test_serving_a_bad_file_fails_clearly(tmp_path, koi):
 
 @pytest.mark.parametrize("fmt", ["pt", "onnx"])
 def test_up_serves_a_learned_policy(tmp_path, koi, fmt):
-    from services.policy.learn.export import export_onnx
+    from koi.services.policy.learn.export import export_onnx
 
     f, name = save(tmp_path, "c", 3)
     if fmt == "onnx":
@@ -123,7 +123,7 @@ def test_up_serves_a_learned_policy(tmp_path, koi, fmt):
 
 
 def test_trainer_publishes_to_a_running_policy_service(bus, tmp_path, koi):
-    bus.start("policy", "services.policy")
+    bus.start("policy", "koi.services.policy")
     s = bus.client()
     bus.wait_alive(s, {"policy"})
     p = koi("train", "--max-episodes", "200", "--eval-episodes", "20", "--no-progress", "--out", str(tmp_path / "t"),

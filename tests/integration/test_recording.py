@@ -10,16 +10,16 @@ import time
 import numpy as np
 import pytest
 
-from proto import Keys, Pose, decode, encode
-from services.record.mcapfile import McapSink, Recording
-from services.record.replay import replay
+from koi.proto import Keys, Pose, decode, encode
+from koi.services.record.mcapfile import McapSink, Recording
+from koi.services.record.replay import replay
 from tests.services.record.test_mcapfile import sample_messages
 
 KEYS = Keys()
 
 
 def start_recorder(bus, out, *extra):
-    child = bus.start("record", "services.record", ["--out", str(out), *extra])
+    child = bus.start("record", "koi.services.record", ["--out", str(out), *extra])
     s = bus.client()
     bus.wait_alive(s, {"record"})
     time.sleep(0.3)  # its subscription reaches the router
@@ -130,8 +130,8 @@ def test_replay_reproduces_the_services(tmp_path, koi, bus):
     for m in rec.messages(["koi/*/obs", "koi/*/action"]):
         recorded[m.type].append(m.decode())
     assert len(recorded["obs"]) > 40
-    bus.start("guidance", "services.guidance")
-    bus.start("policy", "services.policy")
+    bus.start("guidance", "koi.services.guidance")
+    bus.start("policy", "koi.services.policy")
     s = bus.client()
     bus.wait_alive(s, {"guidance", "policy"})
     got = {"obs": [], "action": []}
@@ -202,7 +202,7 @@ def test_replay_pauses_on_the_space_bar(bus, tmp_path):
     got = []
     sub = s.declare_subscriber("koi/fish1/pose", lambda smp: got.append(time.perf_counter()))
     master, slave = pty.openpty()
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "replay", str(f), "--connect", bus.endpoint],
+    proc = subprocess.Popen([sys.executable, "-m", "koi.services.cli", "replay", str(f), "--connect", bus.endpoint],
                             stdin=slave, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     os.close(slave)
     deadline = time.time() + 20
@@ -240,7 +240,7 @@ def test_experiment_fits_a_recorded_session(tmp_path, koi):
     assert p.returncode == 0, p.stderr
     p = koi("experiment", "--from", str(tmp_path / "up" / "session.mcap"), "--out", str(tmp_path / "exp"))
     assert p.returncode == 0, p.stderr
-    from services.sim.surrogate import SurrogateModel
+    from koi.services.sim.surrogate import SurrogateModel
 
     fitted = SurrogateModel.load(tmp_path / "exp" / "surrogate.json")
     paper = SurrogateModel.default()

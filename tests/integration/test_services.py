@@ -8,13 +8,13 @@ import time
 import msgpack
 import pytest
 
-from proto import Action, Keys, Path, Reset, decode, encode
-from services.guidance.curves import episode_curve
-from services.loop import run_episode
-from services.policy.los import LOSPolicy
-from services.sim.surrogate import SurrogateModel
-from services.runtime import query_info
-from services.tools.status import collect
+from koi.proto import Action, Keys, Path, Reset, decode, encode
+from koi.services.guidance.curves import episode_curve
+from koi.services.loop import run_episode
+from koi.services.policy.los import LOSPolicy
+from koi.services.sim.surrogate import SurrogateModel
+from koi.services.runtime import query_info
+from koi.services.tools.status import collect
 
 KEYS = Keys()
 
@@ -37,8 +37,8 @@ def wait_for(pred, timeout=10.0):
 def test_own_client_replaces_the_policy(bus):
     """Router, sim and guidance by hand; the test is the policy (LOS, in its own code) and the
     task setter. The poses match the in-process loop exactly."""
-    bus.start("sim", "services.sim", ["--lockstep"])
-    bus.start("guidance", "services.guidance")
+    bus.start("sim", "koi.services.sim", ["--lockstep"])
+    bus.start("guidance", "koi.services.guidance")
     s = bus.client()
     bus.wait_alive(s, {"sim", "guidance"})
     P, start = episode_curve("bezier6", 21, 0)
@@ -108,7 +108,7 @@ def test_garbage_is_counted_and_dropped(bus):
 
 
 def test_status_and_echo(bus, koi):
-    bus.start("sim", "services.sim", ["--lockstep"])
+    bus.start("sim", "koi.services.sim", ["--lockstep"])
     s = bus.client()
     bus.wait_alive(s, {"sim", "router"})
     rows = collect(s, KEYS)
@@ -121,7 +121,7 @@ def test_status_and_echo(bus, koi):
     import subprocess
     import sys
 
-    echo = subprocess.Popen([sys.executable, "-m", "services.cli", "echo", "koi/fish1/pose", "--count", "1",
+    echo = subprocess.Popen([sys.executable, "-m", "koi.services.cli", "echo", "koi/fish1/pose", "--count", "1",
                              "--timeout", "20", "--connect", bus.endpoint], stdout=subprocess.PIPE, text=True)
 
     def reset_until_echoed():
@@ -137,14 +137,14 @@ def test_status_and_echo(bus, koi):
 
 
 def test_no_router_is_a_clear_error(koi):
-    from services.up.procs import free_port
+    from koi.services.up.procs import free_port
 
     p = koi("status", "--connect", f"tcp/127.0.0.1:{free_port()}", timeout=60)
     assert p.returncode == 2 and "cannot open a zenoh session" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_realtime_sim_publishes_25_hz_and_steps_every_h(bus):
-    bus.start("sim", "services.sim")
+    bus.start("sim", "koi.services.sim")
     s = bus.client()
     bus.wait_alive(s, {"sim"})
     poses = []
@@ -165,8 +165,8 @@ def test_realtime_sim_publishes_25_hz_and_steps_every_h(bus):
 
 def test_step_clock_guidance_numbers_steps_itself(bus):
     """With --step-clock, guidance ignores the poses' k and takes the latest pose every h."""
-    bus.start("sim", "services.sim")
-    bus.start("guidance", "services.guidance", ["--step-clock"])
+    bus.start("sim", "koi.services.sim")
+    bus.start("guidance", "koi.services.guidance", ["--step-clock"])
     s = bus.client()
     bus.wait_alive(s, {"sim", "guidance"})
     obs = []

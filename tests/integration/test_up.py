@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from services.loop import run_episode
-from services.policy.los import LOSPolicy
-from services.sim.surrogate import SurrogateModel
+from koi.services.loop import run_episode
+from koi.services.policy.los import LOSPolicy
+from koi.services.sim.surrogate import SurrogateModel
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +16,7 @@ def up_run(tmp_path_factory):
     import sys
 
     out = tmp_path_factory.mktemp("up")
-    p = subprocess.run([sys.executable, "-m", "services.cli", "up", "--sim", "--episodes", "3", "--seed", "5",
+    p = subprocess.run([sys.executable, "-m", "koi.services.cli", "up", "--sim", "--episodes", "3", "--seed", "5",
                         "--out", str(out)], capture_output=True, text=True, timeout=180)
     return p, out
 
@@ -107,7 +107,7 @@ def test_up_on_the_physics_fish_through_the_camera(tmp_path, koi):
     assert p.returncode == 0, p.stderr
     ep = json.loads((out / "metrics.json").read_text())["episodes"][0]
     assert ep["reached_end"] and 0.005 < ep["e_bar"] < 0.2
-    from services.record.mcapfile import Recording
+    from koi.services.record.mcapfile import Recording
 
     sources = {m.decode().source for m in Recording(str(out / "session.mcap")).messages(["**/pose"])}
     assert sources == {"camera-sim"}

@@ -5,7 +5,7 @@ import math
 import msgpack
 import pytest
 
-from proto import MAX_PAYLOAD_BYTES, Action, DecodeError, Info, Obs, Path, PolicyUpdate, Pose, Reset, decode, decode_any, encode
+from koi.proto import MAX_PAYLOAD_BYTES, Action, DecodeError, Info, Obs, Path, PolicyUpdate, Pose, Reset, decode, decode_any, encode
 
 SAMPLES = {
     "pose": Pose("fish1", 7, 1.7e9, 1.25, 0.5, -3.0, "sim", k=3, run=2, t=1.5),

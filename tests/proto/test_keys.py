@@ -2,7 +2,7 @@
 
 import pytest
 
-from proto import Keys
+from koi.proto import Keys
 
 
 def test_fish_and_service_keys():

@@ -2,12 +2,12 @@
 network, A2C and PPO training, ONNX export and evaluation.
 
 Importing this package registers the Gymnasium environment `koi/PathFollowing-v0` (Gymnasium 1.x
-has no plugin discovery), so `import services.policy.learn; gymnasium.make("koi/PathFollowing-v0")`
-works, as does `gymnasium.make("services.policy.learn:koi/PathFollowing-v0")` without the import.
+has no plugin discovery), so `import koi.services.policy.learn; gymnasium.make("koi/PathFollowing-v0")`
+works, as does `gymnasium.make("koi.services.policy.learn:koi/PathFollowing-v0")` without the import.
 """
 
 try:
-    from services.policy.learn.gym_env import register as _register
+    from koi.services.policy.learn.gym_env import register as _register
 except ModuleNotFoundError:  # gymnasium is a learning extra
     pass
 else:

@@ -19,7 +19,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from services.policy.learn.env import FishEnv
+from koi.services.policy.learn.env import FishEnv
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """The batched surrogate environment: N fish stepped together as torch tensors (CPU or CUDA).
 
-It runs the very code the services run: `services.sim.surrogate.step_increments`/`arc_pose`
-for the motion and `services.guidance.task.observe` for s_k, the reward and termination. Only
+It runs the very code the services run: `koi.services.sim.surrogate.step_increments`/`arc_pose`
+for the motion and `koi.services.guidance.task.observe` for s_k, the reward and termination. Only
 the bookkeeping of many fish (starts, auto-reset, episode statistics) lives here.
 
 Task (NOTES.md, section 3.6): by default a straight line in open water (no walls, 30 m long; 100
@@ -26,12 +26,12 @@ import array_api_compat.torch as xt
 import numpy as np
 import torch
 
-from services.guidance import path, task
-from services.guidance.bezier import evaluate
-from services.guidance.curves import CurveSpec, degree_of, random_curve
-from services.guidance.geometry import R_E
-from services.guidance.task import TIME_LIMIT
-from services.sim.surrogate import SurrogateModel, arc_pose, step_increments, wrap_angle
+from koi.services.guidance import path, task
+from koi.services.guidance.bezier import evaluate
+from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
+from koi.services.guidance.geometry import R_E
+from koi.services.guidance.task import TIME_LIMIT
+from koi.services.sim.surrogate import SurrogateModel, arc_pose, step_increments, wrap_angle
 
 CURVES = ("line", "bezier", "bezier6", "bezier8", "bezier10")
 LINE = np.array([[0.0, 0.0], [30.0, 0.0]])

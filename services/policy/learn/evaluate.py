@@ -6,7 +6,7 @@ starts near the curve's start; the LOS baseline runs the same curves from the sa
 each curve it reports e_bar, e_max and k_o averaged over the runs (as Table 2) and the completion
 (share of runs that reached the end), and draws a PNG with both policies' tracks.
 
-The runs use the in-process loop (`services.loop`): the same cores as the services. POLICY is a
+The runs use the in-process loop (`koi.services.loop`): the same cores as the services. POLICY is a
 policy.pt, a policy.onnx, or `los`.
 
 `--engine physics` deploys on the physics fish (`--fish-model FILE`, default the shipped one),
@@ -25,13 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from services.guidance.curves import CurveError, random_curve, start_near
-from services.loop import run_episode, run_episodes_physics
-from services.policy.learned import PolicyLoadError, load_policy_file
-from services.policy.los import LOSPolicy
-from services.sim.fishmodel import FishModelError
-from services.sim.engines import add_engine_flags, camera_spec, load_engine
-from services.sim.surrogate import ModelError, SurrogateModel
+from koi.services.guidance.curves import CurveError, random_curve, start_near
+from koi.services.loop import run_episode, run_episodes_physics
+from koi.services.policy.learned import PolicyLoadError, load_policy_file
+from koi.services.policy.los import LOSPolicy
+from koi.services.sim.fishmodel import FishModelError
+from koi.services.sim.engines import add_engine_flags, camera_spec, load_engine
+from koi.services.sim.surrogate import ModelError, SurrogateModel
 
 DEGREES = (6, 10, 8)
 """The paper's curves P1, P2, P3."""
@@ -102,8 +102,8 @@ def plot(result: dict, names: list[str], out_dir: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from services.guidance.bezier import evaluate as bezier
-    from services.guidance.curves import TANK
+    from koi.services.guidance.bezier import evaluate as bezier
+    from koi.services.guidance.curves import TANK
 
     colors = ["tab:red", "tab:green", "tab:purple"]
     for r in result["curves"]:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from services.policy.learn.nets import PolicyNet
+from koi.services.policy.learn.nets import PolicyNet
 
 OPSET = 18
 

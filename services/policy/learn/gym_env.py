@@ -16,11 +16,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from services.guidance.task import K_MAX
-from services.guidance.tracker import Tracker
-from services.policy.learn.env import LINE, LINE_START_S
-from services.sim.fish import SurrogateFish
-from services.sim.surrogate import SurrogateModel
+from koi.services.guidance.task import K_MAX
+from koi.services.guidance.tracker import Tracker
+from koi.services.policy.learn.env import LINE, LINE_START_S
+from koi.services.sim.fish import SurrogateFish
+from koi.services.sim.surrogate import SurrogateModel
 
 ENV_ID = "koi/PathFollowing-v0"
 OBS_LOW = np.array([0.0, 0.0, -4.0, -math.pi, -math.pi], dtype=np.float32)
@@ -75,7 +75,7 @@ class PathFollowingEnv(gym.Env):
 def register() -> None:
     """Register koi/PathFollowing-v0 with gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="services.policy.learn.gym_env:PathFollowingEnv")
+        gym.register(id=ENV_ID, entry_point="koi.services.policy.learn.gym_env:PathFollowingEnv")
 
 
 register()

@@ -22,8 +22,8 @@ import math
 import torch
 from torch import nn
 
-from services.guidance.geometry import R_E
-from services.guidance.task import OBS_ORDER
+from koi.services.guidance.geometry import R_E
+from koi.services.guidance.task import OBS_ORDER
 
 OBS_SCALE = (1.0, 0.3, R_E, math.pi, math.pi)
 """Each observation is divided by this before the first layer: t_a, v (m/s), d (m), alpha, beta (rad)."""

@@ -20,8 +20,8 @@ from rsl_rl.env import VecEnv
 from rsl_rl.runners import OnPolicyRunner
 from tensordict import TensorDict
 
-from services.policy.learn.env import FishEnv
-from services.policy.learn.nets import OBS_SCALE, PolicyNet, ValueNet
+from koi.services.policy.learn.env import FishEnv
+from koi.services.policy.learn.nets import OBS_SCALE, PolicyNet, ValueNet
 
 
 class RslEnv(VecEnv):
@@ -67,7 +67,7 @@ def ppo_config(hidden=(20,), lr: float = 3e-3, steps_per_env: int = 16, entropy_
                       "clip_param": 0.2, "gamma": gamma, "lam": 0.95, "entropy_coef": entropy_coef,
                       "desired_kl": 0.01, "schedule": "adaptive", "max_grad_norm": 1.0, "value_loss_coef": 1.0,
                       "use_clipped_value_loss": True},
-        "actor": {**net, "distribution_cfg": {"class_name": "services.policy.learn.categorical:CategoricalDistribution",
+        "actor": {**net, "distribution_cfg": {"class_name": "koi.services.policy.learn.categorical:CategoricalDistribution",
                                               "n_categories": 7}},
         "critic": dict(net),
     }

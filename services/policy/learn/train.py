@@ -11,7 +11,7 @@ learning_curve.png and tb/ (TensorBoard). `--publish` sends the trained policy t
 services serving `--name` over Zenoh.
 
 Data-parallel A2C across processes: `torchrun --standalone --nproc_per_node N -m
-services.policy.learn.train --algo a2c ...` (gloo on CPU, nccl on CUDA). Each process steps its
+koi.services.policy.learn.train --algo a2c ...` (gloo on CPU, nccl on CUDA). Each process steps its
 own fish (seed + rank), gradients are averaged, and the stop rule sees every process's episodes
 in (step, global env index) order; rank 0 writes the outputs.
 """
@@ -29,13 +29,13 @@ from pathlib import Path
 
 import torch
 
-import services
-from services.policy.learn.a2c import A2C, A2CConfig, greedy_eval
-from services.policy.learn.env import CURVES, EnvConfig, FishEnv
-from services.policy.learn.nets import CheckpointError, PolicyNet, ValueNet, load_checkpoint, make_checkpoint
-from services.policy.learn.stoprule import StopRule
-from services.runtime.flags import add_zenoh_flags
-from services.sim.surrogate import ModelError, SurrogateModel
+import koi.services
+from koi.services.policy.learn.a2c import A2C, A2CConfig, greedy_eval
+from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv
+from koi.services.policy.learn.nets import CheckpointError, PolicyNet, ValueNet, load_checkpoint, make_checkpoint
+from koi.services.policy.learn.stoprule import StopRule
+from koi.services.runtime.flags import add_zenoh_flags
+from koi.services.sim.surrogate import ModelError, SurrogateModel
 
 DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue
     "a2c": {"envs": 256, "lr": 1e-2, "rollout": 2, "entropy": 0.01},
@@ -175,7 +175,7 @@ def main(argv=None) -> int:
         if ranks.world > 1:
             ap.exit(2, "koi train: error: PPO across processes is rsl-rl's multi-GPU mode (NCCL, one GPU per process); "
                        "use --algo a2c for CPU workers\n")
-        from services.policy.learn.rsl import PPO
+        from koi.services.policy.learn.rsl import PPO
 
         algo = PPO(env, on_finished, tuple(a.hidden), a.lr, a.rollout, a.entropy, a.gamma, device)
         if resume:
@@ -248,13 +248,13 @@ def main(argv=None) -> int:
         opt = algo.optimizer if a.algo == "a2c" else None
         ck = make_checkpoint(actor, a.algo, model.X, model.to_dict(), cfg, train, critic, opt)
         torch.save(ck, out / "policy.pt")
-        from services.policy.learn.export import export_onnx
-        from services.policy.learn.plots import learning_curve
+        from koi.services.policy.learn.export import export_onnx
+        from koi.services.policy.learn.plots import learning_curve
 
         export_onnx(actor, out / "policy.onnx", {"koi_policy": f"{a.algo}/{ck['version']}", "obs_order": "t_a,v,d,alpha,beta"})
         learning_curve(stop.history, a.window, a.threshold, out / "learning_curve.png",
                        f"{a.algo} on the {a.curve}: {stop.episodes} episodes, {wall:.1f} s")
-        doc = {"koi_version": services.__version__, "version": ck["version"], "train": train, "config": cfg,
+        doc = {"koi_version": koi.services.__version__, "version": ck["version"], "train": train, "config": cfg,
                "env": {k: v for k, v in asdict(env_cfg).items() if k != "model"}, "model_source": model.source,
                "host": platform.node(), "torch": torch.__version__}
         (out / "train.json").write_text(json.dumps(doc, indent=1, default=str))
@@ -265,7 +265,7 @@ def main(argv=None) -> int:
               f"{wall:.1f} s; last-{a.window} mean {stop.mean:.3f}; greedy {greedy:.3f} over {a.eval_episodes} "
               f"fresh episodes; version {ck['version']}; outputs in {out}/")
         if a.publish:
-            from services.policy.push import push
+            from koi.services.policy.push import push
 
             push(a, out / "policy.pt", a.name)
     ranks.close()

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from services.guidance.bezier import curvature, evaluate
-from services.guidance.curves import TANK, CurveSpec, episode_curve, random_curve, start_near
-from services.guidance.path import arc_length_table
-from services.guidance.tracker import Tracker
+from koi.services.guidance.bezier import curvature, evaluate
+from koi.services.guidance.curves import TANK, CurveSpec, episode_curve, random_curve, start_near
+from koi.services.guidance.path import arc_length_table
+from koi.services.guidance.tracker import Tracker
 
 
 @pytest.mark.parametrize("degree", [6, 8, 10])
@@ -50,7 +50,7 @@ def test_start_is_on_the_right_near_the_start():
 def test_unknown_kind_and_impossible_spec():
     with pytest.raises(ValueError, match="unknown curve kind"):
         episode_curve("spiral", 0, 0)
-    from services.guidance.curves import CurveError
+    from koi.services.guidance.curves import CurveError
 
     with pytest.raises(CurveError):
         random_curve(np.random.default_rng(0), 6, CurveSpec(min_length=50.0, attempts=20))

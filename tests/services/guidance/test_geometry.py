@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from services.guidance import geometry, path, task
-from services.guidance.bezier import elevate, evaluate
-from services.guidance.curves import random_curve
-from services.guidance.geometry import R_E
+from koi.services.guidance import geometry, path, task
+from koi.services.guidance.bezier import elevate, evaluate
+from koi.services.guidance.curves import random_curve
+from koi.services.guidance.geometry import R_E
 
 
 def circle_bezier(c, rc, theta0, span, degree=14):

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from services.guidance import metrics, task
-from services.guidance.task import END_OF_PATH, NOT_DONE, OFF_PATH, R_B, TIME_LIMIT
-from services.guidance.tracker import Tracker
+from koi.services.guidance import metrics, task
+from koi.services.guidance.task import END_OF_PATH, NOT_DONE, OFF_PATH, R_B, TIME_LIMIT
+from koi.services.guidance.tracker import Tracker
 
 LINE = np.array([[0.0, 1.0], [3.0, 1.0]])
 

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from services.guidance.curves import episode_curve
-from services.loop import run_episode
-from services.policy.los import LOSGains, LOSPolicy
-from services.sim.surrogate import SurrogateModel
+from koi.services.guidance.curves import episode_curve
+from koi.services.loop import run_episode
+from koi.services.policy.los import LOSGains, LOSPolicy
+from koi.services.sim.surrogate import SurrogateModel
 
 MODEL = SurrogateModel.default()
 

@@ -8,11 +8,11 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from proto import Action, Keys, Obs, Path, PolicyUpdate, Pose, Reset, encode
-from proto.schemas import schema
-from services.record.export import export_csv, export_foxglove
-from services.record.mcapfile import McapSink, Recording, RecordingError
-from services.record.recover import recover
+from koi.proto import Action, Keys, Obs, Path, PolicyUpdate, Pose, Reset, encode
+from koi.proto.schemas import schema
+from koi.services.record.export import export_csv, export_foxglove
+from koi.services.record.mcapfile import McapSink, Recording, RecordingError
+from koi.services.record.recover import recover
 
 KEYS = Keys()
 T0 = 1_700_000_000.0

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from services.sim.camera import Camera, CameraSpec
-from services.sim.engines import PhysicsSingleFish, make_fish
-from services.sim.fishmodel import FishModel, FishModelError
-from services.sim.surrogate import SurrogateModel
+from koi.services.sim.camera import Camera, CameraSpec
+from koi.services.sim.engines import PhysicsSingleFish, make_fish
+from koi.services.sim.fishmodel import FishModel, FishModelError
+from koi.services.sim.surrogate import SurrogateModel
 
 
 def test_camera_noise_has_the_stated_spread_and_no_bias():

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from services.sim import cpg
+from koi.services.sim import cpg
 
 P = cpg.CPGParams()
 

@@ -5,8 +5,8 @@ import dataclasses
 
 import numpy as np
 
-from services.sim.fishmodel import Battery, Current, FishModel, Walls
-from services.sim.physics import PhysicsFish, pump_field
+from koi.services.sim.fishmodel import Battery, Current, FishModel, Walls
+from koi.services.sim.physics import PhysicsFish, pump_field
 
 BASE = FishModel.default()
 

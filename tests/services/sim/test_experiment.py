@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from services.sim import experiment
-from services.sim.fit import Run, fit
-from services.sim.surrogate import SurrogateModel
+from koi.services.sim import experiment
+from koi.services.sim.fit import Run, fit
+from koi.services.sim.surrogate import SurrogateModel
 
 
 def test_round_trip_recovers_table_1():

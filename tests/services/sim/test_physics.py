@@ -5,10 +5,10 @@ import math
 
 import numpy as np
 
-from services.sim.calibration import check_bounds, experiment_fit
-from services.sim.cpg import CPGParams
-from services.sim.fishmodel import FishModel, Servo
-from services.sim.physics import PhysicsFish, solve3
+from koi.services.sim.calibration import check_bounds, experiment_fit
+from koi.services.sim.cpg import CPGParams
+from koi.services.sim.fishmodel import FishModel, Servo
+from koi.services.sim.physics import PhysicsFish, solve3
 
 DEFAULT = FishModel.default()
 SYMMETRIC = dataclasses.replace(DEFAULT, servo=Servo(w=DEFAULT.servo.w, rate=DEFAULT.servo.rate))

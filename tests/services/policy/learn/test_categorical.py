@@ -5,7 +5,7 @@ import math
 
 import torch
 
-from services.policy.learn.categorical import CategoricalDistribution
+from koi.services.policy.learn.categorical import CategoricalDistribution
 
 
 def test_log_prob_entropy_kl():

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from services.guidance.curves import random_curve
-from services.guidance.tracker import Tracker
-from services.policy.learn.env import EnvConfig, FishEnv
-from services.policy.learn.gym_env import ENV_ID, PathFollowingEnv
-from services.sim.fish import SurrogateFish
-from services.sim.surrogate import SurrogateModel
+from koi.services.guidance.curves import random_curve
+from koi.services.guidance.tracker import Tracker
+from koi.services.policy.learn.env import EnvConfig, FishEnv
+from koi.services.policy.learn.gym_env import ENV_ID, PathFollowingEnv
+from koi.services.sim.fish import SurrogateFish
+from koi.services.sim.surrogate import SurrogateModel
 
 
 def single_fish(path, start, actions, end_counts):
@@ -37,7 +37,7 @@ def test_batched_env_equals_single_fish(curve):
     rng = np.random.default_rng(5)
     n, K = 6, 40
     if curve == "line":
-        from services.policy.learn.env import LINE
+        from koi.services.policy.learn.env import LINE
 
         paths = [LINE]
     else:

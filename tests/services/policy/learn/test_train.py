@@ -8,9 +8,9 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from services.policy.learn import train
-from services.policy.learn.nets import load_checkpoint
-from services.policy.learn.stoprule import StopRule
+from koi.services.policy.learn import train
+from koi.services.policy.learn.nets import load_checkpoint
+from koi.services.policy.learn.stoprule import StopRule
 
 
 def run_train(tmp_path, name, *args):
