@@ -1,6 +1,6 @@
 """The control loop in one process: surrogate fish, guidance and a policy, no bus.
 
-The same pure cores the services run (`SurrogateFish`, `Tracker`, a `Policy`), stepped in the
+The same pure cores the services run (`SurrogateFish`, `Follower`, a `Policy`), stepped in the
 order the services step them over Zenoh; used by the LOS gain sweep, by tests that check the
 distributed loop against it, and for analysis.
 """
@@ -11,7 +11,7 @@ import numpy as np
 
 from koi.services.guidance import metrics
 from koi.services.guidance.task import K_MAX
-from koi.services.guidance.tracker import Tracker
+from koi.services.guidance.follower import Follower
 from koi.services.policy.base import Policy
 from koi.services.sim.fish import SurrogateFish
 from koi.services.sim.surrogate import SurrogateModel
@@ -30,9 +30,9 @@ def episode_record(control_points, start, steps: list[dict], reason: str | None)
     }
 
 
-def observe_step(tracker: Tracker, run: int, k: int, x: float, y: float, yaw: float):
+def observe_step(follower: Follower, run: int, k: int, x: float, y: float, yaw: float):
     """Guidance's observation of pose k and its metrics.json step (action not yet decided)."""
-    o = tracker.observe(run, k, x, y, yaw)
+    o = follower.observe(run, k, x, y, yaw)
     return o, {"k": k, "x": x, "y": y, "yaw": yaw, "v": o.v, "d": o.d, "alpha": o.alpha, "beta": o.beta,
                "reward": o.reward, "m": None, "u": None}
 
@@ -40,12 +40,12 @@ def observe_step(tracker: Tracker, run: int, k: int, x: float, y: float, yaw: fl
 def run_episode(model: SurrogateModel, control_points, start, policy: Policy, run: int = 0, k_max: int = K_MAX) -> dict:
     """Run one episode from `start` = (x, y, yaw) on the path and return its metrics.json record."""
     fish = SurrogateFish(model)
-    tracker = Tracker(control_points, h=model.h, k_max=k_max)
+    follower = Follower(control_points, h=model.h, k_max=k_max)
     fish.reset(run, *start)
     policy.reset()
     steps = []
     while True:
-        o, step = observe_step(tracker, run, fish.k, fish.x, fish.y, fish.yaw)
+        o, step = observe_step(follower, run, fish.k, fish.x, fish.y, fish.yaw)
         steps.append(step)
         if o.done:
             return episode_record(np.asarray(control_points), start, steps, o.reason)
@@ -71,7 +71,7 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
     starts = np.array([t[1] for t in tasks], dtype=np.float64)
     fish.reset(starts[:, 0], starts[:, 1], starts[:, 2])
     camera = Camera(camera_spec, camera_seed) if camera_spec else None
-    trackers = [Tracker(cp, h=table.h, k_max=k_max) for cp, _, _ in tasks]
+    followers = [Follower(cp, h=table.h, k_max=k_max) for cp, _, _ in tasks]
     for _, _, policy in tasks:
         policy.reset()
     steps: list[list[dict]] = [[] for _ in range(n)]
@@ -86,7 +86,7 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
         for i, (cp, start, policy) in enumerate(tasks):
             if records[i] is not None:
                 continue
-            o, step = observe_step(trackers[i], i, k, float(x[i]), float(y[i]), float(yaw[i]))
+            o, step = observe_step(followers[i], i, k, float(x[i]), float(y[i]), float(yaw[i]))
             steps[i].append(step)
             if o.done:
                 records[i] = episode_record(np.asarray(cp), tuple(start), steps[i], o.reason)

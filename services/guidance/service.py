@@ -18,14 +18,14 @@ import time
 
 from koi.proto import Obs
 from koi.services.guidance.task import K_MAX
-from koi.services.guidance.tracker import Tracker
+from koi.services.guidance.follower import Follower
 from koi.services.runtime import Node, add_zenoh_flags
 
 
 class GuidanceService:
     def __init__(self, node: Node, h: float, k_max: int, step_clock: bool):
         self.node, self.h, self.k_max = node, h, k_max
-        self.tracker: Tracker | None = None
+        self.follower: Follower | None = None
         self.path_id: str | None = None
         self.ended: set[int] = set()
         self.last: tuple[int, int] | None = None  # (run, k) of the last observation
@@ -47,14 +47,14 @@ class GuidanceService:
 
     def on_path(self, msg, _key) -> None:
         try:
-            tracker = Tracker(msg.control_points, h=self.h, k_max=self.k_max)
+            follower = Follower(msg.control_points, h=self.h, k_max=self.k_max)
         except ValueError as exc:
             self.node.counters["dropped.path"] += 1
             self.node.log.warning("rejected path %s: %s", msg.id, exc)
             return
-        self.tracker, self.path_id = tracker, msg.id
+        self.follower, self.path_id = follower, msg.id
         self.node.log.info("path %s: degree %d, %.2f m", msg.id, len(msg.control_points) - 1,
-                           float(tracker.table.length[0]))
+                           float(follower.table.length[0]))
 
     def on_pose(self, msg, _key) -> None:
         if self.step_clock:
@@ -65,7 +65,7 @@ class GuidanceService:
         self.observe(msg.run, msg.k, msg)
 
     def observe(self, run: int, k: int, pose) -> None:
-        if self.tracker is None:
+        if self.follower is None:
             self.node.counters["nopath.pose"] += 1
             return
         if k == 0:  # pose 0 starts the run afresh, also a run number seen before
@@ -75,7 +75,7 @@ class GuidanceService:
         if run in self.ended or (self.last is not None and self.last[0] == run and k <= self.last[1]):
             self.node.counters["ignored.pose"] += 1
             return
-        o = self.tracker.observe(run, k, pose.x, pose.y, pose.yaw)
+        o = self.follower.observe(run, k, pose.x, pose.y, pose.yaw)
         self.last = (run, k)
         if o.done:
             self.ended.add(run)

@@ -1,6 +1,6 @@
 """`gymnasium.make("koi/PathFollowing-v0")`: one surrogate fish on the training line.
 
-Built from the services' single-fish code path (`SurrogateFish` for the motion, `Tracker` for the
+Built from the services' single-fish code path (`SurrogateFish` for the motion, `Follower` for the
 observation, reward and termination), so it is a reference for the batched `FishEnv`. Starts as
 the paper's training protocol (NOTES.md): on the right of the line, d(0) ~ U(0, R_E),
 alpha(0) ~ U(-pi/4, pi/4). `terminated` when the fish leaves the path (or reaches the end of a
@@ -17,7 +17,7 @@ import numpy as np
 from gymnasium import spaces
 
 from koi.services.guidance.task import K_MAX
-from koi.services.guidance.tracker import Tracker
+from koi.services.guidance.follower import Follower
 from koi.services.policy.learn.env import LINE, LINE_START_S
 from koi.services.sim.fish import SurrogateFish
 from koi.services.sim.surrogate import SurrogateModel
@@ -39,7 +39,7 @@ class PathFollowingEnv(gym.Env):
         self.action_space = spaces.Discrete(7)
         self.fish = SurrogateFish(self.model)
         self.control_points = LINE
-        self.tracker = Tracker(LINE, self.model.h, k_max, end_counts=False)
+        self.follower = Follower(LINE, self.model.h, k_max, end_counts=False)
         self.run = 0
 
     def _obs(self, o) -> np.ndarray:
@@ -50,7 +50,7 @@ class PathFollowingEnv(gym.Env):
         options = options or {}
         if "path" in options:
             self.control_points = np.asarray(options["path"], dtype=np.float64)
-            self.tracker = Tracker(self.control_points, self.model.h, self.k_max, end_counts=True)
+            self.follower = Follower(self.control_points, self.model.h, self.k_max, end_counts=True)
         if "start" in options:
             x, y, yaw = options["start"]
         else:
@@ -59,12 +59,12 @@ class PathFollowingEnv(gym.Env):
             yaw = self.np_random.uniform(*self.alpha0)
         self.run += 1
         self.fish.reset(self.run, x, y, yaw)
-        self.last = self.tracker.observe(self.run, 0, self.fish.x, self.fish.y, self.fish.yaw)
+        self.last = self.follower.observe(self.run, 0, self.fish.x, self.fish.y, self.fish.yaw)
         return self._obs(self.last), {"x": self.fish.x, "y": self.fish.y, "yaw": self.fish.yaw}
 
     def step(self, action):
         self.fish.step(int(action))
-        o = self.tracker.observe(self.run, self.fish.k, self.fish.x, self.fish.y, self.fish.yaw)
+        o = self.follower.observe(self.run, self.fish.k, self.fish.x, self.fish.y, self.fish.yaw)
         self.last = o
         truncated = o.reason == "time_limit"
         terminated = o.done and not truncated

@@ -6,7 +6,7 @@ import pytest
 from koi.services.guidance.bezier import curvature, evaluate
 from koi.services.guidance.curves import TANK, CurveSpec, episode_curve, random_curve, start_near
 from koi.services.guidance.path import arc_length_table
-from koi.services.guidance.tracker import Tracker
+from koi.services.guidance.follower import Follower
 
 
 @pytest.mark.parametrize("degree", [6, 8, 10])
@@ -42,7 +42,7 @@ def test_start_is_on_the_right_near_the_start():
     P = random_curve(rng, 6)
     for _ in range(20):
         x, y, yaw = start_near(rng, P)
-        o = Tracker(P).observe(0, 0, x, y, yaw)
+        o = Follower(P).observe(0, 0, x, y, yaw)
         assert 0.02 <= o.d <= 0.15 + 1e-9
         assert abs(o.alpha) <= np.pi / 8 + 1e-9
 

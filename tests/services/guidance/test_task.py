@@ -5,7 +5,7 @@ import pytest
 
 from koi.services.guidance import metrics, task
 from koi.services.guidance.task import END_OF_PATH, NOT_DONE, OFF_PATH, R_B, TIME_LIMIT
-from koi.services.guidance.tracker import Tracker
+from koi.services.guidance.follower import Follower
 
 LINE = np.array([[0.0, 1.0], [3.0, 1.0]])
 
@@ -26,7 +26,7 @@ def test_termination_codes_and_their_order():
 
 def test_indexing_v_and_reward_of_the_first_poses():
     """Obs 0 has v = 0 and reward 0; obs 1 has v = |p1 - p0| / h and the reward of pose 1."""
-    tr = Tracker(LINE)
+    tr = Follower(LINE)
     o0 = tr.observe(7, 0, 0.5, 0.8, 0.0)
     assert (o0.k, o0.t_a, o0.v, o0.reward, o0.done) == (0, 0, 0.0, 0.0, False)
     assert o0.d == pytest.approx(0.2)
@@ -42,8 +42,8 @@ def test_indexing_v_and_reward_of_the_first_poses():
     assert again.v == 0.0 and again.reward == 0.0
 
 
-def test_off_path_and_end_and_time_limit_through_the_tracker():
-    tr = Tracker(LINE, k_max=10)
+def test_off_path_and_end_and_time_limit_through_the_follower():
+    tr = Follower(LINE, k_max=10)
     assert tr.observe(1, 0, 0.5, 1.0, 0.0).reason is None
     off = tr.observe(1, 1, 0.6, 1.0 - 0.643, 0.0)
     assert (off.done, off.reason, off.reward) == (True, "off_path", -1.0)

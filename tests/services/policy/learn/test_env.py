@@ -1,5 +1,5 @@
 """The batched env runs the services' code: same poses, observations and rewards as the single-fish
-path (SurrogateFish + Tracker) under the same actions; and the Gymnasium env passes check_env."""
+path (SurrogateFish + Follower) under the same actions; and the Gymnasium env passes check_env."""
 
 
 import gymnasium as gym
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from koi.services.guidance.curves import random_curve
-from koi.services.guidance.tracker import Tracker
+from koi.services.guidance.follower import Follower
 from koi.services.policy.learn.env import EnvConfig, FishEnv
 from koi.services.policy.learn.gym_env import ENV_ID, PathFollowingEnv
 from koi.services.sim.fish import SurrogateFish
@@ -18,7 +18,7 @@ from koi.services.sim.surrogate import SurrogateModel
 def single_fish(path, start, actions, end_counts):
     """Poses, observations and rewards from the services' single-fish path."""
     model = SurrogateModel.default()
-    fish, tr = SurrogateFish(model), Tracker(path, end_counts=end_counts)
+    fish, tr = SurrogateFish(model), Follower(path, end_counts=end_counts)
     fish.reset(0, *start)
     out = []
     o = tr.observe(0, 0, fish.x, fish.y, fish.yaw)

@@ -30,7 +30,7 @@ class StepResult:
     at_end: bool
 
 
-class Tracker:
+class Follower:
     """Guidance state of one fish: the path table, the run, the last step pose and progress."""
 
     def __init__(self, control_points, h: float = 0.5, k_max: int = K_MAX, end_counts: bool = True):
