@@ -59,11 +59,11 @@ class McapSink:
     """One MCAP file of Koi messages, opened at construction, closed by close()."""
 
     def __init__(self, path: Path, keys: Keys, chunk_seconds: float = 0.5, chunk_bytes: int = 1 << 20,
-                 compression: str = "zstd"):
+                 compression: str = "zstd", exclusive: bool = False):
         self.path = Path(path)
         self.keys = keys
         self.chunk_seconds = chunk_seconds
-        self._f = open(self.path, "wb")
+        self._f = open(self.path, "xb" if exclusive else "wb")
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self._w = Writer(self._f, chunk_size=chunk_bytes, compression=comp)
         self._w.start(profile="koi", library="koi")

@@ -6,8 +6,10 @@ taken; the recorder queues samples and writes them on its loop. It counts what i
 (`rx.raw`), wrote (`written`) and the gaps in each key's `seq` (`lost.seq`), visible in
 `koi status` and in the closing `koi.session` metadata.
 
-Rotation: `--rotate-mb` and `--rotate-minutes` start a new file (`NAME-001.mcap`, ...) when the
-current one is that large or old. SIGINT/SIGTERM finish the file with its summary and index; a
+Files are never overwritten: given `--out NAME.mcap` the recorder writes NAME.mcap if it is absent,
+else `NAME-NNN.mcap` with the next free number after every existing `NAME*.mcap` (so a restarted
+recorder keeps the previous recording whole). Rotation: `--rotate-mb` and `--rotate-minutes` start a
+new file, numbered the same way, when the current one is that large or old. SIGINT/SIGTERM finish the file with its summary and index; a
 SIGKILL leaves a file Koi's reader reads up to the last closed chunk (at most about 0.5 s of data
 lost), and `koi recover FILE` rewrites it whole.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import re
 import socket
 import sys
 import time
@@ -32,6 +35,16 @@ from koi.services.runtime.version import git_revision
 
 SERVICES_EVERY = 5.0
 """Seconds between two looks at which services are alive (their info goes into koi.session)."""
+
+
+def next_free(out: Path) -> Path:
+    """`out` if no file of that name exists, else `<stem>-NNN<suffix>` with NNN one more than the
+    largest number of any existing `<stem>-NNN<suffix>` (at least 1)."""
+    if not out.exists():
+        return out
+    pattern = re.compile(re.escape(out.stem) + r"-(\d+)" + re.escape(out.suffix) + "$")
+    used = [int(m.group(1)) for p in out.parent.iterdir() if (m := pattern.match(p.name))]
+    return out.with_name(f"{out.stem}-{max(used, default=0) + 1:03d}{out.suffix}")
 
 
 class Recorder:
@@ -78,9 +91,13 @@ class Recorder:
         }
 
     def _open(self) -> None:
-        n = len(self.files)
-        path = self.out if n == 0 else self.out.with_name(f"{self.out.stem}-{n:03d}{self.out.suffix}")
-        self.sink = McapSink(path, self.node.keys, chunk_seconds=self.chunk_seconds)
+        while True:
+            path = next_free(self.out)
+            try:  # exclusive create: a file that appeared meanwhile is skipped, never truncated
+                self.sink = McapSink(path, self.node.keys, chunk_seconds=self.chunk_seconds, exclusive=True)
+                break
+            except FileExistsError:
+                continue
         self.files.append(path)
         self.opened = time.monotonic()
         self.sink.metadata(SESSION_METADATA, self._session(final=False))

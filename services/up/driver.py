@@ -39,7 +39,7 @@ class Driver:
         self._subs = [session.declare_subscriber(keys.fish(fish, t), self._on(t)) for t in ("pose", "obs", "action")]
         opts = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE, express=True)
         self._pub = {t: session.declare_publisher(keys.fish(fish, t), **opts) for t in ("path", "reset")}
-        self.seq = 0
+        self.seq = {t: 0 for t in self._pub}  # seq is per publisher and key (proto/README.md)
 
     def _on(self, topic: str):
         def cb(sample: zenoh.Sample) -> None:
@@ -82,9 +82,9 @@ class Driver:
 
     def send_path(self, path_id: str, control_points, timeout: float = 10.0) -> None:
         """Publish the path and wait until guidance holds it."""
-        self.seq += 1
+        self.seq["path"] += 1
         pts = [[float(x), float(y)] for x, y in control_points]
-        self._pub["path"].put(encode(Path(self.fish, path_id, pts, seq=self.seq)))
+        self._pub["path"].put(encode(Path(self.fish, path_id, pts, seq=self.seq["path"])))
         deadline = time.monotonic() + timeout
         while path_id not in self.guidance_path_id():
             if time.monotonic() > deadline:
@@ -96,8 +96,9 @@ class Driver:
 
         Fails if no message arrives for progress_timeout seconds; check() is called regularly
         (to raise if a service died)."""
-        self.seq += 1
-        self._pub["reset"].put(encode(Reset(self.fish, run, float(start[0]), float(start[1]), float(start[2]), seq=self.seq)))
+        self.seq["reset"] += 1
+        self._pub["reset"].put(encode(Reset(self.fish, run, float(start[0]), float(start[1]), float(start[2]),
+                                            seq=self.seq["reset"])))
         last = time.monotonic()
         log = self.runs[run]
         while log.done is None:

@@ -252,3 +252,23 @@ def test_experiment_fits_a_recorded_session(tmp_path, koi):
     assert mask.any()
     np.testing.assert_allclose(fitted.D[mask], paper.D[mask], atol=1e-9)
     np.testing.assert_allclose(fitted.A[mask], paper.A[mask], atol=1e-12)
+
+
+def test_a_restarted_recorder_keeps_the_previous_recording_whole(bus, tmp_path):
+    """Compose restarts the recorder with the same --out: the first file stays as it was and the
+    second session goes to the next free number."""
+    out = tmp_path / "session.mcap"
+    for run in (1, 2):
+        child, s = start_recorder(bus, out)
+        pub = s.declare_publisher("koi/fish1/pose")
+        for i in range(20):
+            pub.put(encode(Pose("fish1", i + 1, time.time(), float(run), 1.0, 0.0, "sim")))
+        time.sleep(0.5)
+        child.proc.send_signal(signal.SIGTERM)
+        assert child.proc.wait(10) == 0
+        bus.children.remove(child)
+    first, second = Recording(out), Recording(tmp_path / "session-001.mcap")
+    for rec, run in ((first, 1.0), (second, 2.0)):
+        assert rec.has_footer and not rec.truncated
+        poses = [m.decode() for m in rec.messages(["**/pose"])]
+        assert [p.seq for p in poses] == list(range(1, 21)) and {p.x for p in poses} == {run}

@@ -102,15 +102,19 @@ def test_up_on_the_physics_fish_through_the_camera(tmp_path, koi):
     import json
 
     out = tmp_path / "phys"
-    p = koi("up", "--sim", "--engine", "physics", "--episodes", "1", "--seed", "3", "--out", str(out), "--no-plots",
+    p = koi("up", "--sim", "--engine", "physics", "--episodes", "2", "--seed", "3", "--out", str(out), "--no-plots",
             "--record", timeout=180)
     assert p.returncode == 0, p.stderr
-    ep = json.loads((out / "metrics.json").read_text())["episodes"][0]
-    assert ep["reached_end"] and 0.005 < ep["e_bar"] < 0.2
+    for ep in json.loads((out / "metrics.json").read_text())["episodes"]:
+        assert ep["reached_end"] and 0.005 < ep["e_bar"] < 0.2
     from koi.services.record.mcapfile import Recording
 
-    sources = {m.decode().source for m in Recording(str(out / "session.mcap")).messages(["**/pose"])}
+    rec = Recording(str(out / "session.mcap"))
+    sources = {m.decode().source for m in rec.messages(["**/pose"])}
     assert sources == {"camera-sim"}
+    # seq is per publisher and key: two episodes' paths and resets are numbered 1, 2 on each key
+    assert rec.session()["counters"].get("lost.seq", 0) == 0
+    assert [m.decode().seq for m in rec.messages(["**/reset"])] == [1, 2]
     run_doc = json.loads((out / "run.json").read_text())
     assert "physics" in json.dumps(run_doc)
     p = koi("up", "--sim", "--fish-model", str(out / "metrics.json"), "--out", str(tmp_path / "x"))

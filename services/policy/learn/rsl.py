@@ -83,13 +83,39 @@ class PPO:
         self.hidden = tuple(hidden)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the models; the trainer logs itself
             self.runner = OnPolicyRunner(self.venv, self.cfg, log_dir=None, device=str(device))
+        alg = self.runner.alg
+        self.optimizer = alg.optimizer
+        # rsl-rl returns its losses from update() and computes the KL for its adaptive schedule without
+        # returning it: both are captured here, per iteration, for TensorBoard
+        self._losses: dict = {}
+        self._kl: list[float] = []
+        update, kl_of = alg.update, alg.actor.get_kl_divergence
+
+        def update_and_keep():
+            self._losses = dict(update())
+            return self._losses
+
+        def kl_and_keep(*args, **kwargs):
+            kl = kl_of(*args, **kwargs)
+            self._kl.append(float(torch.mean(kl)))
+            return kl
+
+        alg.update = update_and_keep
+        alg.actor.get_kl_divergence = kl_and_keep
 
     def iteration(self) -> dict:
+        """One rsl-rl iteration (collect, update); returns its losses (`surrogate`, `value`), the
+        policy's `entropy`, the mean `kl` between the old and new policy and the `learning_rate` after
+        the adaptive schedule."""
+        self._kl.clear()
         with contextlib.redirect_stdout(io.StringIO()) as out:
             self.runner.learn(1)
         self.last_log = out.getvalue()
-        alg = self.runner.alg
-        return {"learning_rate": alg.learning_rate}
+        stats = {k: float(v) for k, v in self._losses.items()}
+        if self._kl:
+            stats["kl"] = sum(self._kl) / len(self._kl)
+        stats["learning_rate"] = float(self.runner.alg.learning_rate)
+        return stats
 
     def actor_net(self) -> PolicyNet:
         """The trained actor as a PolicyNet (same layers; the scaling moves into the net)."""
@@ -102,9 +128,12 @@ class PPO:
         net.mlp.load_state_dict(self.runner.alg.critic.mlp.state_dict())
         return net
 
-    def load_actor_critic(self, actor_sd: dict, critic_sd: dict | None) -> None:
-        """Start from a Koi checkpoint's weights (resume)."""
+    def load_actor_critic(self, actor_sd: dict, critic_sd: dict | None, optimizer_sd: dict | None = None) -> None:
+        """Start from a Koi checkpoint's weights and, if saved, the optimizer's state (resume)."""
         mlp_sd = {k[len("mlp."):]: v for k, v in actor_sd.items() if k.startswith("mlp.")}
         self.runner.alg.actor.mlp.load_state_dict(mlp_sd)
         if critic_sd:
             self.runner.alg.critic.mlp.load_state_dict({k[len("mlp."):]: v for k, v in critic_sd.items() if k.startswith("mlp.")})
+        if optimizer_sd:
+            self.optimizer.load_state_dict(optimizer_sd)
+            self.runner.alg.learning_rate = self.optimizer.param_groups[0]["lr"]

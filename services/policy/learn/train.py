@@ -7,8 +7,15 @@ cross the bar, train.json also reports the greedy policy's mean episode reward o
 line episodes.
 
 Writes to --out: policy.pt (the checkpoint, see nets.py), policy.onnx, train.json,
-learning_curve.png and tb/ (TensorBoard). `--publish` sends the trained policy to the policy
-services serving `--name` over Zenoh.
+learning_curve.png and tb/ (TensorBoard: losses, entropy, KL (PPO) and the learning rate under
+`loss/`, `policy/` and `train/`, and the stop rule's window mean under `reward/`, every iteration
+and once more at the end). `--publish` sends the trained policy to the policy services serving
+`--name` over Zenoh.
+
+Interrupted training keeps its work: every `--checkpoint-seconds` (default 60) and on SIGINT or
+SIGTERM the outputs are written with `"complete": false` in train.json (the exit status is then
+130 or 143); `--resume DIR/policy.pt` continues from the weights and the optimizer's state (the
+stop rule's window starts empty).
 
 Data-parallel A2C across processes: `torchrun --standalone --nproc_per_node N -m
 koi.services.policy.learn.train --algo a2c ...` (gloo on CPU, nccl on CUDA). Each process steps its
@@ -22,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import sys
 import time
 from dataclasses import asdict
@@ -32,7 +40,8 @@ import torch
 import koi.services
 from koi.services.policy.learn.a2c import A2C, A2CConfig, greedy_eval
 from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv
-from koi.services.policy.learn.nets import CheckpointError, PolicyNet, ValueNet, load_checkpoint, make_checkpoint
+from koi.services.policy.learn.nets import (CheckpointError, PolicyNet, ValueNet, load_checkpoint, make_checkpoint,
+                                           weights_version)
 from koi.services.policy.learn.stoprule import StopRule
 from koi.services.runtime.flags import add_zenoh_flags
 from koi.services.sim.surrogate import ModelError, SurrogateModel
@@ -43,13 +52,36 @@ DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue
 }
 
 
+def _number(kind, lo=None, hi=None, lo_open=False, what=""):
+    """An argparse type: `kind` (int or float) within [lo, hi] ((lo, hi] with lo_open)."""
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'a whole number' if kind is int else 'a number'}") from None
+        if v != v or (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{text} is out of range: {what}")
+        return v
+
+    return parse
+
+
+POSITIVE_INT = _number(int, 1, what="at least 1")
+COUNT = _number(int, 0, what="0 or more")
+POSITIVE = _number(float, 0.0, lo_open=True, what="must be > 0")
+NON_NEGATIVE = _number(float, 0.0, what="must be >= 0")
+TAGS = {"entropy": "policy/entropy", "kl": "policy/kl", "learning_rate": "train/learning_rate"}
+"""TensorBoard tag of each training statistic; the others are losses (`loss/<name>`)."""
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="koi train", description="Train a path-following policy on the surrogate "
                                  "(the paper's protocol by default).")
     ap.add_argument("--algo", choices=("a2c", "ppo"), default="a2c", help="a2c: the paper's actor-critic; "
                     "ppo: rsl-rl-lib's PPO (default a2c)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--envs", type=int, help="fish stepped together (default: 256)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the fish and the networks (default 0)")
+    ap.add_argument("--envs", type=POSITIVE_INT, help="fish stepped together (default: 256)")
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
     ap.add_argument("--curve", choices=CURVES, default="line", help="train on the line (default) or on curves")
     ap.add_argument("--model", metavar="FILE", help="surrogate table (default: Table 1)")
@@ -57,23 +89,32 @@ def parser() -> argparse.ArgumentParser:
                     help="start offset to the right of the path, m (default: line 0 0.643, curves 0 0.3)")
     ap.add_argument("--alpha0", type=float, nargs=2, metavar=("LO", "HI"),
                     help="start heading relative to the path, rad (default -pi/4 pi/4)")
-    ap.add_argument("--threshold", type=float, default=0.94, help="stop at this mean of the last 50 episodes")
-    ap.add_argument("--window", type=int, default=50, help="episodes in the stop rule's mean (default 50)")
-    ap.add_argument("--max-seconds", type=float, default=600.0, help="give up after this much wall time")
-    ap.add_argument("--max-episodes", type=int, default=0, help="give up after this many episodes (0: no limit)")
-    ap.add_argument("--lr", type=float, help="learning rate (default: a2c 1e-2, ppo 3e-3)")
-    ap.add_argument("--rollout", type=int, help="steps per fish per update (default: a2c 2, ppo 16)")
-    ap.add_argument("--entropy", type=float, help="entropy bonus coefficient (default 0.01)")
-    ap.add_argument("--gamma", type=float, default=0.99, help="discount (the paper gives none; default 0.99)")
-    ap.add_argument("--hidden", type=int, nargs="+", default=[20], help="hidden layer sizes (default: 20, the paper's)")
+    ap.add_argument("--threshold", type=_number(float, -1.0, 1.0, lo_open=True, what="rewards lie in [-1, 1], so "
+                    "the bar must be in (-1, 1]"), default=0.94,
+                    help="stop when the mean reward of the last --window episodes reaches this (default 0.94)")
+    ap.add_argument("--window", type=POSITIVE_INT, default=50, help="episodes in the stop rule's mean (default 50)")
+    ap.add_argument("--max-seconds", type=POSITIVE, default=600.0, help="give up after this much wall time, s (default 600)")
+    ap.add_argument("--max-episodes", type=COUNT, default=0, help="give up after this many episodes (default 0: no limit)")
+    ap.add_argument("--lr", type=POSITIVE, help="learning rate (default: a2c 1e-2, ppo 3e-3); with ppo it is the "
+                    "starting rate: rsl-rl's adaptive schedule then raises or lowers it to keep the KL near 0.01")
+    ap.add_argument("--rollout", type=POSITIVE_INT, help="steps per fish per update (default: a2c 2, ppo 16)")
+    ap.add_argument("--entropy", type=NON_NEGATIVE, help="entropy bonus coefficient (default 0.01)")
+    ap.add_argument("--gamma", type=_number(float, 0.0, 1.0, lo_open=True, what="must be in (0, 1]"), default=0.99,
+                    help="discount (the paper gives none; default 0.99)")
+    ap.add_argument("--hidden", type=POSITIVE_INT, nargs="+", default=[20],
+                    help="hidden layer sizes (default: 20, the paper's)")
     ap.add_argument("--obs-noise", type=float, nargs=4, default=[0.0, 0.0, 0.0, 0.0], metavar=("V", "D", "ALPHA", "BETA"),
                     help="std of Gaussian noise on v (m/s), d (m), alpha, beta (rad) seen by the policy")
     ap.add_argument("--randomize-D", type=float, default=0.0, help="per-fish relative spread of the table's D")
     ap.add_argument("--randomize-A", type=float, default=0.0, help="per-fish spread of the table's A, rad")
     ap.add_argument("--compile", action="store_true", help="torch.compile the environment step (faster at large "
                     "--envs; costs a compile of 5-30 s at start)")
-    ap.add_argument("--resume", metavar="CKPT", help="start from this checkpoint's weights (and optimizer, a2c)")
-    ap.add_argument("--eval-episodes", type=int, default=1000, help="fresh line episodes for the greedy evaluation")
+    ap.add_argument("--resume", metavar="CKPT", help="start from this checkpoint's weights and optimizer state "
+                    "(a finished or an interrupted run's policy.pt)")
+    ap.add_argument("--eval-episodes", type=POSITIVE_INT, default=1000,
+                    help="fresh line episodes for the greedy evaluation (default 1000)")
+    ap.add_argument("--checkpoint-seconds", type=NON_NEGATIVE, default=60.0,
+                    help="write the outputs (marked incomplete) this often while training, s (default 60; 0: never)")
     ap.add_argument("--out", metavar="DIR", help="output folder (default runs/train-<time>)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--publish", action="store_true", help="send the trained policy to the policy services over Zenoh")
@@ -118,14 +159,9 @@ def main(argv=None) -> int:
     ap = parser()
     a = ap.parse_args(argv)
     d = DEFAULTS[a.algo]
-    a.envs = a.envs or d["envs"]
-    a.lr = a.lr if a.lr is not None else d["lr"]
-    a.rollout = a.rollout or d["rollout"]
-    a.entropy = a.entropy if a.entropy is not None else d["entropy"]
-    if a.envs < 1 or a.rollout < 1 or a.window < 1 or a.lr <= 0 or a.max_seconds <= 0:
-        ap.error("--envs, --rollout, --window, --lr and --max-seconds must be positive")
-    if not 0 < a.gamma <= 1:
-        ap.error("--gamma must be in (0, 1]")
+    for name in ("envs", "lr", "rollout", "entropy"):
+        if getattr(a, name) is None:
+            setattr(a, name, d[name])
     try:
         model = SurrogateModel.load(a.model) if a.model else SurrogateModel.default()
     except ModelError as exc:
@@ -179,8 +215,15 @@ def main(argv=None) -> int:
 
         algo = PPO(env, on_finished, tuple(a.hidden), a.lr, a.rollout, a.entropy, a.gamma, device)
         if resume:
-            algo.load_actor_critic(resume["actor"], resume.get("critic"))
+            algo.load_actor_critic(resume["actor"], resume.get("critic"),
+                                   resume.get("optimizer") if resume.get("algo") == "ppo" else None)
 
+    resumed = None
+    if resume:  # what was loaded, so that a resume can be checked against its checkpoint
+        loaded = algo.actor if a.algo == "a2c" else algo.actor_net()
+        resumed = {"from": str(a.resume), "checkpoint_version": resume.get("version"),
+                   "loaded_weights_version": weights_version(_cpu_copy(loaded)),
+                   "optimizer_state": bool(resume.get("optimizer")) and resume.get("algo") == a.algo}
     writer = None
     if ranks.rank == 0:
         from torch.utils.tensorboard import SummaryWriter
@@ -191,7 +234,61 @@ def main(argv=None) -> int:
         from tqdm import tqdm
 
         bar = tqdm(unit="ep", desc=f"{a.algo} {a.curve}", file=sys.stderr, dynamic_ncols=True)
+    interrupted: list[int] = []  # the signal that asked to stop, if any
+
+    def on_signal(signum, _frame):
+        if interrupted:  # a second one: stop now, without saving
+            raise KeyboardInterrupt
+        interrupted.append(signum)
+
+    if ranks.rank == 0 or ranks.world == 1:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, on_signal)
+
+    def log_scalars(it: int, losses: dict) -> None:
+        if writer is None:
+            return
+        if stop.episodes:
+            writer.add_scalar("reward/mean_last_window", stop.mean, stop.episodes)
+        for k, v in losses.items():
+            writer.add_scalar(TAGS.get(k, f"loss/{k}"), v, it)
+        writer.add_scalar("train/episodes", stop.episodes, it)
+
+    def save(wall: float, reason: str, complete: bool, greedy: float | None, in_sync: bool | None, env_steps: int):
+        """Write policy.pt, policy.onnx, learning_curve.png and train.json (rank 0)."""
+        actor_cpu = _cpu_copy(algo.actor if a.algo == "a2c" else algo.actor_net())
+        critic = algo.critic if a.algo == "a2c" else algo.critic_net()
+        cfg = {k: v for k, v in vars(a).items() if k not in ("connect", "listen", "cfg", "config", "mode")}
+        train = {
+            "complete": complete, "reached": stop.reached, "stopped_by": reason, "episodes": stop.episodes,
+            "episodes_to_threshold": stop.reached_at, "env_steps": env_steps,
+            "env_steps_to_threshold": env_steps if stop.reached else None, "iterations": it,
+            "wall_s": wall, "first_window_mean": sum(stop.history[:a.window]) / max(1, len(stop.history[:a.window])),
+            "window_mean_at_threshold": stop.mean_at_reach, "final_window_mean": stop.mean,
+            "greedy_eval": {"episodes": a.eval_episodes, "mean_reward": greedy} if greedy is not None else None,
+            "threshold": a.threshold, "window": a.window, "seed": a.seed, "workers": ranks.world,
+            "replicas_in_sync": in_sync, "resumed": resumed,
+            "paper": {"episodes_to_threshold": 350, "wall_s": 50 * 60},
+        }
+        ck = make_checkpoint(actor_cpu, a.algo, model.X, model.to_dict(), cfg, train, critic, algo.optimizer)
+        _atomic(out / "policy.pt", lambda f: torch.save(ck, f))
+        from koi.services.policy.learn.export import export_onnx
+        from koi.services.policy.learn.plots import learning_curve
+
+        _atomic(out / "policy.onnx", lambda f: export_onnx(
+            actor_cpu, f, {"koi_policy": f"{a.algo}/{ck['version']}", "obs_order": "t_a,v,d,alpha,beta"}))
+        learning_curve(stop.history, a.window, a.threshold, out / "learning_curve.png",
+                       f"{a.algo} on the {a.curve}: {stop.episodes} episodes, {wall:.1f} s"
+                       + ("" if complete else " (incomplete)"))
+        doc = {"koi_version": koi.services.__version__, "version": ck["version"], "complete": complete,
+               "train": train, "config": cfg,
+               "env": {k: v for k, v in asdict(env_cfg).items() if k != "model"}, "model_source": model.source,
+               "host": platform.node(), "torch": torch.__version__}
+        _atomic(out / "train.json", lambda f: f.write_bytes(json.dumps(doc, indent=1, default=str).encode()))
+        return ck
+
     t0 = time.perf_counter()
+    last_save = t0
     obs = env.observations()
     it = 0
     losses: dict = {}
@@ -199,12 +296,14 @@ def main(argv=None) -> int:
     while not stop.reached:
         if a.algo == "a2c":
             obs, losses = algo.iteration(env, obs, on_finished)
+            losses["learning_rate"] = a.lr
         else:
             losses = algo.iteration()
         it += 1
         elapsed = time.perf_counter() - t0
-        # one collective a round: every rank's finished episodes and whether its clock ran out
-        merged = ranks.gather((pending, elapsed > a.max_seconds))
+        # one collective a round: every rank's finished episodes, whether its clock ran out, and
+        # whether it was asked to stop
+        merged = ranks.gather((pending, elapsed > a.max_seconds, bool(interrupted)))
         before = stop.episodes
         for step in range(len(pending)):
             for r in range(ranks.world):
@@ -214,62 +313,66 @@ def main(argv=None) -> int:
         if bar is not None:
             bar.update(stop.episodes - before)
             bar.set_postfix(mean50=f"{stop.mean:.3f}", s=f"{elapsed:.0f}")
-        if writer is not None and it % 10 == 0:
-            writer.add_scalar("reward/mean_last_window", stop.mean, stop.episodes)
-            for k, v in losses.items():
-                writer.add_scalar(f"loss/{k}", v, it)
+        log_scalars(it, losses)
+        if any(m[2] for m in merged) and not stop.reached:
+            reason = "interrupted"
+            break
         # stop.episodes is the same on every rank, so the episode budget needs no collective
         if (out_of_time or (a.max_episodes and stop.episodes >= a.max_episodes)) and not stop.reached:
             reason = "max_seconds" if out_of_time else "max_episodes"
             break
+        if ranks.rank == 0 and a.checkpoint_seconds and time.perf_counter() - last_save >= a.checkpoint_seconds:
+            save(time.perf_counter() - t0, "running", False, None, None, env.total_steps * ranks.world)
+            last_save = time.perf_counter()
     wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()
     env_steps = sum(ranks.gather(env.total_steps))
 
     actor = algo.actor if a.algo == "a2c" else algo.actor_net()
-    critic = algo.critic if a.algo == "a2c" else algo.critic_net()
-    actor = actor.cpu().eval()
-    synced = ranks.gather(torch.cat([q.detach().flatten() for q in actor.parameters()]).tolist())
+    synced = ranks.gather(torch.cat([q.detach().cpu().flatten() for q in actor.parameters()]).tolist())
     in_sync = all(s == synced[0] for s in synced)
+    status = 0
     if ranks.rank == 0:
-        greedy = greedy_eval(actor, FishEnv(EnvConfig(n_envs=a.eval_episodes, curve="line", seed=a.seed + 10007, model=model)))
-        cfg = {k: v for k, v in vars(a).items() if k not in ("connect", "listen", "cfg", "config", "mode")}
-        train = {
-            "reached": stop.reached, "stopped_by": reason, "episodes": stop.episodes,
-            "episodes_to_threshold": stop.reached_at, "env_steps": env_steps,
-            "env_steps_to_threshold": env_steps if stop.reached else None, "iterations": it,
-            "wall_s": wall, "first_window_mean": sum(stop.history[:a.window]) / max(1, len(stop.history[:a.window])),
-            "window_mean_at_threshold": stop.mean_at_reach, "final_window_mean": stop.mean, "greedy_eval": {"episodes": a.eval_episodes, "mean_reward": greedy},
-            "threshold": a.threshold, "window": a.window, "seed": a.seed, "workers": ranks.world,
-            "replicas_in_sync": in_sync,
-            "paper": {"episodes_to_threshold": 350, "wall_s": 50 * 60},
-        }
-        opt = algo.optimizer if a.algo == "a2c" else None
-        ck = make_checkpoint(actor, a.algo, model.X, model.to_dict(), cfg, train, critic, opt)
-        torch.save(ck, out / "policy.pt")
-        from koi.services.policy.learn.export import export_onnx
-        from koi.services.policy.learn.plots import learning_curve
-
-        export_onnx(actor, out / "policy.onnx", {"koi_policy": f"{a.algo}/{ck['version']}", "obs_order": "t_a,v,d,alpha,beta"})
-        learning_curve(stop.history, a.window, a.threshold, out / "learning_curve.png",
-                       f"{a.algo} on the {a.curve}: {stop.episodes} episodes, {wall:.1f} s")
-        doc = {"koi_version": koi.services.__version__, "version": ck["version"], "train": train, "config": cfg,
-               "env": {k: v for k, v in asdict(env_cfg).items() if k != "model"}, "model_source": model.source,
-               "host": platform.node(), "torch": torch.__version__}
-        (out / "train.json").write_text(json.dumps(doc, indent=1, default=str))
+        greedy = greedy_eval(_cpu_copy(actor), FishEnv(EnvConfig(n_envs=a.eval_episodes, curve="line",
+                                                                 seed=a.seed + 10007, model=model)))
+        log_scalars(it, losses)  # the final state, whatever the logging cadence
+        if writer is not None:
+            writer.add_scalar("reward/greedy_eval", greedy, it)
+        ck = save(wall, reason, reason != "interrupted", greedy, in_sync, env_steps)
         if writer is not None:
             writer.close()
-        status = "reached" if stop.reached else f"did not reach ({reason})"
-        print(f"{a.algo}: {status} the threshold {a.threshold} after {stop.episodes} episodes, {env_steps} env steps, "
-              f"{wall:.1f} s; last-{a.window} mean {stop.mean:.3f}; greedy {greedy:.3f} over {a.eval_episodes} "
-              f"fresh episodes; version {ck['version']}; outputs in {out}/")
-        if a.publish:
+        if reason == "interrupted":
+            signum = interrupted[0]
+            status = 128 + signum
+            print(f"{a.algo}: interrupted by {signal.Signals(signum).name} after {stop.episodes} episodes, "
+                  f"{wall:.1f} s; the policy so far is in {out}/ (train.json: complete false; continue with "
+                  f"--resume {out / 'policy.pt'})", file=sys.stderr)
+        else:
+            state = "reached" if stop.reached else f"did not reach ({reason})"
+            print(f"{a.algo}: {state} the threshold {a.threshold} after {stop.episodes} episodes, {env_steps} env "
+                  f"steps, {wall:.1f} s; last-{a.window} mean {stop.mean:.3f}; greedy {greedy:.3f} over "
+                  f"{a.eval_episodes} fresh episodes; version {ck['version']}; outputs in {out}/")
+        if a.publish and reason != "interrupted":
             from koi.services.policy.push import push
 
             push(a, out / "policy.pt", a.name)
     ranks.close()
-    return 0
+    return status
+
+
+def _cpu_copy(actor: torch.nn.Module) -> PolicyNet:
+    """The actor's weights in a PolicyNet on the CPU, in eval mode (training goes on with the original)."""
+    net = PolicyNet(tuple(actor.hidden), actor.activation)
+    net.load_state_dict({k: v.detach().cpu() for k, v in actor.state_dict().items()})
+    return net.eval()
+
+
+def _atomic(path: Path, write) -> None:
+    """write(tmp_path) then rename over path: an interrupted write never leaves a half file."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

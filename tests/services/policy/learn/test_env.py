@@ -9,7 +9,7 @@ import torch
 
 from koi.services.guidance.curves import random_curve
 from koi.services.guidance.follower import Follower
-from koi.services.policy.learn.env import EnvConfig, FishEnv
+from koi.services.policy.learn.env import LINE, EnvConfig, FishEnv
 from koi.services.policy.learn.gym_env import ENV_ID, PathFollowingEnv
 from koi.services.sim.fish import SurrogateFish
 from koi.services.sim.surrogate import SurrogateModel
@@ -91,3 +91,72 @@ def test_gym_env_truncates_at_k_max():
     env.reset(seed=0, options={"start": (1.0, 0.0, 0.0)})
     outs = [env.step(3) for _ in range(5)]
     assert [o[2] for o in outs] == [False] * 5 and [o[3] for o in outs] == [False] * 4 + [True]
+
+
+def test_reset_with_a_path_starts_on_that_path_and_does_not_stick():
+    """options={"path": P} starts near P's start point (inside the tank), the first step is not
+    off the path, and the next plain reset is back on the training line."""
+    from koi.services.guidance.bezier import evaluate
+    from koi.services.guidance.curves import TANK, random_curve
+
+    P = random_curve(np.random.default_rng(11), 6)
+    env = PathFollowingEnv()
+    obs, info = env.reset(seed=1, options={"path": P})
+    (B0,) = evaluate(P, np.array([0.0]))
+    assert np.hypot(info["x"] - B0[0, 0], info["y"] - B0[0, 1]) <= 0.16
+    assert 0 < info["x"] < TANK[0] and 0 < info["y"] < TANK[1]
+    assert 0 < obs[2] <= 0.16  # d: on the right of the curve, as the curve generator's starts
+    _, _, terminated, _, step_info = env.step(3)
+    assert not terminated and step_info["reason"] is None
+    obs, info = env.reset(seed=2)
+    assert info["x"] == 1.0 and -0.643 < info["y"] <= 0.0  # the training line again
+    assert env.control_points is LINE
+
+
+def test_registration_and_rgb_render():
+    spec = gym.spec(ENV_ID)
+    assert spec.max_episode_steps == 100 and spec.reward_threshold == 0.94
+    env = gym.make(ENV_ID, render_mode="rgb_array")
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(3)
+    img = env.render()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.shape[0] > 100
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 10  # a drawing, not a blank frame
+
+
+def test_make_vec_gives_the_batched_env():
+    from koi.services.policy.learn.gym_env import PathFollowingVectorEnv
+
+    venv = gym.make_vec(ENV_ID, num_envs=16, vectorization_mode="vector_entry_point")
+    assert isinstance(venv, PathFollowingVectorEnv) and venv.num_envs == 16
+    obs, _ = venv.reset(seed=4)
+    assert obs.shape == (16, 5) and obs.dtype == np.float32
+    assert venv.observation_space.shape == (16, 5)
+    ends = 0
+    for _ in range(101):
+        obs, r, term, trunc, info = venv.step(np.full(16, 3))
+        assert r.shape == (16,) and not np.any(term & trunc)
+        ends += int(np.sum(term | trunc))
+        assert np.array_equal(info["_final_obs"], term | trunc)
+    assert ends >= 16  # the time limit ends every run by step 100
+    obs2, _ = venv.reset(seed=4)
+    assert np.array_equal(obs2, venv.reset(seed=4)[0])
+
+
+def test_episode_reward_is_the_mean_of_the_step_rewards():
+    """The stop rule of koi train reads episode_reward: it must be the mean of that run's rewards."""
+    env = FishEnv(EnvConfig(n_envs=8, seed=5, dtype="float64"))
+    sums, steps, checked = torch.zeros(8, dtype=torch.float64), torch.zeros(8), 0
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(150):
+        _, r, done, info = env.step(torch.randint(0, 7, (8,), generator=gen))
+        sums += r
+        steps += 1
+        for i in torch.nonzero(done)[:, 0].tolist():
+            assert info["episode_reward"][i].item() == pytest.approx(sums[i].item() / steps[i].item(), abs=1e-12)
+            assert info["episode_length"][i].item() == steps[i].item()
+            sums[i], steps[i] = 0.0, 0
+            checked += 1
+        assert torch.all(torch.isnan(info["episode_reward"][~done]))
+    assert checked >= 8

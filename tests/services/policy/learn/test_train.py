@@ -75,3 +75,92 @@ def test_resume_and_bad_resume(tmp_path):
     with pytest.raises(SystemExit) as e:
         train.main(["--out", str(tmp_path / "x"), "--resume", str(bad)])
     assert e.value.code == 2
+
+
+def test_resume_loads_the_weights_and_the_optimizer(tmp_path):
+    for algo in ("a2c", "ppo"):
+        out, _ = run_train(tmp_path, f"{algo}-1", "--algo", algo, "--seed", "2", "--max-episodes", "200")
+        ck = torch.load(out / "policy.pt", weights_only=True)
+        assert ck["optimizer"] and ck["optimizer"]["state"]  # Adam's moments were saved
+        _, doc = run_train(tmp_path, f"{algo}-2", "--algo", algo, "--seed", "2", "--max-episodes", "50",
+                           "--resume", str(out / "policy.pt"))
+        r = doc["train"]["resumed"]
+        assert r["checkpoint_version"] == ck["version"] == r["loaded_weights_version"]
+        assert r["optimizer_state"] is True
+
+
+@pytest.mark.parametrize("flag", [["--envs", "0"], ["--rollout", "0"], ["--hidden", "0"], ["--max-episodes", "-3"],
+                                  ["--threshold", "-1"], ["--threshold", "1.5"], ["--lr", "0"], ["--window", "0"],
+                                  ["--eval-episodes", "0"], ["--gamma", "0"], ["--envs", "many"]])
+def test_bad_numbers_are_refused(flag, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main(["--out", str(tmp_path / "x"), *flag])
+    assert e.value.code == 2
+    assert flag[0] in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_sigint_keeps_the_policy_and_resume_continues(tmp_path):
+    """Ctrl-C mid-training writes policy.pt, policy.onnx and train.json marked incomplete and exits
+    130; the checkpoint resumes."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "cut"
+    p = subprocess.Popen([sys.executable, "-m", "koi.services.cli", "train", "--out", str(out), "--no-progress",
+                          "--threshold", "1.0", "--max-seconds", "120", "--eval-episodes", "100"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not (out / "tb").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.5)  # some training
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert "interrupted by SIGINT" in err and "Traceback" not in err
+    doc = json.loads((out / "train.json").read_text())
+    assert doc["complete"] is False and doc["train"]["stopped_by"] == "interrupted" and doc["train"]["episodes"] > 0
+    assert (out / "policy.onnx").stat().st_size > 0
+    actor, ck = load_checkpoint(out / "policy.pt")
+    assert ck["train"]["complete"] is False
+    _, doc2 = run_train(tmp_path, "more", "--max-episodes", "50", "--resume", str(out / "policy.pt"))
+    assert doc2["complete"] is True and doc2["train"]["resumed"]["loaded_weights_version"] == ck["version"]
+
+
+def test_periodic_checkpoint_is_marked_incomplete(tmp_path):
+    """A checkpoint written while training runs is whole and says it is not the final one."""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "periodic"
+    p = subprocess.Popen([sys.executable, "-m", "koi.services.cli", "train", "--out", str(out), "--no-progress",
+                          "--threshold", "1.0", "--max-seconds", "30", "--checkpoint-seconds", "1"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "train.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        doc = json.loads((out / "train.json").read_text())
+        assert doc["complete"] is False and doc["train"]["stopped_by"] == "running"
+        load_checkpoint(out / "policy.pt")
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_tensorboard_logs_losses_every_iteration_and_the_final_state(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out, doc = run_train(tmp_path, "tb", "--algo", "ppo", "--seed", "1", "--max-episodes", "300")
+    acc = EventAccumulator(str(out / "tb"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"loss/surrogate", "loss/value", "policy/entropy", "policy/kl", "train/learning_rate",
+            "reward/mean_last_window", "reward/greedy_eval"} <= tags
+    its = doc["train"]["iterations"]
+    assert [e.step for e in acc.Scalars("loss/value")][-1] == its
+    assert len(acc.Scalars("loss/value")) >= its  # every iteration (and the final one again)
+    assert acc.Scalars("reward/mean_last_window")[-1].value == pytest.approx(doc["train"]["final_window_mean"], abs=1e-6)
