@@ -4,7 +4,7 @@
 this package implements exactly that document.
 """
 
-from koi.proto.codec import MAX_PAYLOAD_BYTES, DecodeError, decode, decode_any, encode
+from koi.proto.codec import ENCODING, MAX_PAYLOAD_BYTES, DecodeError, EncodeError, decode, decode_any, encode
 from koi.proto.keys import Keys
 from koi.proto.messages import (
     MESSAGE_TYPES,
@@ -21,6 +21,7 @@ from koi.proto.messages import (
 )
 
 __all__ = [
+    "ENCODING",
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
     "POSE_SOURCES",
@@ -28,6 +29,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "Action",
     "DecodeError",
+    "EncodeError",
     "Info",
     "Keys",
     "Obs",

@@ -23,8 +23,25 @@ MAX_PAYLOAD_BYTES = 1 << 20
 N_ACTIONS = 7
 
 
+ENCODING = "application/msgpack"
+"""The Zenoh encoding Koi's publishers put on every payload (receivers also accept none)."""
+
+
 class DecodeError(ValueError):
     """A payload that is not a valid message of the expected type; the text names the problem."""
+
+
+class EncodeError(ValueError):
+    """A message that must not go on the bus (a non-finite real); the text names the field."""
+
+
+def _finite(where: str, value: Any) -> None:
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise EncodeError(f"{where}: {value} is not a finite real (the wire carries finite reals only)")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _finite(f"{where}[{i}]", v)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +78,8 @@ _NAME_OF = {cls: name for name, cls in MESSAGE_TYPES.items()}
 
 
 def encode(msg: Any) -> bytes:
-    """Serialise a message dataclass to msgpack bytes (adds `schema`)."""
+    """Serialise a message dataclass to msgpack bytes (adds `schema`). Raises EncodeError for a
+    non-finite real (in a real field or a list of reals), as the decoder refuses one on the way in."""
     try:
         name = _NAME_OF[type(msg)]
     except KeyError:
@@ -73,6 +91,8 @@ def encode(msg: Any) -> bytes:
             value = float(value)
         elif spec.base is int and value is not None and not isinstance(value, bool):
             value = int(value)
+        if spec.base is float or spec.base is list or typing.get_origin(spec.base) is list:
+            _finite(f"{name}.{spec.name}", value)
         body[spec.name] = value
     return msgpack.packb(body, use_bin_type=True)
 

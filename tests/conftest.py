@@ -39,16 +39,18 @@ class Bus:
         return s
 
     def wait_alive(self, session, services: set[str], timeout: float = 15.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            alive = {str(r.ok.key_expr).split("/")[-2] for r in session.liveliness().get("koi/svc/*/*", timeout=1.0)
-                     if r.ok is not None}
-            if services <= alive:
-                return
+        from koi.services.runtime.bus import AliveWatch
+
+        def check():
             for c in self.children:
                 assert c.alive(), f"{c.name} died:\n{c.log_tail()}"
-            time.sleep(0.1)
-        raise AssertionError(f"not alive: {services - alive}")
+
+        watch = AliveWatch(session, "koi/svc/*/*")
+        try:
+            missing = watch.wait_for(services, timeout, check)
+        finally:
+            watch.close()
+        assert not missing, f"not alive: {missing}"
 
     def close(self) -> None:
         for s in self.sessions:

@@ -18,6 +18,7 @@ from pathlib import Path
 from koi.proto import Keys, PolicyUpdate, encode
 from koi.services.policy.learned import PolicyLoadError, load_policy_bytes
 from koi.services.runtime import add_zenoh_flags, open_session
+from koi.services.runtime.bus import declare_publisher, wait_matched
 
 
 def policy_update(path: Path, name: str) -> PolicyUpdate:
@@ -38,10 +39,12 @@ def push(args, path: str | Path, name: str) -> PolicyUpdate:
     session = open_session(args)
     try:
         key = Keys(args.prefix).policy(name)
-        pub = session.declare_publisher(key)
-        time.sleep(0.3)  # let the subscribers' interest reach this session before the one put
+        pub = declare_publisher(session, key)
+        if not wait_matched([pub], 2.0):  # the subscribers' interest reaches this session first
+            print(f"koi policy push: warning: no policy service subscribes to {key} (is one running with "
+                  f"--name {name}?); sending anyway", file=sys.stderr)
         pub.put(encode(msg))
-        time.sleep(0.2)
+        time.sleep(0.2)  # a reliable put is flushed before the session closes
         pub.undeclare()
     finally:
         session.close()

@@ -26,6 +26,7 @@ import zenoh
 
 from koi.services.record.mcapfile import Recording, RecordingError
 from koi.services.runtime import add_zenoh_flags, open_session
+from koi.services.runtime.bus import declare_publisher, wait_matched
 
 
 class Pause:
@@ -71,8 +72,9 @@ def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool
            pause: Pause | None = None, stop: threading.Event | None = None, settle: float = 0.5) -> dict:
     """Publish the recording; returns {"messages", "wall_s", "lateness": [s per message]}.
 
-    Every publisher is declared first and given `settle` seconds to learn who subscribes (a
-    publisher declared at its first put can miss the subscribers for a moment)."""
+    Every publisher is declared first, and the replay waits until each has a matching subscriber,
+    at most `settle` seconds (a publisher declared at its first put can miss the subscribers for a
+    moment)."""
     rng = rec.time_range()
     if rng is None:
         return {"messages": 0, "wall_s": 0.0, "lateness": []}
@@ -83,9 +85,8 @@ def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool
     pubs: dict[str, zenoh.Publisher] = {}
     for topic in sorted({m.topic for m in rec.messages(keys, a, b)}):
         key = rename(topic, old_prefix, prefix)
-        pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                              reliability=zenoh.Reliability.RELIABLE, express=True)
-    time.sleep(settle)
+        pubs[key] = declare_publisher(session, key)
+    wait_matched(pubs.values(), settle)
     n, lateness = 0, []
     t_begin = time.perf_counter()
     while True:

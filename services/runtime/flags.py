@@ -1,8 +1,10 @@
 """The command-line flags every Koi service and tool shares, and the Zenoh session they open.
 
-Zenoh's conventions (`--mode`, `--connect`, `--listen`, `--config`, `--cfg KEY:VALUE`) plus
-Koi's `--prefix` and `--fish`. Defaults: client mode connecting to a router on
-tcp/127.0.0.1:7447, multicast scouting off (nothing leaves the machine unless asked to).
+Zenoh's conventions (`-m/--mode`, `-e/--connect`, `-l/--listen`, `-c/--config`, `--cfg KEY:VALUE`,
+the `ZENOH_CONFIG` environment variable, `RUST_LOG` for zenoh's own log) plus Koi's `--prefix`,
+`--fish`, `--instance` and `--log-level` (or `KOI_LOG`, any case). Defaults: client mode connecting
+to a router on tcp/127.0.0.1:7447, multicast scouting off (nothing leaves the machine unless asked
+to). Precedence, lowest first: `ZENOH_CONFIG` < `--config` < `--mode/--connect/--listen` < `--cfg`.
 """
 
 from __future__ import annotations
@@ -13,12 +15,14 @@ import logging
 import os
 import socket
 import sys
+import time
 
 import zenoh
 
 from koi.proto.keys import check_chunk
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 log = logging.getLogger("koi")
 
@@ -47,25 +51,62 @@ def _prefix(value: str) -> str:
     return value
 
 
-def add_zenoh_flags(ap: argparse.ArgumentParser, fish: bool = True) -> None:
-    """Add the shared flags to a parser."""
+def log_level(value: str) -> str:
+    """A log level name in any case (the --log-level flag and KOI_LOG); upper case out."""
+    level = str(value).strip().upper()
+    if level not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a log level (--log-level or KOI_LOG): choose from "
+                                         f"{', '.join(LOG_LEVELS)}, in any case")
+    return level
+
+
+def default_log_level() -> str:
+    """KOI_LOG if set (checked like the flag), else INFO."""
+    env = os.environ.get("KOI_LOG")
+    if env is None:
+        return "INFO"
+    try:
+        return log_level(env)
+    except argparse.ArgumentTypeError as exc:
+        raise FlagError(f"KOI_LOG: {exc}") from None
+
+
+def add_logging_flags(ap: argparse.ArgumentParser) -> None:
+    """--log-level (default: KOI_LOG or INFO)."""
+    # argparse passes a string default through `type` too: a bad KOI_LOG is refused like a bad flag
+    ap.add_argument("--log-level", type=log_level, default=os.environ.get("KOI_LOG") or "INFO", metavar="LEVEL",
+                    help="log level: debug, info, warning or error, any case (default: $KOI_LOG, else info)")
+
+
+def add_zenoh_flags(ap: argparse.ArgumentParser, fish: bool = True, mode: str = "client") -> None:
+    """Add the shared flags to a parser; `mode` is the default session mode."""
     g = ap.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default="client",
-                   help="zenoh session mode (default: client)")
-    g.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"endpoint to connect to, repeatable (default in client mode: {DEFAULT_ROUTER})")
-    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable")
-    g.add_argument("--config", metavar="FILE.json5", help="zenoh configuration file (flags override it)")
+    g.add_argument("-m", "--mode", choices=("peer", "client", "router"), default=None,
+                   help=f"zenoh session mode (default: the config file's, else {mode})")
+    g.add_argument("-e", "--connect", action="append", metavar="ENDPOINT",
+                   help=f"endpoint to connect to, repeatable (default in client mode without a config file: "
+                        f"{DEFAULT_ROUTER})")
+    g.add_argument("-l", "--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on, repeatable (default: none" +
+                        (f"; a router listens on {DEFAULT_ROUTER})" if mode == "router" else ")"))
+    g.add_argument("-c", "--config", metavar="FILE.json5",
+                   help="zenoh configuration file (default: $ZENOH_CONFIG if set; the flags override it)")
     g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
-                   help="set one zenoh config key to a JSON5 value, e.g. scouting/multicast/enabled:true")
+                   help="set one zenoh config key to a JSON5 value, e.g. scouting/multicast/enabled:true "
+                        "(applied last, repeatable)")
+    ap.set_defaults(default_mode=mode)
     k = ap.add_argument_group("koi")
     k.add_argument("--prefix", default="koi", type=_prefix, help="key expression prefix (default: koi)")
     if fish:
         k.add_argument("--fish", default="fish1", type=_chunk("fish"), help="fish name (default: fish1)")
     k.add_argument("--instance", type=_chunk("instance"), default=None,
                    help="instance name in the liveliness token (default: <host>-<pid>)")
-    k.add_argument("--log-level", default=os.environ.get("KOI_LOG", "INFO"),
-                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="log level (default: INFO)")
+    add_logging_flags(k)
+
+
+def resolve_log_level(args) -> str:
+    """The --log-level flag, else KOI_LOG, else INFO (raises FlagError on a bad KOI_LOG)."""
+    return getattr(args, "log_level", None) or default_log_level()
 
 
 def default_instance() -> str:
@@ -73,19 +114,47 @@ def default_instance() -> str:
     return f"{host}-{os.getpid()}"
 
 
+def config_file(args) -> tuple[str | None, str]:
+    """(the zenoh config file to read, where it came from): --config, else ZENOH_CONFIG, else none."""
+    if getattr(args, "config", None):
+        return args.config, "--config"
+    env = os.environ.get("ZENOH_CONFIG")
+    if env:
+        return env, "ZENOH_CONFIG"
+    return None, ""
+
+
+def session_mode(args, file_conf: zenoh.Config | None) -> str:
+    """--mode, else the config file's mode, else the tool's default."""
+    if getattr(args, "mode", None):
+        return args.mode
+    if file_conf is not None:
+        try:
+            mode = json.loads(file_conf.get_json("mode"))
+        except Exception:
+            mode = None
+        if mode:
+            return mode
+    return getattr(args, "default_mode", "client")
+
+
 def zenoh_config(args) -> zenoh.Config:
     """The zenoh configuration for the parsed flags; raises FlagError on a bad file or value."""
-    if args.config:
+    path, origin = config_file(args)
+    file_conf = None
+    if path:
         try:
-            conf = zenoh.Config.from_file(args.config)
+            conf = file_conf = zenoh.Config.from_file(path)
         except Exception as exc:
-            raise FlagError(f"--config {args.config}: {exc}") from None
+            raise FlagError(f"{origin} {path}: {exc}") from None
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
+    mode = session_mode(args, file_conf)
+    args.mode = mode
     try:
-        conf.insert_json5("mode", json.dumps(args.mode))
-        connect = args.connect or ([DEFAULT_ROUTER] if args.mode == "client" and not args.config else None)
+        conf.insert_json5("mode", json.dumps(mode))
+        connect = args.connect or ([DEFAULT_ROUTER] if mode == "client" and not path else None)
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(connect))
         if args.listen:
@@ -104,17 +173,38 @@ def zenoh_config(args) -> zenoh.Config:
 
 
 def open_session(args) -> zenoh.Session:
-    """Open the zenoh session for the parsed flags, or exit with a clear message."""
+    """Open the zenoh session for the parsed flags, or exit with a clear message that says what to
+    start when no router answers."""
     conf = zenoh_config(args)
+    zenoh.try_init_log_from_env()  # RUST_LOG, as zenoh's own tools: zenoh logs only when it is set
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        where = ", ".join(args.connect or ([DEFAULT_ROUTER] if args.mode == "client" else []))
-        raise FlagError(f"cannot open a zenoh session ({args.mode}{' to ' + where if where else ''}): {exc}") from None
+        where = ", ".join(args.connect or ([DEFAULT_ROUTER] if args.mode == "client" and not config_file(args)[0] else []))
+        hint = ""
+        if args.mode == "client":
+            listen = (args.connect or [DEFAULT_ROUTER])[0]
+            hint = (f"; is a router running there? start one with `koi router --listen {listen}` "
+                    f"(or `koi up --sim` for the whole lab), or pass --connect ENDPOINT")
+        raise FlagError(f"cannot open a zenoh session ({args.mode}{' to ' + where if where else ''}): {exc}{hint}") from None
 
 
-def setup_logging(name: str, level: str = "INFO") -> logging.Logger:
-    """One line per event on stderr: time, service, level, message."""
-    logging.basicConfig(stream=sys.stderr, level=getattr(logging, level),
-                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+class _IsoFormatter(logging.Formatter):
+    """ISO 8601 UTC time with milliseconds (lines up with MCAP's nanosecond times)."""
+
+    converter = time.gmtime
+
+    def formatTime(self, record, datefmt=None):  # noqa: N802 (logging's name)
+        return time.strftime("%Y-%m-%dT%H:%M:%S", self.converter(record.created)) + f".{int(record.msecs):03d}Z"
+
+
+def setup_logging(name: str, level: str | None = "INFO") -> logging.Logger:
+    """One line per event on stderr: ISO time (UTC, ms), service, level, message."""
+    level = log_level(level) if level else default_log_level()
+    root = logging.getLogger()
+    if not root.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_IsoFormatter(f"%(asctime)s {name} %(levelname)s %(message)s"))
+        root.addHandler(handler)
+    root.setLevel(getattr(logging, level))
     return logging.getLogger(name)

@@ -23,10 +23,15 @@ import zenoh
 
 import koi.services
 from koi.proto import DecodeError, Info, Keys, decode, encode
+from koi.services.runtime.bus import MSGPACK, declare_publisher
 from koi.services.runtime.flags import default_instance, open_session, setup_logging
 
 _STOP = object()
 _DROP_LOG_EVERY = 100  # after the first, log every 100th drop of a key
+_SIGNAL_POLL_S = 0.2
+"""The loop wakes at least this often to look at the flag a SIGINT/SIGTERM sets (Python runs signal
+handlers on the main thread only, and a signal the kernel hands to one of zenoh's threads would
+otherwise wait for the next message)."""
 
 
 class Node:
@@ -44,6 +49,7 @@ class Node:
         self.state = state or (lambda: {})
         self._events: queue.Queue = queue.Queue()
         self._stopped = threading.Event()
+        self._signalled = False
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._timers: list[threading.Thread] = []
@@ -59,7 +65,7 @@ class Node:
 
     def _on_info(self, query: zenoh.Query) -> None:
         try:
-            query.reply(self._info_key, encode(self.info()))
+            query.reply(self._info_key, encode(self.info()), encoding=MSGPACK)
         except Exception as exc:  # a reply to a vanished querier must not kill the thread
             self.log.warning("info reply failed: %s", exc)
 
@@ -96,13 +102,11 @@ class Node:
 
     def publish(self, topic: str, msg: Any, key: str | None = None) -> None:
         """Publish a message on `key` (default: this fish's key for the topic), reliably and
-        blocking under congestion (nothing is dropped), without batching delay."""
+        blocking under congestion (nothing is dropped), without batching delay, as msgpack."""
         key = key or self.keys.fish(self.fish, topic)
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                 reliability=zenoh.Reliability.RELIABLE, express=True)
-            self._publishers[key] = pub
+            pub = self._publishers[key] = declare_publisher(self.session, key)
         pub.put(encode(msg))
         self.counters[f"tx.{topic}"] += 1
 
@@ -132,22 +136,31 @@ class Node:
         self._at_close.append(fn)
 
     def stop(self, *_: Any) -> None:
+        """Stop the loop (from any thread; not from a signal handler: see _on_signal)."""
         self._stopped.set()
         self._events.put(_STOP)
+
+    def _on_signal(self, *_: Any) -> None:
+        # no locks here: the handler runs on the main thread between two bytecodes, possibly while
+        # that thread holds the event queue's lock, so it only sets a flag the loop reads
+        self._signalled = True
 
     def run(self) -> int:
         """Handle events until SIGINT/SIGTERM or stop(); then close. Returns the exit status."""
         if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, self.stop)
-            signal.signal(signal.SIGTERM, self.stop)
+            signal.signal(signal.SIGINT, self._on_signal)
+            signal.signal(signal.SIGTERM, self._on_signal)
         # the token goes last: whoever sees this service alive knows its subscriptions are declared
         token_key = self.keys.token(self.service, self.instance)
         self._declared.append(self.session.liveliness().declare_token(token_key))
         self.log.info("up as %s (zenoh %s, id %s)", token_key, self.args.mode, self.session.info.zid())
         status = 0
         try:
-            while True:
-                item = self._events.get()
+            while not self._signalled:
+                try:  # a timeout, so that the loop sees a signal's flag without a message
+                    item = self._events.get(timeout=_SIGNAL_POLL_S)
+                except queue.Empty:
+                    continue
                 if item is _STOP:
                     break
                 fn, fargs = item

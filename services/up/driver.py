@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from koi.proto import DecodeError, Keys, Path, Reset, decode, encode
+from koi.services.runtime.bus import declare_publisher
 from koi.services.runtime.node import query_info
 from koi.services.up.procs import UpError
 
@@ -37,8 +38,7 @@ class Driver:
         self.events: queue.Queue = queue.Queue()
         self.dropped = 0
         self._subs = [session.declare_subscriber(keys.fish(fish, t), self._on(t)) for t in ("pose", "obs", "action")]
-        opts = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE, express=True)
-        self._pub = {t: session.declare_publisher(keys.fish(fish, t), **opts) for t in ("path", "reset")}
+        self._pub = {t: declare_publisher(session, keys.fish(fish, t)) for t in ("path", "reset")}
         self.seq = {t: 0 for t in self._pub}  # seq is per publisher and key (proto/README.md)
 
     def _on(self, topic: str):

@@ -11,13 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import signal
 import sys
 import time
 from datetime import datetime
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 import koi.services
 from koi.proto import Keys
@@ -25,7 +25,8 @@ from koi.services.guidance.curves import CURVE_KINDS, CurveError, episode_curve,
 from koi.services.guidance.pathfile import PathFileError
 from koi.services.guidance.pathfile import load as load_path
 from koi.services.loop import episode_record
-from koi.services.runtime.flags import FlagError, zenoh_config
+from koi.services.runtime.bus import AliveWatch
+from koi.services.runtime.flags import FlagError, add_zenoh_flags, open_session, resolve_log_level
 from koi.services.runtime.node import query_info
 from koi.services.runtime.version import git_revision
 from koi.services.up import procs
@@ -60,6 +61,20 @@ def parser() -> argparse.ArgumentParser:
                     help="seconds without progress before giving up (default 15)")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     ap.add_argument("--record", action="store_true", help="record the session to DIR/session.mcap (koi record)")
+    add_zenoh_flags(ap, fish=False)
+    for action in ap._actions:  # what the shared flags mean for koi up
+        if action.dest == "connect":
+            action.help = "use the router at this endpoint instead of starting one (repeatable)"
+        elif action.dest == "listen":
+            action.help = "the router koi up starts also listens here, so that other machines can join (repeatable)"
+        elif action.dest == "mode":
+            action.help = "zenoh mode of the services it starts (default: client)"
+        elif action.dest in ("config", "cfg"):
+            action.help += "; passed to every process koi up starts"
+        elif action.dest == "log_level":
+            action.help += "; passed to every process koi up starts"
+        elif action.dest == "instance":
+            action.help = "instance name of koi up's router (default: up)"
     return ap
 
 
@@ -103,24 +118,28 @@ def service_infos(session, keys: Keys) -> dict:
             for i in query_info(session, f"{keys.prefix}/svc/*/*/info")}
 
 
-def wait_alive(session, keys: Keys, children, timeout: float, services=SERVICES) -> None:
-    deadline = time.monotonic() + timeout
-    while True:
+def wait_alive(watch: AliveWatch, children, timeout: float, services=SERVICES) -> None:
+    """Wait for the services' liveliness tokens; fail at once if a child exits."""
+    def check():
         for c in children:
             if not c.alive():
                 raise UpError(f"{c.name} exited with status {c.proc.returncode} at start-up:\n{c.log_tail()}")
-        alive = {str(r.ok.key_expr).split("/")[-2] for r in session.liveliness().get(keys.all_tokens, timeout=1.0)
-                 if r.ok is not None}
-        if set(services) <= alive:
-            return
-        if time.monotonic() > deadline:
-            raise UpError(f"services not alive within {timeout:.0f} s: {', '.join(sorted(set(services) - alive))}")
-        time.sleep(0.1)
+
+    missing = watch.wait_for(services, timeout, check)
+    if missing:
+        raise UpError(f"services not alive within {timeout:.0f} s: {', '.join(sorted(missing))}")
+
+
+def _interrupt(signum, _frame):
+    """SIGTERM and SIGHUP stop koi up as Ctrl-C does: its children are stopped on the way out."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def main(argv=None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
     if not args.sim:
         ap.error("only --sim is available: the tank services (tracker, radio) are not part of this build")
     try:
@@ -130,6 +149,14 @@ def main(argv=None) -> int:
         return 2
     if args.episodes < 1:
         ap.error("--episodes must be at least 1")
+    if not 0 <= args.port <= 65535:
+        ap.error(f"--port {args.port}: a TCP port is 0 (a free one) to 65535")
+    if not args.timeout > 0:
+        ap.error(f"--timeout {args.timeout}: must be a positive number of seconds")
+    try:
+        log_level = resolve_log_level(args)
+    except FlagError:
+        return 2
     if args.policy != "los" and not Path(args.policy).is_file():
         ap.error(f"--policy {args.policy}: no such file (give los, or a policy.pt / policy.onnx)")
     try:
@@ -138,21 +165,36 @@ def main(argv=None) -> int:
         print(f"koi up: error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out or f"runs/{datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    (out / "logs").mkdir(parents=True, exist_ok=True)
-    port = args.port or procs.free_port()
-    if procs.port_in_use(port):
-        print(f"koi up: error: port {port} on 127.0.0.1 is in use (choose another with --port, or 0 for a free one)",
-              file=sys.stderr)
+    try:
+        (out / "logs").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"koi up: error: --out {out}: cannot create it ({exc.strerror})", file=sys.stderr)
         return 2
-    endpoint = f"tcp/127.0.0.1:{port}"
-    common = ["--connect", endpoint, "--mode", "client"]
+    external = bool(args.connect)
+    if external:
+        endpoints = list(args.connect)
+    else:
+        port = args.port or procs.free_port()
+        if procs.port_in_use(port):
+            print(f"koi up: error: port {port} on 127.0.0.1 is in use (choose another with --port, or 0 for a free one)",
+                  file=sys.stderr)
+            return 2
+        endpoints = [f"tcp/127.0.0.1:{port}"]
+    endpoint = endpoints[0]
+    passed = ["--log-level", log_level] + (["--config", args.config] if args.config else [])
+    for item in args.cfg:
+        passed += ["--cfg", item]
+    common = [x for e in endpoints for x in ("--connect", e)] + ["--mode", args.mode or "client"] + passed
     extra = ["--model", args.model] if args.model else []
     children = []
     t_start = time.time()
     try:
-        router = procs.start("router", "koi.services.router", ["--listen", endpoint, "--instance", "up"], out / "logs")
-        children.append(router)
-        procs.wait_port(router, port, 10.0)
+        if not external:
+            listen = [x for e in [endpoint, *(args.listen or [])] for x in ("--listen", e)]
+            router = procs.start("router", "koi.services.router", listen + ["--instance", args.instance or "up"] + passed,
+                                 out / "logs")
+            children.append(router)
+            procs.wait_port(router, port, 10.0)
         sim_flags = ([] if args.realtime else ["--lockstep"]) + ["--engine", args.engine]
         sim_flags += (["--fish-model", args.fish_model] if args.fish_model else []) + (["--camera-off"] if args.camera_off else [])
         children.append(procs.start("sim", "koi.services.sim", common + sim_flags + extra, out / "logs"))
@@ -162,19 +204,17 @@ def main(argv=None) -> int:
         else:
             policy_flags = ["--onnx" if args.policy.endswith(".onnx") else "--checkpoint", args.policy]
         children.append(procs.start("policy", "koi.services.policy", common + policy_flags + extra, out / "logs"))
-        ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])
-        try:
-            session = zenoh.open(zenoh_config(ns))
-        except Exception as exc:
-            raise UpError(f"cannot reach the router at {endpoint}: {exc}") from None
+        ns = argparse.Namespace(config=args.config, mode="client", connect=endpoints, listen=None, cfg=args.cfg)
+        session = open_session(ns)
         keys = Keys("koi")
+        watch = AliveWatch(session, keys.all_tokens)
         try:
-            wait_alive(session, keys, children, 20.0)
+            wait_alive(watch, children, 20.0)
             if args.record:
                 recorder = procs.start("record", "koi.services.record", common + ["--out", str(out / "session.mcap")],
                                        out / "logs")
                 children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
-                wait_alive(session, keys, children, 20.0, ("record",))
+                wait_alive(watch, children, 20.0, ("record",))
             driver = Driver(session, keys, "fish1")
 
             def check():
@@ -197,6 +237,7 @@ def main(argv=None) -> int:
             infos = service_infos(session, keys)
             driver.close()
         finally:
+            watch.close()
             session.close()
     except UpError as exc:
         print(f"koi up: error: {exc}", file=sys.stderr)
@@ -210,7 +251,7 @@ def main(argv=None) -> int:
     (out / "metrics.json").write_text(json.dumps(metrics_doc, indent=1))
     run_doc = {
         "koi_version": koi.services.__version__, "git_revision": git_revision(), "seed": args.seed,
-        "args": vars(args), "router": endpoint, "services": infos, "python": platform.python_version(),
+        "args": vars(args), "router": endpoint, "router_started": not external, "services": infos, "python": platform.python_version(),
         "host": platform.node(), "started": t_start, "wall_s": time.time() - t_start,
         "loop_s": loop_s, "steps": n_steps, "steps_per_s": n_steps / loop_s if loop_s > 0 else None,
     }

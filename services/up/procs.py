@@ -1,7 +1,10 @@
-"""Child processes of `koi up`: started with the same Python, logged to files, stopped cleanly."""
+"""Child processes of `koi up`: started with the same Python, logged to files, stopped cleanly,
+and never left behind: on Linux each child asks the kernel for SIGTERM when its parent dies
+(prctl PR_SET_PDEATHSIG), so even a SIGKILL of `koi up` takes the router and services with it."""
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import socket
@@ -45,13 +48,33 @@ class Child:
         return "\n".join("    " + line for line in text[-lines:])
 
 
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent():
+    """A preexec_fn: the child gets SIGTERM when the process that started it dies (Linux); None
+    elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return None
+    parent = os.getpid()
+
+    def arm() -> None:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the request took effect
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return arm
+
+
 def start(name: str, module: str, args: list[str], log_dir: Path) -> Child:
-    """Start `python -m module args...` with stdout and stderr to log_dir/name.log."""
+    """Start `python -m module args...` with stdout and stderr to log_dir/name.log; the child dies
+    with this process."""
     log_path = log_dir / f"{name}.log"
     log = open(log_path, "w")
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+                            stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=die_with_parent())
     log.close()
     return Child(name, proc, log_path)
 

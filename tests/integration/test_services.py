@@ -98,11 +98,17 @@ def test_garbage_is_counted_and_dropped(bus):
     for c in bus.children:
         assert c.alive(), c.log_tail()
     # and they still work: a valid reset gives pose 0
-    got = []
-    sub = s.declare_subscriber(KEYS.fish("fish1", "pose"), lambda smp: got.append(decode("pose", smp.payload.to_bytes())))
-    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 3, 1.0, 1.0, 0.0)))
+    got, encodings = [], []
+
+    def on_pose(smp):
+        got.append(decode("pose", smp.payload.to_bytes()))
+        encodings.append(str(smp.encoding))
+
+    sub = s.declare_subscriber(KEYS.fish("fish1", "pose"), on_pose)
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 3, 1.0, 1.0, 0.0)))  # no encoding: still taken
     assert wait_for(lambda: got and got[0].k == 0 and got[0].run == 3)
     sub.undeclare()
+    assert encodings[0] == "application/msgpack"  # what Koi's publishers say they send
     log = (bus.log_dir / "guidance.log").read_text()
     assert "dropped bad pose" in log and "Traceback" not in log
 
@@ -139,8 +145,10 @@ def test_status_and_echo(bus, koi):
 def test_no_router_is_a_clear_error(koi):
     from koi.services.up.procs import free_port
 
-    p = koi("status", "--connect", f"tcp/127.0.0.1:{free_port()}", timeout=60)
+    port = free_port()
+    p = koi("status", "--connect", f"tcp/127.0.0.1:{port}", timeout=60)
     assert p.returncode == 2 and "cannot open a zenoh session" in p.stderr and "Traceback" not in p.stderr
+    assert f"koi router --listen tcp/127.0.0.1:{port}" in p.stderr  # says what to start
 
 
 def test_realtime_sim_publishes_25_hz_and_steps_every_h(bus):

@@ -119,3 +119,72 @@ def test_up_on_the_physics_fish_through_the_camera(tmp_path, koi):
     assert "physics" in json.dumps(run_doc)
     p = koi("up", "--sim", "--fish-model", str(out / "metrics.json"), "--out", str(tmp_path / "x"))
     assert p.returncode == 2 and "--fish-model needs --engine physics" in p.stderr
+
+
+def _processes_with(text: str) -> list[int]:
+    """PIDs whose command line contains text (from /proc)."""
+    import os
+
+    pids = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    if text.encode() in f.read():
+                        pids.append(int(d))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
+def test_koi_up_leaves_no_process_behind(sig, tmp_path):
+    """Killed by any signal, koi up takes the router and every service with it (real time: the sim
+    would otherwise go on stepping a fish nobody watches)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from koi.services.up.procs import free_port
+
+    port = free_port()
+    p = subprocess.Popen([sys.executable, "-m", "koi.services.cli", "up", "--sim", "--realtime", "--episodes", "5",
+                          "--port", str(port), "--out", str(tmp_path / "o"), "--no-plots"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    marker = f"127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while len(_processes_with(marker)) < 4 and time.monotonic() < deadline:  # router, sim, guidance, policy
+        time.sleep(0.2)
+    children = [pid for pid in _processes_with(marker) if pid != p.pid]
+    assert len(children) >= 4
+    time.sleep(1.0)
+    p.send_signal(getattr(signal, sig))
+    p.wait(30)
+    deadline = time.monotonic() + 15
+    while _processes_with(marker) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = {pid: open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace")
+            for pid in _processes_with(marker)}
+    for pid in left:
+        os_kill = __import__("os").kill
+        os_kill(pid, signal.SIGKILL)
+    assert left == {}
+
+
+def test_up_refuses_bad_numbers_and_places(tmp_path, koi):
+    for args, text in ((["--port", "99999"], "--port 99999"), (["--port", "-1"], "--port -1"),
+                       (["--timeout", "0"], "--timeout 0"), (["--timeout", "-5"], "--timeout -5")):
+        p = koi("up", "--sim", *args, "--out", str(tmp_path / "x"))
+        assert p.returncode == 2 and text in p.stderr and "Traceback" not in p.stderr
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    p = koi("up", "--sim", "--out", str(ro / "sub" / "run"))
+    ro.chmod(0o700)
+    import os
+
+    if os.geteuid() != 0:  # root writes anywhere: the check then cannot be made
+        assert p.returncode == 2 and "cannot create" in p.stderr and "Traceback" not in p.stderr
+    p = koi("up", "--sim", "--out", "/proc/koi-cannot-write-here")
+    assert p.returncode == 2 and "cannot create" in p.stderr and "Traceback" not in p.stderr

@@ -112,3 +112,16 @@ def test_oversize_payload_is_rejected_unread():
 def test_encode_rejects_non_messages():
     with pytest.raises(TypeError):
         encode({"schema": 1})
+
+
+@pytest.mark.parametrize("bad", [float("inf"), float("-inf"), float("nan")])
+def test_encoder_refuses_non_finite_reals(bad):
+    """What the decoder refuses on the way in never goes out: a reset at 1e308 gives d = -inf."""
+    from koi.proto import EncodeError, Obs, Path, Pose
+
+    with pytest.raises(EncodeError, match="pose.x"):
+        encode(Pose("fish1", 1, 0.0, bad, 1.0, 0.0, "sim"))
+    with pytest.raises(EncodeError, match="obs.d"):
+        encode(Obs("fish1", 1, 0, 0.0, 0, 0.1, bad, 0.0, 0.0, 0.0, False, None, "p"))
+    with pytest.raises(EncodeError, match=r"path.control_points\[1\]\[0\]"):
+        encode(Path("fish1", "p", [[0.0, 0.0], [bad, 1.0]]))
