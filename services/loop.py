@@ -64,7 +64,7 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
     record per task (poses in it are the camera's)."""
     from koi.services.sim.camera import Camera
     from koi.services.sim.physics import PhysicsFish
-    from koi.services.sim.surrogate import wrap_angle
+    from koi.services.angles import wrap_angle
 
     n = len(tasks)
     fish = PhysicsFish(n, fish_model)

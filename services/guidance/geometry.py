@@ -23,7 +23,7 @@ from array_api_compat import array_namespace
 
 from koi.services.guidance.bezier import evaluate
 from koi.services.guidance.path import PathTable
-from koi.services.sim.surrogate import wrap_angle
+from koi.services.angles import wrap_angle
 
 R_E = 0.643
 """Radius of the look-ahead circle and of the path boundary (R_B = R_E), metres."""

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from koi.services.sim.surrogate import wrap_angle
+from koi.services.angles import wrap_angle
 
 FRAME_PERIOD = 0.04
 """Seconds between frames (25 Hz)."""

@@ -17,7 +17,8 @@ from koi.services.sim.camera import PHYSICS_DEFAULT, CameraSpec
 from koi.services.sim.fish import SurrogateFish
 from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.physics import PhysicsFish
-from koi.services.sim.surrogate import SurrogateModel, wrap_angle
+from koi.services.angles import wrap_angle
+from koi.services.sim.surrogate import SurrogateModel
 
 ENGINES = ("surrogate", "physics")
 

@@ -29,7 +29,8 @@ from koi.services.sim.engines import add_engine_flags, load_engine
 from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.fit import Fit, Run, fit
 from koi.services.sim.physics import PhysicsFish
-from koi.services.sim.surrogate import N_ACTIONS, ModelError, SurrogateModel, arc_pose, step_increments, wrap_angle
+from koi.services.angles import wrap_angle
+from koi.services.sim.surrogate import N_ACTIONS, ModelError, SurrogateModel, arc_pose, step_increments
 
 M, G_R, K_R, G_C, K_C = 7, 5, 23, 3, 59
 

@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from koi.services.sim.surrogate import SurrogateModel, arc_pose, step_increments, wrap_angle
+from koi.services.angles import wrap_angle
+from koi.services.sim.surrogate import SurrogateModel, arc_pose, step_increments
 
 
 @dataclass

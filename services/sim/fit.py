@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from koi.services.sim.surrogate import N_ACTIONS, SurrogateModel, wrap_angle
+from koi.services.angles import wrap_angle
+from koi.services.sim.surrogate import N_ACTIONS, SurrogateModel
 
 
 @dataclass

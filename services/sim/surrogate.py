@@ -175,9 +175,3 @@ def step(x, y, yaw, k, m, D, A, ramp_base: float):
     s, dyaw = step_increments(k, m, D, A, ramp_base)
     return arc_pose(x, y, yaw, s, dyaw, 1.0)
 
-
-def wrap_angle(a):
-    """Wrap radians to (-pi, pi]."""
-    xp = array_namespace(a)
-    w = xp.remainder(a + math.pi, 2.0 * math.pi) - math.pi
-    return xp.where(w == -math.pi, xp.full_like(w, math.pi), w)

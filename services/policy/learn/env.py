@@ -31,7 +31,8 @@ from koi.services.guidance.bezier import evaluate
 from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
 from koi.services.guidance.geometry import R_E
 from koi.services.guidance.task import TIME_LIMIT
-from koi.services.sim.surrogate import SurrogateModel, arc_pose, step_increments, wrap_angle
+from koi.services.angles import wrap_angle
+from koi.services.sim.surrogate import SurrogateModel, arc_pose, step_increments
 
 CURVES = ("line", "bezier", "bezier6", "bezier8", "bezier10")
 LINE = np.array([[0.0, 0.0], [30.0, 0.0]])

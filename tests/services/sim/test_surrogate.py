@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from koi.services.sim.fish import SurrogateFish
-from koi.services.sim.surrogate import ModelError, SurrogateModel, speed, step, step_increments, wrap_angle
+from koi.services.angles import wrap_angle
+from koi.services.sim.surrogate import ModelError, SurrogateModel, speed, step, step_increments
 
 # Table 1 as printed in the paper: m = 1..7 -> index 0..6, [t_a = 0, t_a = 1]
 TABLE1_D = [[0.14, 0.13], [0.15, 0.16], [0.15, 0.15], [0.15, 0.17], [0.15, 0.16], [0.14, 0.16], [0.16, 0.16]]

@@ -1,0 +1,16 @@
+"""Angle arithmetic shared by the sim, guidance and the policies (one module below them all, so
+that a pose's way through guidance never climbs into the sim). Written against an array
+namespace: numpy, torch and plain floats alike."""
+
+from __future__ import annotations
+
+import math
+
+from array_api_compat import array_namespace
+
+
+def wrap_angle(a):
+    """Wrap radians to (-pi, pi] (proto/README.md: headings and relative angles)."""
+    xp = array_namespace(a)
+    w = xp.remainder(a + math.pi, 2.0 * math.pi) - math.pi
+    return xp.where(w == -math.pi, xp.full_like(w, math.pi), w)
