@@ -1,4 +1,5 @@
-"""`koi`: one command for every service and tool. `koi <command> --help` for each."""
+"""`koi`: one command for every service and tool. `koi help` lists them, `koi help COMMAND` (or
+`koi COMMAND --help`) shows one's options; a bare `koi` prints the list and exits 2."""
 
 from __future__ import annotations
 
@@ -25,17 +26,25 @@ COMMANDS = {
 
 
 def usage() -> str:
+    width = max(len(name) for name in COMMANDS) + 2
     lines = ["usage: koi <command> [options]", "", "commands:"]
-    lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
-    lines += ["", "Run `koi <command> --help` for a command's options."]
+    lines += [f"  {name:<{width}}{help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += [f"  {'help':<{width}}this list; koi help COMMAND: that command's options",
+              "", "Run `koi <command> --help` (or `koi help <command>`) for a command's options; "
+              "`koi --version` for the version."]
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if not argv or argv[0] in ("-h", "--help"):
+    if not argv:
+        print(usage(), file=sys.stderr)
+        return 2
+    if argv[0] in ("-h", "--help") or argv == ["help"]:
         print(usage())
         return 0
+    if argv[0] == "help":
+        argv = [argv[1], "--help"]
     if argv[0] == "--version":
         import koi.services
 

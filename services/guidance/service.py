@@ -20,6 +20,7 @@ from koi.proto import Obs
 from koi.services.guidance.task import K_MAX
 from koi.services.guidance.follower import Follower
 from koi.services.runtime import Node, add_zenoh_flags
+from koi.services.helpfmt import HelpFormatter
 
 
 class GuidanceService:
@@ -98,7 +99,7 @@ class GuidanceService:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="koi guidance", description="Guidance: path + poses in, observations "
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi guidance", description="Guidance: path + poses in, observations "
                                  "[t_a, v, d, alpha, beta] with reward and termination out.")
     ap.add_argument("--h", type=float, default=0.5, help="control step h, seconds (default 0.5)")
     ap.add_argument("--k-max", type=int, default=K_MAX, help=f"time limit in steps (default {K_MAX})")

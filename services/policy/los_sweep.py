@@ -39,6 +39,7 @@ from koi.services.guidance.geometry import R_E
 from koi.services.loop import run_episode
 from koi.services.policy.los import LOSGains, LOSPolicy
 from koi.services.sim.surrogate import SurrogateModel
+from koi.services.helpfmt import HelpFormatter
 
 GRID = {"Delta": (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0), "K": (0.5, 1.0, 1.25, 1.5, 2.0, 3.0), "sigma": (0.0, 0.2)}
 SWEEP_SEED = 1000
@@ -65,7 +66,7 @@ def sweep(model: SurrogateModel, n_curves: int = 4, seed: int = SWEEP_SEED, grid
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m koi.services.policy.los_sweep", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="python -m koi.services.policy.los_sweep", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", help="surrogate table (default: the paper's Table 1)")
     ap.add_argument("--curves", type=int, default=4, help="curves of each degree (6, 8, 10)")
     ap.add_argument("--seed", type=int, default=SWEEP_SEED)

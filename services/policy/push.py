@@ -19,6 +19,7 @@ from koi.proto import Keys, PolicyUpdate, encode
 from koi.services.policy.learned import PolicyLoadError, load_policy_bytes
 from koi.services.runtime import add_zenoh_flags, open_session
 from koi.services.runtime.bus import declare_publisher, wait_matched
+from koi.services.helpfmt import HelpFormatter
 
 
 def policy_update(path: Path, name: str) -> PolicyUpdate:
@@ -52,11 +53,16 @@ def push(args, path: str | Path, name: str) -> PolicyUpdate:
     return msg
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi policy push", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi policy push", description=__doc__.split("\n\n")[0])
     ap.add_argument("path", metavar="PATH", help="policy.pt or policy.onnx")
     ap.add_argument("--name", default="fish1", help="policy name (default fish1)")
     add_zenoh_flags(ap, fish=False)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
     try:
         push(args, args.path, args.name)

@@ -26,6 +26,7 @@ from koi.services.policy.learned import PolicyLoadError, load_policy_bytes, load
 from koi.services.policy.los import LOSGains, LOSPolicy
 from koi.services.runtime import Node, add_zenoh_flags
 from koi.services.sim.surrogate import ModelError, SurrogateModel
+from koi.services.helpfmt import HelpFormatter
 
 POLICIES = ("los",)
 
@@ -88,7 +89,7 @@ class PolicyService:
 
 def parser() -> argparse.ArgumentParser:
     g = LOSGains()
-    ap = argparse.ArgumentParser(prog="koi policy", description="The policy service: obs in, action out. "
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi policy", description="The policy service: obs in, action out. "
                                  "`koi policy push PATH` sends a policy to running services.")
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--policy", choices=POLICIES, default="los", help="classical policy to serve (default: los)")

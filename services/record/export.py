@@ -21,6 +21,7 @@ from mcap.writer import Writer
 
 from koi.services.record.mcapfile import Recording, RecordingError
 from koi.proto.schemas import schema_bytes
+from koi.services.helpfmt import HelpFormatter
 
 
 def to_json_value(v):
@@ -99,11 +100,17 @@ def export_csv(rec: Recording, out: Path) -> dict[str, int]:
     return counts
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi export", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi export", description=__doc__.split("\n\n")[0])
     ap.add_argument("file", metavar="FILE", help="recording (.mcap)")
-    ap.add_argument("--format", choices=("foxglove", "csv"), required=True)
+    ap.add_argument("--format", choices=("foxglove", "csv"), required=True,
+                    help="foxglove: an MCAP of JSON messages and Foxglove's schemas; csv: one CSV file per key")
     ap.add_argument("-o", "--out", required=True, metavar="OUT", help="OUT.mcap (foxglove) or a folder (csv)")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     a = ap.parse_args(argv)
     try:
         rec = Recording(a.file)

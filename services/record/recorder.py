@@ -31,6 +31,7 @@ import koi.services
 from koi.services.record.mcapfile import SESSION_METADATA, McapSink, stamp_and_seq
 from koi.services.runtime import Node, add_zenoh_flags, query_info
 from koi.services.runtime.version import git_revision
+from koi.services.helpfmt import HelpFormatter
 
 
 SERVICES_EVERY = 5.0
@@ -165,7 +166,7 @@ class Recorder:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="koi record", description="Record the bus to MCAP (see services/record/mcapfile.py).")
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi record", description="Record the bus to MCAP (see services/record/mcapfile.py).")
     ap.add_argument("--keys", metavar="KEY_EXPR", help="what to record (default: <prefix>/**)")
     ap.add_argument("--out", metavar="FILE.mcap", help="output file (default: koi-<time>.mcap)")
     ap.add_argument("--attach", action="append", default=[], metavar="FILE", help="attach a file (repeatable)")

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from koi.proto import Keys
 from koi.services.record.mcapfile import McapSink, Recording, RecordingError
+from koi.services.helpfmt import HelpFormatter
 
 
 def recover(src: Path, dst: Path) -> tuple[int, Recording]:
@@ -33,10 +34,15 @@ def recover(src: Path, dst: Path) -> tuple[int, Recording]:
     return n, rec
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi recover", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi recover", description=__doc__.split("\n\n")[0])
     ap.add_argument("file", metavar="FILE", help="the recording to recover")
     ap.add_argument("--out", metavar="FILE", help="write here instead of replacing FILE")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     a = ap.parse_args(argv)
     src = Path(a.file)
     try:

@@ -27,6 +27,7 @@ import zenoh
 from koi.services.record.mcapfile import Recording, RecordingError
 from koi.services.runtime import add_zenoh_flags, open_session
 from koi.services.runtime.bus import declare_publisher, wait_matched
+from koi.services.helpfmt import HelpFormatter
 
 
 class Pause:
@@ -116,8 +117,8 @@ def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool
     return {"messages": n, "wall_s": time.perf_counter() - t_begin, "lateness": lateness}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi replay", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi replay", description=__doc__.split("\n\n")[0])
     ap.add_argument("file", metavar="FILE", help="recording (.mcap)")
     ap.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
     ap.add_argument("--loop", action="store_true", help="start again at the end")
@@ -135,6 +136,11 @@ def main(argv=None) -> int:
         if action.dest == "prefix":
             action.metavar = "NEW"
             action.help = "publish under this prefix instead of the recorded one (default: the recorded prefix)"
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     a = ap.parse_args(argv)
     if a.rate <= 0:
         ap.error("--rate must be positive")

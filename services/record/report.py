@@ -23,6 +23,7 @@ import numpy as np
 from koi.proto import DecodeError
 from koi.services.guidance import metrics
 from koi.services.record.mcapfile import Recording, RecordingError
+from koi.services.helpfmt import HelpFormatter
 
 
 def runs_of(rec: Recording) -> tuple[list[dict], int]:
@@ -162,10 +163,15 @@ def write_report(rec: Recording, out: Path) -> dict:
     return doc
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi report", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi report", description=__doc__.split("\n\n")[0])
     ap.add_argument("file", metavar="FILE", help="recording (.mcap)")
     ap.add_argument("--out", metavar="DIR", help="output folder (default: FILE without .mcap, plus _report)")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     a = ap.parse_args(argv)
     try:
         rec = Recording(a.file)

@@ -8,12 +8,13 @@ import argparse
 
 from koi.services.runtime import Node, add_zenoh_flags
 from koi.services.runtime.flags import config_file
+from koi.services.helpfmt import HelpFormatter
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="koi router", description=f"Run a Zenoh router (zenoh-python in router mode), "
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi router", description=f"Run a Zenoh router (zenoh-python in router mode), "
                                  f"listening on {DEFAULT_LISTEN} by default.")
     add_zenoh_flags(ap, fish=False, mode="router")
     return ap

@@ -31,6 +31,7 @@ from koi.services.sim.fit import Fit, Run, fit
 from koi.services.sim.physics import PhysicsFish
 from koi.services.angles import wrap_angle
 from koi.services.sim.surrogate import N_ACTIONS, ModelError, SurrogateModel, arc_pose, step_increments
+from koi.services.helpfmt import HelpFormatter
 
 M, G_R, K_R, G_C, K_C = 7, 5, 23, 3, 59
 
@@ -144,13 +145,18 @@ def speed_plot(runs: list[Run], f: Fit, out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi experiment", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi experiment", description=__doc__.split("\n\n")[0])
     add_engine_flags(ap, camera=False)
     ap.add_argument("--from", dest="from_file", metavar="FILE.mcap", help="fit to a recorded session instead of running")
     ap.add_argument("--fish", help="with --from: only this fish")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random inputs (default 0)")
     ap.add_argument("--out", metavar="DIR", help="output folder (default runs/experiment-<time>)")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     a = ap.parse_args(argv)
     paper = SurrogateModel.default()
     try:

@@ -33,6 +33,7 @@ from koi.services.sim.camera import FRAME_PERIOD, SOURCE, Camera
 from koi.services.sim.engines import add_engine_flags, camera_spec, load_engine, make_fish
 from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.surrogate import ModelError, SurrogateModel
+from koi.services.helpfmt import HelpFormatter
 
 IDLE_M = 3
 """Action in force before a run's first action: u = 0."""
@@ -123,7 +124,7 @@ class SimService:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="koi sim", description="The simulated fish (surrogate of Table 1, or the "
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi sim", description="The simulated fish (surrogate of Table 1, or the "
                                  "physics fish seen by a simulated camera): subscribes reset and action, publishes pose.")
     ap.add_argument("--lockstep", action="store_true",
                     help="step on each action instead of every h seconds of wall time")

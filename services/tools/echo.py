@@ -12,6 +12,7 @@ import time
 
 from koi.proto import DecodeError, Keys, decode, decode_any
 from koi.services.runtime import add_zenoh_flags, open_session
+from koi.services.helpfmt import HelpFormatter
 
 
 def render(keys: Keys, key: str, payload: bytes) -> dict:
@@ -26,12 +27,17 @@ def render(keys: Keys, key: str, payload: bytes) -> dict:
         return {"key": key, "error": str(exc)}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi echo", description="Print decoded messages on KEY_EXPR as JSON lines.")
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi echo", description="Print decoded messages on KEY_EXPR as JSON lines.")
     ap.add_argument("key_expr", metavar="KEY_EXPR", help="key expression, e.g. koi/fish1/pose or koi/**")
     ap.add_argument("--count", type=int, default=0, help="exit after this many messages (default: run until ^C)")
     ap.add_argument("--timeout", type=float, default=0.0, help="exit after this many seconds (default: never)")
     add_zenoh_flags(ap, fish=False)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
     keys = Keys(args.prefix)
     session = open_session(args)

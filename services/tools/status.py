@@ -8,6 +8,7 @@ import sys
 
 from koi.proto import Keys
 from koi.services.runtime import add_zenoh_flags, open_session, query_info
+from koi.services.helpfmt import HelpFormatter
 
 
 def collect(session, keys, timeout: float = 2.0) -> list[dict]:
@@ -30,11 +31,16 @@ def collect(session, keys, timeout: float = 2.0) -> list[dict]:
     return rows
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi status", description="List the Koi services alive on the bus.")
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi status", description="List the Koi services alive on the bus.")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     ap.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies (default 2)")
     add_zenoh_flags(ap, fish=False)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
     session = open_session(args)
     try:

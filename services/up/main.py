@@ -35,12 +35,13 @@ from koi.services.up.plots import plot_episode
 from koi.services.sim.engines import ENGINES, fish_model_for
 from koi.services.sim.fishmodel import FishModelError
 from koi.services.up.procs import UpError
+from koi.services.helpfmt import HelpFormatter
 
 SERVICES = ("sim", "guidance", "policy")
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="koi up", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi up", description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim", action="store_true", help="everything in simulation (the surrogate fish, or --engine physics)")
     ap.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
     ap.add_argument("--curve", choices=CURVE_KINDS, default="paper",

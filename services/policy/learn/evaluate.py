@@ -32,6 +32,7 @@ from koi.services.policy.los import LOSPolicy
 from koi.services.sim.fishmodel import FishModelError
 from koi.services.sim.engines import add_engine_flags, camera_spec, load_engine
 from koi.services.sim.surrogate import ModelError, SurrogateModel
+from koi.services.helpfmt import HelpFormatter
 
 DEGREES = (6, 10, 8)
 """The paper's curves P1, P2, P3."""
@@ -128,8 +129,8 @@ def plot(result: dict, names: list[str], out_dir: Path) -> None:
         plt.close(fig)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="koi eval", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi eval", description=__doc__.split("\n\n")[0])
     ap.add_argument("policy", metavar="POLICY", help="policy.pt, policy.onnx, or los")
     ap.add_argument("--repeats", type=int, default=5, help="runs per curve (default 5)")
     ap.add_argument("--curves", type=int, default=1, help="curves of each degree (default 1)")
@@ -137,6 +138,11 @@ def main(argv=None) -> int:
     add_engine_flags(ap)
     ap.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
     ap.add_argument("--out", metavar="DIR", help="folder for eval.json and the PNGs (default runs/eval-<time>)")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     a = ap.parse_args(argv)
     if a.repeats < 1 or a.curves < 1:
         ap.error("--repeats and --curves must be at least 1")

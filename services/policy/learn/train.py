@@ -45,6 +45,7 @@ from koi.services.policy.learn.nets import (CheckpointError, PolicyNet, ValueNet
 from koi.services.policy.learn.stoprule import StopRule
 from koi.services.runtime.flags import add_zenoh_flags
 from koi.services.sim.surrogate import ModelError, SurrogateModel
+from koi.services.helpfmt import HelpFormatter
 
 DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue
     "a2c": {"envs": 256, "lr": 1e-2, "rollout": 2, "entropy": 0.01},
@@ -76,7 +77,7 @@ TAGS = {"entropy": "policy/entropy", "kl": "policy/kl", "learning_rate": "train/
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="koi train", description="Train a path-following policy on the surrogate "
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi train", description="Train a path-following policy on the surrogate "
                                  "(the paper's protocol by default).")
     ap.add_argument("--algo", choices=("a2c", "ppo"), default="a2c", help="a2c: the paper's actor-critic; "
                     "ppo: rsl-rl-lib's PPO (default a2c)")
