@@ -18,6 +18,7 @@ COMMANDS = {
     "record": ("koi.services.record.recorder", "record the bus to MCAP"),
     "recover": ("koi.services.record.recover", "rewrite a crashed recording with a full summary and index"),
     "replay": ("koi.services.record.replay", "publish a recording back onto the bus"),
+    "info": ("koi.services.record.info", "what a recording holds: duration, messages per key, runs, services"),
     "report": ("koi.services.record.report", "metrics, plots and an HTML page from a recording"),
     "export": ("koi.services.record.export", "a recording as Foxglove-readable JSON MCAP, or CSV"),
     "status": ("koi.services.tools.status", "list the services alive on the bus"),

@@ -19,7 +19,7 @@ from pathlib import Path
 import msgpack
 from mcap.writer import Writer
 
-from koi.services.record.mcapfile import Recording, RecordingError
+from koi.services.record.mcapfile import Recording, RecordingError, open_recording
 from koi.proto.schemas import schema_bytes
 from koi.services.helpfmt import HelpFormatter
 
@@ -112,8 +112,8 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     ap = parser()
     a = ap.parse_args(argv)
+    rec = open_recording(a.file, "export")
     try:
-        rec = Recording(a.file)
         if a.format == "foxglove":
             n = export_foxglove(rec, Path(a.out))
             print(f"wrote {n} JSON messages to {a.out}")

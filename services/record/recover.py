@@ -1,7 +1,13 @@
 """`koi recover FILE`: rewrite a recording cut short (a recorder killed with SIGKILL, a full disk)
 with everything that is still readable, and a full summary and index.
 
-Writes FILE in place (through a temporary file and an atomic rename) unless `--out` is given."""
+Writes FILE in place (through a temporary file and an atomic rename) unless `--out` is given.
+
+It does what `mcap recover` (the MCAP command-line tool) does for any MCAP file, without needing that
+Go binary, and adds what Koi's tools need: every channel is written again with Koi's JSON Schema
+and `koi.type` for its key (so a foreign recorder's file, or one typed only by its keys, becomes a
+typed Koi recording), the last `koi.session` metadata and the attachments are kept, and the copy
+stops at the first corrupt record instead of skipping on past it."""
 
 from __future__ import annotations
 
@@ -18,9 +24,8 @@ from koi.services.helpfmt import HelpFormatter
 def recover(src: Path, dst: Path) -> tuple[int, Recording]:
     """Copy every readable message, metadata record and attachment of src into a complete dst."""
     rec = Recording(src)
-    prefix = rec.session().get("prefix") or "koi"
     tmp = dst.with_name(dst.name + ".tmp")
-    sink = McapSink(tmp, Keys(prefix))
+    sink = McapSink(tmp, Keys(rec.prefix))
     n = 0
     for m in rec.messages():
         sink.add(m.topic, m.payload, int(m.log_time * 1e9), int(m.publish_time * 1e9), m.sequence)
@@ -35,7 +40,7 @@ def recover(src: Path, dst: Path) -> tuple[int, Recording]:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi recover", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi recover", description=__doc__)
     ap.add_argument("file", metavar="FILE", help="the recording to recover")
     ap.add_argument("--out", metavar="FILE", help="write here instead of replacing FILE")
     return ap
@@ -49,6 +54,9 @@ def main(argv=None) -> int:
         n, rec = recover(src, Path(a.out) if a.out else src)
     except RecordingError as exc:
         print(f"koi recover: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"koi recover: error: cannot write {exc.filename or a.out or src} ({exc.strerror})", file=sys.stderr)
         return 2
     state = f"truncated ({rec.problem})" if rec.truncated else "complete"
     print(f"{src}: {state}; wrote {n} messages, {len(rec.metadata_records)} metadata, "

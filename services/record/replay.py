@@ -24,7 +24,7 @@ from pathlib import Path
 
 import zenoh
 
-from koi.services.record.mcapfile import Recording, RecordingError
+from koi.services.record.mcapfile import Recording, open_recording
 from koi.services.runtime import add_zenoh_flags, open_session
 from koi.services.runtime.bus import declare_publisher, wait_matched
 from koi.services.helpfmt import HelpFormatter
@@ -144,13 +144,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.rate <= 0:
         ap.error("--rate must be positive")
-    try:
-        rec = Recording(a.file)
-    except RecordingError as exc:
-        print(f"koi replay: error: {exc}", file=sys.stderr)
-        return 2
-    if rec.truncated:
-        print(f"koi replay: warning: {a.file} is truncated ({rec.problem}); replaying what is readable", file=sys.stderr)
+    rec = open_recording(a.file, "replay")
     session = open_session(a)
     pause = Pause()
     try:

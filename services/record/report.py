@@ -22,7 +22,7 @@ import numpy as np
 
 from koi.proto import DecodeError
 from koi.services.guidance import metrics
-from koi.services.record.mcapfile import Recording, RecordingError
+from koi.services.record.mcapfile import Recording, open_recording
 from koi.services.helpfmt import HelpFormatter
 
 
@@ -173,11 +173,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     ap = parser()
     a = ap.parse_args(argv)
-    try:
-        rec = Recording(a.file)
-    except RecordingError as exc:
-        print(f"koi report: error: {exc}", file=sys.stderr)
-        return 2
+    rec = open_recording(a.file, "report")
     out = Path(a.out) if a.out else Path(a.file).with_name(Path(a.file).stem + "_report")
     doc = write_report(rec, out)
     for r in doc["runs"]:

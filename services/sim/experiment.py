@@ -72,12 +72,12 @@ def protocol(run_batch, seed: int = 0) -> list[Run]:
     return runs
 
 
-def runs_from_recording(path: str, fish: str | None = None) -> list[Run]:
-    """Runs from rest in a recording: the poses that start steps (k = 0, 1, ...) and the actions
-    decided on them, per (fish, run), up to the first missing step."""
+def runs_from_recording(path, fish: str | None = None) -> list[Run]:
+    """Runs from rest in a recording (a path or an open Recording): the poses that start steps
+    (k = 0, 1, ...) and the actions decided on them, per (fish, run), up to the first missing step."""
     from koi.services.record.mcapfile import Recording
 
-    rec = Recording(path)
+    rec = path if isinstance(path, Recording) else Recording(path)
     poses: dict = {}
     actions: dict = {}
     for m in rec.messages(["**/pose", "**/action"]):
@@ -164,12 +164,9 @@ def main(argv=None) -> int:
     except (ModelError, FishModelError) as exc:
         ap.exit(2, f"koi experiment: error: {exc}\n")
     if a.from_file:
-        from koi.services.record.mcapfile import RecordingError
+        from koi.services.record.mcapfile import open_recording
 
-        try:
-            runs = runs_from_recording(a.from_file, a.fish)
-        except RecordingError as exc:
-            ap.exit(2, f"koi experiment: error: {exc}\n")
+        runs = runs_from_recording(open_recording(a.from_file, "experiment"), a.fish)
         source = f"fitted to the recording {Path(a.from_file).name}"
     elif a.engine == "physics":
         runs = protocol(lambda acts: physics_runs(fish_model, model.X, acts), a.seed)
