@@ -167,7 +167,7 @@ def prefix_of_key(key: str) -> str | None:
     return None
 
 
-def _topic_filter(keys):
+def topic_filter(keys):
     """A predicate on topics: does the topic intersect the key expression (or any of a list)?"""
     import zenoh
 
@@ -325,11 +325,15 @@ class Recording:
                 return self._types.get(cid)
         return type_of_key(topic)
 
-    def messages(self, keys=None, start: float | None = None, end: float | None = None) -> Iterator[RecordedMessage]:
+    def messages(self, keys=None, start: float | None = None, end: float | None = None,
+                 topics=None) -> Iterator[RecordedMessage]:
         """Messages in receive order (log time), optionally those whose topic intersects the key
-        expression `keys` (a string, or a list: any of them) and whose log time lies in
-        [start, end] (Unix seconds)."""
-        match = _topic_filter(keys) if keys else None
+        expression `keys` (a string, or a list: any of them), or is one of `topics` (exact
+        channel topics), and whose log time lies in [start, end] (Unix seconds)."""
+        match = topic_filter(keys) if keys else None
+        if topics is not None:
+            chosen, by_key = set(topics), match
+            match = (lambda t: t in chosen and (by_key is None or by_key(t)))
         if self.indexed:
             yield from self._indexed_messages(match, start, end)
             return

@@ -272,3 +272,50 @@ def test_a_restarted_recorder_keeps_the_previous_recording_whole(bus, tmp_path):
         assert rec.has_footer and not rec.truncated
         poses = [m.decode() for m in rec.messages(["**/pose"])]
         assert [p.seq for p in poses] == list(range(1, 21)) and {p.x for p in poses} == {run}
+
+
+def test_replay_excludes_and_steps_from_a_paused_start(bus, tmp_path):
+    """--exclude drops a channel; --start-paused publishes nothing until told; SIGUSR2 publishes one
+    message at a time; SIGUSR1 resumes."""
+    import subprocess
+    import sys
+
+    sink = McapSink(tmp_path / "two.mcap", KEYS)
+    t0 = 1_700_000_000.0
+    for i in range(30):
+        p = Pose("fish1", i + 1, t0 + 0.02 * i, 1.0, 1.0, 0.0, "sim")
+        sink.add("koi/fish1/pose", encode(p), int(p.stamp * 1e9), int(p.stamp * 1e9), i + 1)
+        sink.add("koi/fish2/pose", encode(Pose("fish2", i + 1, p.stamp, 2.0, 1.0, 0.0, "sim")), int(p.stamp * 1e9) + 1,
+                 int(p.stamp * 1e9), i + 1)
+    sink.close()
+    s = bus.client()
+    got = []
+    sub = s.declare_subscriber("koi/*/pose", lambda smp: got.append(decode("pose", smp.payload.to_bytes())))
+    proc = subprocess.Popen([sys.executable, "-m", "koi.services.cli", "replay", str(tmp_path / "two.mcap"),
+                             "--connect", bus.endpoint, "--start-paused", "--exclude", "koi/fish2/**"],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    time.sleep(2.0)
+    assert got == []  # paused from the start
+    for _ in range(3):
+        proc.send_signal(signal.SIGUSR2)
+        time.sleep(0.4)
+    assert [p.seq for p in got] == [1, 2, 3]
+    proc.send_signal(signal.SIGUSR1)
+    assert proc.wait(20) == 0
+    time.sleep(0.3)
+    sub.undeclare()
+    assert [p.seq for p in got] == list(range(1, 31)) and {p.fish for p in got} == {"fish1"}
+    assert "step: koi/fish1/pose" in proc.stderr.read().decode()
+
+
+def test_replay_loop_memory_is_bounded(bus, tmp_path, monkeypatch):
+    """A looping replay keeps at most LATENESS_KEPT lateness figures, however long it runs."""
+    from koi.services.record import replay as replay_mod
+
+    monkeypatch.setattr(replay_mod, "LATENESS_KEPT", 50)
+    rec = synthetic(tmp_path / "syn.mcap", 40, 0.0005)
+    player = bus.client()
+    stop = threading.Event()
+    threading.Timer(3.0, stop.set).start()
+    out = replay_mod.replay(player, rec, rate=1.0, loop=True, stop=stop, settle=0.1)
+    assert out["messages"] > 200 and len(out["lateness"]) == 50
