@@ -29,6 +29,7 @@ def test_wheel_installs_only_koi(tmp_path):
     assert "koi/proto/README.md" in names
     assert "koi/services/sim/surrogate.json" in names
     assert "koi/services/sim/physics_fish.json" in names
+    assert "koi/services/record/foxglove_schemas/PoseInFrame.json" in names
     entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "koi = koi.services.cli:main" in entry
 

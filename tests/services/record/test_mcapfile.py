@@ -137,12 +137,14 @@ def test_foxglove_export_validates_against_proto_schemas(tmp_path):
     write_file(f, n_poses=5)
     fox = tmp_path / "fox.mcap"
     n = export_foxglove(Recording(f), fox)
-    assert n == 6 + 5
+    assert n == (6 + 5) + 2 + 6 + 1  # Koi's messages, tf and the tank, a PoseInFrame per pose, the path's scene
     seen = set()
     with open(fox, "rb") as fh:
         reader = make_reader(fh)
         for sch, ch, msg in reader.iter_messages():
             assert ch.message_encoding == "json" and sch.encoding == "jsonschema"
+            if sch.name.startswith("foxglove."):
+                continue  # tested against Foxglove's schemas below
             kind = sch.name.split(".", 1)[1]
             body = json.loads(msg.data)
             jsonschema.validate(body, schema(kind, json_form=True))  # the definitions in proto/, not the data
@@ -151,6 +153,52 @@ def test_foxglove_export_validates_against_proto_schemas(tmp_path):
     bad = {"schema": 1, "fish": "f", "run": "x", "k": 0, "stamp": 0, "m": 9, "u": 0.0, "policy": "p"}
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, schema("action", json_form=True))
+
+
+def test_foxglove_well_known_types_validate_against_foxglove_schemas(tmp_path):
+    """The fish as a PoseInFrame in the tank frame, the tank and path as scene lines, time as
+    {sec, nsec}: each message valid under Foxglove's published JSON Schemas (a verbatim copy whose
+    digests are checked), and a layout file beside the export."""
+    import hashlib
+    import math
+    from importlib import resources
+
+    d = resources.files("koi.services.record").joinpath("foxglove_schemas")
+    for line in d.joinpath("SHA256SUMS").read_text().splitlines():
+        digest, name = line.split()
+        assert hashlib.sha256(d.joinpath(name).read_bytes()).hexdigest() == digest, name
+    f = tmp_path / "a.mcap"
+    write_file(f, n_poses=5)
+    fox = tmp_path / "fox.mcap"
+    export_foxglove(Recording(f), fox)
+    by_topic: dict = {}
+    with open(fox, "rb") as fh:
+        for sch, ch, msg in make_reader(fh).iter_messages():
+            if sch is not None and sch.name.startswith("foxglove."):
+                body = json.loads(msg.data)
+                jsonschema.validate(body, json.loads(sch.data))
+                assert sch.data == d.joinpath(sch.name.split(".")[1] + ".json").read_bytes()
+                by_topic.setdefault(ch.topic, []).append(body)
+    assert set(by_topic) == {"foxglove/tf", "foxglove/scene", "foxglove/fish1/pose"}
+    poses = by_topic["foxglove/fish1/pose"]
+    assert len(poses) == 6 and all(p["frame_id"] == "tank" for p in poses)
+    first = poses[0]
+    assert first["timestamp"] == {"sec": int(T0), "nsec": 0} and first["pose"]["position"] == {"x": 0.3, "y": 0.9, "z": 0.0}
+    q = first["pose"]["orientation"]
+    assert math.isclose(q["w"] ** 2 + q["z"] ** 2, 1.0)
+    tank, path = by_topic["foxglove/scene"]
+    assert tank["entities"][0]["id"] == "tank" and tank["entities"][0]["lines"][0]["type"] == 1
+    outline = [(p["x"], p["y"]) for p in tank["entities"][0]["lines"][0]["points"]]
+    assert outline == [(0, 0), (3.0, 0), (3.0, 2.0), (0, 2.0)]
+    strip = path["entities"][0]["lines"][0]
+    assert strip["type"] == 0 and strip["points"][0] == {"x": 0.3, "y": 1.0, "z": 0.0}
+    assert strip["points"][-1] == {"x": 2.7, "y": 1.0, "z": 0.0}
+    layout = json.loads((tmp_path / "fox.layout.json").read_text())
+    assert layout["configById"]["3D!koi"]["followTf"] == "tank"
+    assert "foxglove/fish1/pose" in layout["configById"]["3D!koi"]["topics"]
+    for bad in ({**first, "timestamp": {"sec": 1.5, "nsec": 0}}, {**first, "frame_id": 3}):
+        with pytest.raises(jsonschema.ValidationError):  # the schemas are strict enough to fail
+            jsonschema.validate(bad, json.loads(d.joinpath("PoseInFrame.json").read_bytes()))
 
 
 def test_csv_export(tmp_path):
