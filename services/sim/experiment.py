@@ -126,7 +126,7 @@ def speed_plot(runs: list[Run], f: Fit, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     rand = [r for r in runs if r.kind == "random"] or runs
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    fig, ax = plt.subplots(figsize=(9, 4), dpi=100)
     curves = []
     for i, r in enumerate(rand):
         v = np.hypot(*np.diff(np.asarray(r.poses)[:, :2], axis=0).T) / f.model.h
@@ -139,7 +139,8 @@ def speed_plot(runs: list[Run], f: Fit, out: Path) -> None:
             label=f"eq. 5: V_max {f.model.V_max:.3f} m/s, b {f.model.ramp_base:.3f}")
     ax.set_xlabel("step k")
     ax.set_ylabel("speed |p(k) - p(k-1)| / h (m/s)")
-    ax.legend(fontsize=8)
+    ax.set_title("speed ramp of the random-input runs and the fitted eq. 5")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)

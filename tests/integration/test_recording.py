@@ -166,6 +166,12 @@ def test_up_record_and_report(tmp_path, koi):
     metrics = json.loads((tmp_path / "up" / "metrics.json").read_text())["episodes"]
     for r, e in zip(doc["runs"], metrics):
         assert (r["e_bar"], r["e_max"], r["k_o"], r["reason"]) == (e["e_bar"], e["e_max"], e["k_o"], e["reason"])
+    # a styled page with the date, the duration and an overall summary
+    import re
+
+    assert "<style>" in page and re.search(r"Recorded \d{4}-\d\d-\d\d \d\d:\d\d:\d\d UTC, [\d.]+ s long", page)
+    assert doc["summary"]["runs"] == 2 and doc["summary"]["e_bar"] == pytest.approx(
+        sum(e["e_bar"] for e in metrics) / 2) and "mean e_bar" in page and doc["duration_s"] > 0
     p = koi("report", str(tmp_path / "nope.mcap"))
     assert p.returncode == 2 and "cannot read" in p.stderr
 

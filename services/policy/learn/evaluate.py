@@ -80,8 +80,9 @@ def evaluate(policies: dict, model: SurrogateModel, curves, fish_model=None, cam
 
 
 def table(result: dict, names: list[str]) -> str:
-    head = f"{'curve':<7} {'deg':>3}  " + "  ".join(f"{n + ': e_bar/e_max/k_o':<30} {'done':>5}" for n in names)
-    lines = [head]
+    head = f"{'curve':<7} {'deg':>3}  " + "  ".join(f"{n + ': e_bar / e_max (m) / k_o':<30} {'done':>5}" for n in names)
+    lines = ["e_bar, e_max: mean and largest distance to the path, m; k_o: steps outside R* = 0.1 m; done: share "
+             "of the runs that reached the end", head]
     for r in result["curves"]:
         cells = []
         for n in names:
@@ -103,27 +104,21 @@ def plot(result: dict, names: list[str], out_dir: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from koi.services.guidance.bezier import evaluate as bezier
-    from koi.services.guidance.curves import TANK
+    from koi.services.up.plots import draw_tank
 
-    colors = ["tab:red", "tab:green", "tab:purple"]
+    colors = ["tab:red", "tab:green", "tab:purple", "tab:orange"]
     for r in result["curves"]:
-        P = np.asarray(r["control_points"])
-        (B,) = bezier(P, np.linspace(0, 1, 400))
-        fig, ax = plt.subplots(figsize=(7.5, 5.2), dpi=100)
-        ax.add_patch(plt.Rectangle((0, 0), *TANK, fill=False, lw=2, color="0.3"))
-        ax.plot(B[:, 0], B[:, 1], "--", color="tab:blue", lw=1.5, label=f"desired {r['label']} (degree {r['degree']})")
+        fig, ax = plt.subplots(figsize=(9.5, 5.0), dpi=100)
+        tracks, starts = [], []
         for c, n in zip(colors, names):
             for i, run in enumerate(r[n]["runs"]):
                 t = np.asarray(run["track"])
-                ax.plot(t[:, 0], t[:, 1], "-", color=c, lw=1, alpha=0.7,
-                        label=f"{n}: e_bar {r[n]['e_bar']:.3f} m" if i == 0 else None)
-        ax.set_xlim(-0.1, TANK[0] + 0.1)
-        ax.set_ylim(-0.1, TANK[1] + 0.1)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.legend(loc="upper right", fontsize=7)
+                tracks.append((t[:, 0], t[:, 1], f"{n}: e_bar {r[n]['e_bar']:.3f} m" if i == 0 else None, c))
+                if c == colors[0]:  # the starts are the same for every policy
+                    st = run["start"]
+                    starts.append((st["x"], st["y"], st["yaw"]))
+        draw_tank(ax, r["control_points"], tracks, starts, path_label=f"desired {r['label']} (degree {r['degree']})")
+        ax.set_title(f"curve {r['label']} (degree {r['degree']}): {len(r[names[0]]['runs'])} runs per policy")
         fig.tight_layout()
         fig.savefig(out_dir / f"{r['label']}.png")
         plt.close(fig)
