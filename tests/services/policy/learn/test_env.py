@@ -160,3 +160,14 @@ def test_episode_reward_is_the_mean_of_the_step_rewards():
             checked += 1
         assert torch.all(torch.isnan(info["episode_reward"][~done]))
     assert checked >= 8
+
+
+def test_the_module_qualified_id_registers_itself():
+    """gymnasium.make("koi.services.policy.learn:koi/PathFollowing-v0") works without importing Koi first."""
+    import subprocess
+    import sys
+
+    code = ("import gymnasium as gym; e = gym.make('koi.services.policy.learn:koi/PathFollowing-v0'); "
+            "o, _ = e.reset(seed=0); print(o.shape)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "(5,)", out.stderr
