@@ -33,9 +33,10 @@ class StepResult:
 class Follower:
     """Guidance state of one fish: the path table, the run, the last step pose and progress."""
 
-    def __init__(self, control_points, h: float = 0.5, k_max: int = K_MAX, end_counts: bool = True):
+    def __init__(self, control_points, h: float = 0.5, k_max: int = K_MAX, end_counts: bool = True,
+                 table: path_mod.PathTable | None = None):
         self.control_points = np.asarray(control_points, dtype=np.float64)
-        self.table = path_mod.build([self.control_points])
+        self.table = table if table is not None else path_mod.build([self.control_points])
         self.h, self.k_max, self.end_counts = h, k_max, end_counts
         self.run: int | None = None
         self._last: tuple[int, float, float, int] | None = None  # k, x, y, progress index

@@ -9,6 +9,13 @@ k = 0 on the next pose, and every h seconds after it the latest pose becomes obs
 A pose of a run that has already ended (until a pose 0 starts that run number again), a k
 already observed, or a pose that arrives before any path, is ignored and counted
 (`ignored.pose`, `nopath.pose`).
+
+Paths from the bus are bounded (`buspath`: at most 32 control points inside the tank with 0.5 m to
+spare, at most 20 m long), so a refused path costs microseconds (`dropped.path`). A path that
+arrives while a run is in progress (from its reset, or its pose 0, to guidance's `done` obs) is
+refused and counted `ignored.path`, so a stray path cannot replace the live one mid-run; a run
+whose poses stopped coming for RUN_STALE_S seconds no longer holds the path. Info
+`state.path_id` changes only when a path is accepted.
 """
 
 from __future__ import annotations
@@ -17,10 +24,15 @@ import argparse
 import time
 
 from koi.proto import Obs
-from koi.services.guidance.task import K_MAX
+from koi.services.guidance import buspath
 from koi.services.guidance.follower import Follower
+from koi.services.guidance.task import K_MAX
 from koi.services.runtime import Node, add_zenoh_flags
 from koi.services.helpfmt import HelpFormatter
+
+
+RUN_STALE_S = 5.0
+"""A run without a pose for this long no longer blocks a new path (its fish was taken out, say)."""
 
 
 class GuidanceService:
@@ -31,6 +43,8 @@ class GuidanceService:
         self.ended: set[int] = set()
         self.last: tuple[int, int] | None = None  # (run, k) of the last observation
         self.seq = 0
+        self.in_run: int | None = None  # the run in progress: from its reset or pose 0 to its done obs
+        self.run_active_at = 0.0  # time.monotonic() of the last sign of life of that run
         node.subscribe("path", self.on_path)
         node.subscribe("pose", self.on_pose)
         self.step_clock = step_clock
@@ -38,20 +52,27 @@ class GuidanceService:
         self.clock_t0 = 0.0
         self.clock_k = -1
         self.latest_pose = None
+        node.subscribe("reset", self.on_reset)
         if step_clock:
-            node.subscribe("reset", self.on_reset)
             node.every(0.01, self.on_tick)
 
     def state(self) -> dict:
         return {"path_id": self.path_id, "run": self.last[0] if self.last else None,
                 "k": self.last[1] if self.last else None}
 
+    def run_in_progress(self) -> bool:
+        return self.in_run is not None and time.monotonic() - self.run_active_at < RUN_STALE_S
+
     def on_path(self, msg, _key) -> None:
+        if self.run_in_progress():
+            self.node.count_and_log("ignored.path", "ignored path %s: run %s is in progress (until its done obs)",
+                                    msg.id, self.in_run)
+            return
         try:
-            follower = Follower(msg.control_points, h=self.h, k_max=self.k_max)
-        except ValueError as exc:
-            self.node.counters["dropped.path"] += 1
-            self.node.log.warning("rejected path %s: %s", msg.id, exc)
+            table = buspath.table(msg.control_points)
+            follower = Follower(msg.control_points, h=self.h, k_max=self.k_max, table=table)
+        except (ValueError, ArithmeticError, MemoryError) as exc:
+            self.node.count_and_log("dropped.path", "refused path %s: %s", msg.id, exc)
             return
         self.follower, self.path_id = follower, msg.id
         self.node.log.info("path %s: degree %d, %.2f m", msg.id, len(msg.control_points) - 1,
@@ -78,16 +99,20 @@ class GuidanceService:
             return
         o = self.follower.observe(run, k, pose.x, pose.y, pose.yaw)
         self.last = (run, k)
+        self.in_run, self.run_active_at = run, time.monotonic()
         if o.done:
             self.ended.add(run)
+            self.in_run = None
         self.seq += 1
         self.node.publish("obs", Obs(self.node.fish, run, k, time.time(), o.t_a, o.v, o.d, o.alpha, o.beta,
                                      o.reward, o.done, o.reason, self.path_id, seq=self.seq))
 
     # --- step clock ---------------------------------------------------------------------------
     def on_reset(self, msg, _key) -> None:
-        self.clock_run, self.clock_t0, self.clock_k = msg.run, time.time(), -1
-        self.latest_pose = None
+        self.in_run, self.run_active_at = msg.run, time.monotonic()
+        if self.step_clock:
+            self.clock_run, self.clock_t0, self.clock_k = msg.run, time.time(), -1
+            self.latest_pose = None
 
     def on_tick(self, now: float) -> None:
         if self.clock_run is None or self.latest_pose is None:

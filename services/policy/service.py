@@ -5,10 +5,12 @@ is not `done`, with the same `run` and `k` and the deciding policy's name and ve
 `policy`. The policy's per-run state is reset at k = 0.
 
 Hot swap: the service also subscribes `<prefix>/policy/<name>` (`--name`, default the fish's
-name). An update is checked off the event loop (sha256 of the blob, it loads, a test forward pass
-gives finite [3, 7] logits); then the switch is queued on the loop, so it happens between two
-observations and no step is missed. A bad update is rejected with a logged reason (counted as
-`rejected.policy`) and the old policy keeps running.
+name). An update is checked off the event loop by one worker thread (sha256 of the blob, it loads,
+a test forward pass gives finite [3, 7] logits); then the switch is queued on the loop, so it
+happens between two observations and no step is missed. Updates wait in a queue of one, newest
+wins: an update replaced before its check began is counted `superseded.policy`, so a flood of
+updates costs one thread and one pending blob. A bad update is rejected with a logged reason
+(counted as `rejected.policy`) and the old policy keeps running.
 
 `koi policy push PATH` sends a policy file (see services/policy/push.py).
 """
@@ -37,6 +39,11 @@ class PolicyService:
         self.run: int | None = None
         self.seq = 0
         self.last: tuple[int, int] | None = None
+        self._pending = None  # the newest update not yet checked (a queue of one)
+        self._pending_lock = threading.Lock()
+        self._wake = threading.Event()
+        self._worker = threading.Thread(target=self._check_loop, daemon=True, name="policy-check")
+        self._worker.start()
         node.subscribe("obs", self.on_obs)
         node.subscribe("policy", self.on_update, key=node.keys.policy(name))
 
@@ -58,7 +65,20 @@ class PolicyService:
 
     # --- hot swap -------------------------------------------------------------------------------
     def on_update(self, msg, _key) -> None:
-        threading.Thread(target=self._check_update, args=(msg,), daemon=True, name="policy-check").start()
+        with self._pending_lock:
+            if self._pending is not None:
+                self.node.counters["superseded.policy"] += 1
+            self._pending = msg
+        self._wake.set()
+
+    def _check_loop(self) -> None:
+        while True:
+            self._wake.wait()
+            with self._pending_lock:
+                msg, self._pending = self._pending, None
+                self._wake.clear()
+            if msg is not None:
+                self._check_update(msg)
 
     def _check_update(self, msg) -> None:
         try:

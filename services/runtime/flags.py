@@ -189,10 +189,25 @@ def open_session(args) -> zenoh.Session:
         raise FlagError(f"cannot open a zenoh session ({args.mode}{' to ' + where if where else ''}): {exc}{hint}") from None
 
 
+_CONTROL = {c: f"\\x{c:02x}" for c in range(32) if c not in (9,)}
+_CONTROL.update({10: "\\n", 13: "\\r", 127: "\\x7f"})
+
+
+def escape_text(text: str) -> str:
+    """Control characters (a newline in a name from the bus, say) as escapes: one event, one line."""
+    return str(text).translate(_CONTROL)
+
+
 class _IsoFormatter(logging.Formatter):
-    """ISO 8601 UTC time with milliseconds (lines up with MCAP's nanosecond times)."""
+    """ISO 8601 UTC time with milliseconds (lines up with MCAP's nanosecond times); the message is
+    escaped so that text from the bus cannot forge or split log lines (a traceback, added after it,
+    keeps its lines)."""
 
     converter = time.gmtime
+
+    def formatMessage(self, record):  # noqa: N802 (logging's name)
+        record.message = escape_text(record.message)
+        return super().formatMessage(record)
 
     def formatTime(self, record, datefmt=None):  # noqa: N802 (logging's name)
         return time.strftime("%Y-%m-%dT%H:%M:%S", self.converter(record.created)) + f".{int(record.msecs):03d}Z"

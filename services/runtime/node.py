@@ -3,8 +3,12 @@
 The liveliness token is declared when the loop starts, after the service's subscriptions, so a
 service seen alive is one that receives.
 
-Zenoh delivers samples on its own threads; the node decodes them there (a bad payload is counted
-and dropped, with one log line) and queues the message. All handlers, timers included, run one
+Zenoh delivers samples on its own threads; the node decodes them there (a bad payload, or one whose
+`fish` (or a policy update's `name`) is not the one its key names, is counted as `dropped.<type>`
+and dropped, with a rate-limited log line) and queues the message. A handler that raises is
+counted in `errors`, logged with its traceback the first time and then every 100th time. A
+message that cannot be encoded (a non-finite real) is not sent: `refused.<type>`. Losing and
+regaining the router is logged once each. All handlers, timers included, run one
 at a time on the node's loop, so service code needs no locks. SIGINT and SIGTERM stop the loop;
 the node then undeclares everything and closes the session.
 """
@@ -22,12 +26,15 @@ from typing import Any, Callable
 import zenoh
 
 import koi.services
-from koi.proto import DecodeError, Info, Keys, decode, encode
+from koi.proto import DecodeError, EncodeError, Info, Keys, decode, encode
+from koi.proto.keys import FISH_TOPICS
 from koi.services.runtime.bus import MSGPACK, declare_publisher
 from koi.services.runtime.flags import default_instance, open_session, setup_logging
 
 _STOP = object()
 _DROP_LOG_EVERY = 100  # after the first, log every 100th drop of a key
+ROUTER_WATCH_S = 0.5
+"""How often a client looks whether it still has its router."""
 _SIGNAL_POLL_S = 0.2
 """The loop wakes at least this often to look at the flag a SIGINT/SIGTERM sets (Python runs signal
 handlers on the main thread only, and a signal the kernel hands to one of zenoh's threads would
@@ -69,6 +76,14 @@ class Node:
         except Exception as exc:  # a reply to a vanished querier must not kill the thread
             self.log.warning("info reply failed: %s", exc)
 
+    # --- counted, rate-limited logging ------------------------------------------------------------
+    def count_and_log(self, counter: str, fmt: str, *args, exc_info: bool = False) -> None:
+        """Count `counter`; log the first occurrence and then every 100th (with the count so far)."""
+        self.counters[counter] += 1
+        n = self.counters[counter]
+        if n == 1 or n % _DROP_LOG_EVERY == 0:
+            self.log.warning(fmt + " (%d so far)", *args, n, exc_info=exc_info)
+
     # --- pub/sub ----------------------------------------------------------------------------
     def subscribe(self, topic: str, handler: Callable[[Any, str], None], key: str | None = None) -> None:
         """Call handler(msg, key) on the loop for each valid `topic` message on `key` (default: this
@@ -76,16 +91,15 @@ class Node:
         key = key or self.keys.fish(self.fish, topic)
 
         def on_sample(sample: zenoh.Sample) -> None:
+            key_expr = str(sample.key_expr)
             try:
                 msg = decode(topic, sample.payload.to_bytes())
+                _check_owner(topic, msg, key_expr)
             except DecodeError as exc:
-                self.counters[f"dropped.{topic}"] += 1
-                n = self.counters[f"dropped.{topic}"]
-                if n == 1 or n % _DROP_LOG_EVERY == 0:
-                    self.log.warning("dropped bad %s on %s (%d so far): %s", topic, sample.key_expr, n, exc)
+                self.count_and_log(f"dropped.{topic}", "dropped bad %s on %s: %s", topic, key_expr, exc)
                 return
             self.counters[f"rx.{topic}"] += 1
-            self._events.put((handler, (msg, str(sample.key_expr))))
+            self._events.put((handler, (msg, key_expr)))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
@@ -104,10 +118,15 @@ class Node:
         """Publish a message on `key` (default: this fish's key for the topic), reliably and
         blocking under congestion (nothing is dropped), without batching delay, as msgpack."""
         key = key or self.keys.fish(self.fish, topic)
+        try:
+            payload = encode(msg)
+        except EncodeError as exc:
+            self.count_and_log(f"refused.{topic}", "did not send %s on %s: %s", topic, key, exc)
+            return
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publishers[key] = declare_publisher(self.session, key)
-        pub.put(encode(msg))
+        pub.put(payload)
         self.counters[f"tx.{topic}"] += 1
 
     # --- loop -------------------------------------------------------------------------------
@@ -130,6 +149,21 @@ class Node:
         th = threading.Thread(target=tick, daemon=True, name=f"{self.service}-timer")
         self._timers.append(th)
         th.start()
+
+    def _watch_router(self, _t: float) -> None:
+        """Log once when the router goes away and once when it is back (client mode)."""
+        try:
+            up = bool(list(self.session.info.routers_zid()))
+        except Exception:
+            return
+        if up != self._router_up:
+            self._router_up = up
+            self.counters["router.lost" if not up else "router.regained"] += 1
+            if up:
+                self.log.info("router is back: connected again")
+            else:
+                self.log.warning("lost the router (%s): waiting for it to come back",
+                                 ", ".join(getattr(self.args, "connect", None) or ["the configured endpoint"]))
 
     def at_close(self, fn: Callable[[], None]) -> None:
         """Call fn() at shutdown, after the subscriptions are gone and before the session closes."""
@@ -154,6 +188,9 @@ class Node:
         token_key = self.keys.token(self.service, self.instance)
         self._declared.append(self.session.liveliness().declare_token(token_key))
         self.log.info("up as %s (zenoh %s, id %s)", token_key, self.args.mode, self.session.info.zid())
+        if self.args.mode == "client":
+            self._router_up = True
+            self.every(ROUTER_WATCH_S, self._watch_router)
         status = 0
         try:
             while not self._signalled:
@@ -166,9 +203,9 @@ class Node:
                 fn, fargs = item
                 try:
                     fn(*fargs)
-                except Exception:
-                    self.counters["errors"] += 1
-                    self.log.exception("handler %s failed", getattr(fn, "__name__", fn))
+                except Exception as exc:
+                    self.count_and_log("errors", "handler %s failed: %s: %s", getattr(fn, "__name__", fn),
+                                       type(exc).__name__, exc, exc_info=self.counters["errors"] == 0)
         finally:
             self.close()
         return status
@@ -195,6 +232,15 @@ class Node:
         except Exception:
             pass
         self.log.info("stopped (%s)", ", ".join(f"{k}={v}" for k, v in sorted(self.counters.items())) or "no traffic")
+
+
+def _check_owner(topic: str, msg, key_expr: str) -> None:
+    """A message names the fish (or policy) its key is for: a mismatch is a bad message."""
+    parts = key_expr.split("/")
+    if topic in FISH_TOPICS and len(parts) >= 3 and msg.fish != parts[-2]:
+        raise DecodeError(f"{topic}.fish {msg.fish!r} is not the fish of its key {key_expr!r}")
+    if topic == "policy" and msg.name != parts[-1]:
+        raise DecodeError(f"policy.name {msg.name!r} is not the name of its key {key_expr!r}")
 
 
 def query_info(session: zenoh.Session, key_expr: str, timeout: float = 2.0) -> list[Info]:

@@ -85,7 +85,7 @@ GARBAGE = [b"", b"\xc1\xc1", b"garbage", msgpack.packb([1, 2, 3]), msgpack.packb
 
 def test_garbage_is_counted_and_dropped(bus):
     for name in ("sim", "guidance", "policy"):
-        bus.start(name, f"services.{name}", ["--lockstep"] if name == "sim" else [])
+        bus.start(name, f"koi.services.{name}", ["--lockstep"] if name == "sim" else [])
     s = bus.client()
     bus.wait_alive(s, {"sim", "guidance", "policy"})
     for topic in ("pose", "obs", "action", "path", "reset"):
