@@ -18,6 +18,7 @@ from koi.proto.messages import (
     PolicyUpdate,
     Pose,
     Reset,
+    Task,
 )
 
 __all__ = [
@@ -37,6 +38,7 @@ __all__ = [
     "PolicyUpdate",
     "Pose",
     "Reset",
+    "Task",
     "decode",
     "decode_any",
     "encode",

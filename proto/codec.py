@@ -147,22 +147,22 @@ def _check_semantics(type_name: str, msg: Any) -> None:
             raise DecodeError(f"obs.reason: {msg.reason!r} is not one of {', '.join(REASONS)}")
     if type_name == "action" and not 0 <= msg.m < N_ACTIONS:
         raise DecodeError(f"action.m: must be in 0..{N_ACTIONS - 1}, got {msg.m}")
-    if type_name == "path":
-        msg.control_points = _control_points(msg)
+    if type_name in ("path", "task"):
+        msg.control_points = _control_points(msg, type_name)
     if type_name == "policy" and msg.format not in POLICY_FORMATS:
         raise DecodeError(f"policy.format: {msg.format!r} is not one of {', '.join(POLICY_FORMATS)}")
 
 
-def _control_points(msg: Path) -> list[list[float]]:
+def _control_points(msg, type_name: str = "path") -> list[list[float]]:
     pts = msg.control_points
     if len(pts) < 2:
-        raise DecodeError(f"path.control_points: need at least 2 points, got {len(pts)}")
+        raise DecodeError(f"{type_name}.control_points: need at least 2 points, got {len(pts)}")
     out = []
     for i, p in enumerate(pts):
         ok = isinstance(p, (list, tuple)) and len(p) == 2
         ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in p)
         if not ok or not all(math.isfinite(c) for c in p):
-            raise DecodeError(f"path.control_points[{i}]: expected [x, y] with finite numbers")
+            raise DecodeError(f"{type_name}.control_points[{i}]: expected [x, y] with finite numbers")
         out.append([float(p[0]), float(p[1])])
     return out
 

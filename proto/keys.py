@@ -1,6 +1,6 @@
 """Key expressions of the wire contract.
 
-Per fish: `<prefix>/<fish>/pose|obs|action|path|reset`. Per service instance: the liveliness token
+Per fish: `<prefix>/<fish>/pose|obs|action|path|reset`, and the queryable `<prefix>/<fish>/task`. Per service instance: the liveliness token
 `<prefix>/svc/<service>/<instance>` and the queryable `<prefix>/svc/<service>/<instance>/info`.
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-FISH_TOPICS = ("pose", "obs", "action", "path", "reset")
+FISH_TOPICS = ("pose", "obs", "action", "path", "reset", "task")
 _FORBIDDEN = set("/*$#?")
 
 
@@ -30,7 +30,7 @@ class Keys:
             check_chunk("prefix", part)
 
     def fish(self, fish: str, topic: str) -> str:
-        """`<prefix>/<fish>/<topic>` for topic in pose, obs, action, path, reset."""
+        """`<prefix>/<fish>/<topic>` for topic in pose, obs, action, path, reset (and task, a queryable)."""
         if topic not in FISH_TOPICS:
             raise ValueError(f"unknown topic {topic!r}")
         return f"{self.prefix}/{check_chunk('fish', fish)}/{topic}"

@@ -97,6 +97,21 @@ class Reset:
 
 
 @dataclass
+class Task:
+    """The task in force for a fish, as its task setter answers on `<prefix>/<fish>/task`: the path
+    and, while a run is going, its number, the reset's stamp and the last step k it saw. A service
+    that starts (or restarts) asks for it to rejoin the run in progress."""
+
+    fish: str
+    path_id: str
+    control_points: list
+    run: int | None = None
+    reset_stamp: float | None = None
+    k: int | None = None
+    stamp: float | None = None
+
+
+@dataclass
 class PolicyUpdate:
     """A learned policy for the policy services serving `name`, sent on `<prefix>/policy/<name>`.
 
@@ -134,6 +149,7 @@ MESSAGE_TYPES: dict[str, type] = {
     "action": Action,
     "path": Path,
     "reset": Reset,
+    "task": Task,
     "policy": PolicyUpdate,
     "info": Info,
 }

@@ -11,10 +11,14 @@ def read_json(path: str | Path, error: type[Exception], what: str = ""):
     """The parsed JSON of `path`; raises `error` with "<path>: cannot read[ what] (reason)" or
     "<path>: not JSON (reason)"."""
     try:
-        text = Path(path).read_text()
+        data = Path(path).read_bytes()
     except OSError as exc:
         raise error(f"{path}: cannot read{' ' + what if what else ''} ({exc.strerror})") from None
     try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not JSON (not UTF-8 text: byte {exc.start} is 0x{data[exc.start]:02x})") from None
+    try:
         return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise error(f"{path}: not JSON ({exc})") from None
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise error(f"{path}: not JSON ({exc if isinstance(exc, json.JSONDecodeError) else 'nested too deeply'})") from None

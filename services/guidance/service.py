@@ -16,6 +16,14 @@ arrives while a run is in progress (from its reset, or its pose 0, to guidance's
 refused and counted `ignored.path`, so a stray path cannot replace the live one mid-run; a run
 whose poses stopped coming for RUN_STALE_S seconds no longer holds the path. Info
 `state.path_id` changes only when a path is accepted.
+
+Rejoining: a guidance that starts asks the task setter's queryable `<prefix>/<fish>/task`; if it
+answers, guidance takes its path and rejoins the run in progress (the next pose of that run is its
+next observation; with `--step-clock` the clock goes on from the run's reset stamp).
+
+Stalls: guidance subscribes to actions; when the last obs (not `done`) has had no action for
+RESEND_S seconds (a policy that restarted mid-run, say), it is sent again, every RESEND_S seconds
+until one comes (`resent.obs`); the stall is logged once.
 """
 
 from __future__ import annotations
@@ -23,7 +31,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from koi.proto import Obs
+from koi.proto import DecodeError, Obs, decode
 from koi.services.guidance import buspath
 from koi.services.guidance.follower import Follower
 from koi.services.guidance.task import K_MAX
@@ -31,6 +39,8 @@ from koi.services.runtime import Node, add_zenoh_flags
 from koi.services.helpfmt import HelpFormatter
 
 
+RESEND_S = 0.5
+"""Seconds without an action for the last obs before it is sent again."""
 RUN_STALE_S = 5.0
 """A run without a pose for this long no longer blocks a new path (its fish was taken out, say)."""
 
@@ -53,8 +63,53 @@ class GuidanceService:
         self.clock_k = -1
         self.latest_pose = None
         node.subscribe("reset", self.on_reset)
+        node.subscribe("action", self.on_action)
+        self.last_obs: Obs | None = None
+        self.obs_sent_at = 0.0
+        self.answered: tuple[int, int] | None = None
+        self.stalled = False
+        node.every(0.1, self.on_watch)
         if step_clock:
             node.every(0.01, self.on_tick)
+        self.ask_task()
+
+    # --- rejoining ------------------------------------------------------------------------------
+    def ask_task(self) -> None:
+        """Ask the task setter for the task in force (answered on the loop when it replies)."""
+        key = self.node.keys.fish(self.node.fish, "task")
+
+        def on_reply(reply) -> None:
+            if reply.ok is None:
+                return
+            try:
+                task = decode("task", reply.ok.payload.to_bytes())
+            except DecodeError as exc:
+                self.node.count_and_log("dropped.task", "dropped bad task reply: %s", exc)
+                return
+            self.node.call_soon(self.rejoin, task)
+
+        try:
+            self.node.session.get(key, on_reply, timeout=2.0)
+        except Exception as exc:
+            self.node.log.warning("could not ask %s for the task: %s", key, exc)
+
+    def rejoin(self, task) -> None:
+        if self.follower is not None:
+            return  # a path came meanwhile: that one is newer
+        try:
+            table = buspath.table(task.control_points)
+            self.follower = Follower(task.control_points, h=self.h, k_max=self.k_max, table=table)
+        except (ValueError, ArithmeticError, MemoryError) as exc:
+            self.node.count_and_log("dropped.task", "task's path %s refused: %s", task.path_id, exc)
+            return
+        self.path_id = task.path_id
+        self.node.counters["rejoined.task"] += 1
+        if task.run is not None:
+            self.in_run, self.run_active_at = task.run, time.monotonic()
+            if self.step_clock and task.reset_stamp is not None:
+                self.clock_run, self.clock_t0, self.clock_k = task.run, task.reset_stamp, task.k if task.k is not None else -1
+        self.node.log.info("rejoined: path %s%s", task.path_id,
+                           f", run {task.run} after step {task.k}" if task.run is not None else "")
 
     def state(self) -> dict:
         return {"path_id": self.path_id, "run": self.last[0] if self.last else None,
@@ -104,8 +159,29 @@ class GuidanceService:
             self.ended.add(run)
             self.in_run = None
         self.seq += 1
-        self.node.publish("obs", Obs(self.node.fish, run, k, time.time(), o.t_a, o.v, o.d, o.alpha, o.beta,
-                                     o.reward, o.done, o.reason, self.path_id, seq=self.seq))
+        obs = Obs(self.node.fish, run, k, time.time(), o.t_a, o.v, o.d, o.alpha, o.beta, o.reward, o.done, o.reason,
+                  self.path_id, seq=self.seq)
+        self.node.publish("obs", obs)
+        self.last_obs, self.obs_sent_at = obs, time.monotonic()
+
+    # --- stalls ---------------------------------------------------------------------------------
+    def on_action(self, msg, _key) -> None:
+        self.answered = (msg.run, msg.k)
+        if self.stalled and self.last_obs is not None and self.answered == (self.last_obs.run, self.last_obs.k):
+            self.stalled = False
+            self.node.log.info("run %d: action %d came, going on", msg.run, msg.k)
+
+    def on_watch(self, _now: float) -> None:
+        o = self.last_obs
+        if o is None or o.done or self.answered == (o.run, o.k) or time.monotonic() - self.obs_sent_at < RESEND_S:
+            return
+        if not self.stalled:
+            self.stalled = True
+            self.node.log.warning("run %d: no action for obs %d for %.1f s; sending it again every %.1f s",
+                                  o.run, o.k, RESEND_S, RESEND_S)
+        self.node.counters["resent.obs"] += 1
+        self.node.publish("obs", o)
+        self.obs_sent_at = time.monotonic()
 
     # --- step clock ---------------------------------------------------------------------------
     def on_reset(self, msg, _key) -> None:

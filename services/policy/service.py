@@ -39,6 +39,7 @@ class PolicyService:
         self.run: int | None = None
         self.seq = 0
         self.last: tuple[int, int] | None = None
+        self.last_action: Action | None = None
         self._pending = None  # the newest update not yet checked (a queue of one)
         self._pending_lock = threading.Lock()
         self._wake = threading.Event()
@@ -54,14 +55,20 @@ class PolicyService:
     def on_obs(self, msg, _key) -> None:
         if msg.done:
             return
+        if (msg.run, msg.k) == self.last and self.last_action is not None:
+            # an obs sent again (guidance saw no action for it): the same answer, the policy's state untouched
+            self.node.counters["repeated.obs"] += 1
+            self.node.publish("action", self.last_action)
+            return
         if msg.run != self.run or msg.k == 0:
             self.policy.reset()
             self.run = msg.run
         m = self.policy.act(msg.t_a, msg.v, msg.d, msg.alpha, msg.beta)
         self.last = (msg.run, msg.k)
         self.seq += 1
-        self.node.publish("action", Action(self.node.fish, msg.run, msg.k, time.time(), m, float(self.model.X[m]),
-                                           self.policy.name, seq=self.seq))
+        self.last_action = Action(self.node.fish, msg.run, msg.k, time.time(), m, float(self.model.X[m]),
+                                  self.policy.name, seq=self.seq)
+        self.node.publish("action", self.last_action)
 
     # --- hot swap -------------------------------------------------------------------------------
     def on_update(self, msg, _key) -> None:

@@ -51,8 +51,14 @@ class PhysicsSingleFish:
     def reset(self, run: int, x: float, y: float, yaw: float) -> None:
         self.run, self.k = run, 0
         self.fish.reset(x, y, yaw)
+        self.fish.amplitude[:] = 1.0
         self._start, self._m = self.fish.snapshot(), None
         self._set_pose()
+
+    def stop(self) -> None:
+        """The CPG's amplitudes go to 0 from now on (the fish coasts to rest); a reset swims again."""
+        self.fish.amplitude[:] = 0.0
+        self._start, self._m = self.fish.snapshot(), None
 
     def pose_along(self, m: int, tau: float) -> tuple[float, float, float]:
         target = tau * self.h

@@ -130,6 +130,7 @@ class PhysicsFish:
         self.bias_cpg = model.cpg.bias()
         self.joint_bias = np.asarray(model.servo.bias, dtype=np.float64) + np.asarray(e.joint_bias or (0.0, 0.0, 0.0))
         self.t_session = np.zeros(n)
+        self.amplitude = np.ones(n)  # the CPG's amplitude target, a share of R (0: stop swimming)
         self.reset()
 
     # --- state ------------------------------------------------------------------------------------
@@ -159,11 +160,11 @@ class PhysicsFish:
         """A copy of the whole state (for re-planning a step)."""
         c = self.cpg
         return tuple(np.copy(v) for v in (self.q, self.qd, self.phi, self.phid, c.r, c.x, c.phi, c.phi_dot,
-                                          self.tau, self.u_prev, self.t_session))
+                                          self.tau, self.u_prev, self.t_session, self.amplitude))
 
     def restore(self, snap: tuple) -> None:
-        (self.q, self.qd, self.phi, self.phid, r, x, ph, phd, self.tau, self.u_prev, self.t_session) = (
-            np.copy(v) for v in snap)
+        (self.q, self.qd, self.phi, self.phid, r, x, ph, phd, self.tau, self.u_prev, self.t_session,
+         self.amplitude) = (np.copy(v) for v in snap)
         self.cpg = cpg.CPGState(r, x, ph, phd)
 
     # --- kinematics -------------------------------------------------------------------------------
@@ -350,14 +351,21 @@ class PhysicsFish:
         return np.where(s >= 0, np.where(s < h / 2, u, 0.0), np.where(prev, self.u_prev, 0.0))
 
     def cpg_params(self) -> cpg.CPGParams:
-        """The CPG's parameters now: battery fade scales amplitudes and frequency per fish."""
+        """The CPG's parameters now: the amplitude target (`amplitude`, 1 = swim, 0 = stop: eq. 1's
+        amplitudes then decay smoothly to 0, as the robot's CPG stops) and battery fade scale the
+        amplitudes, battery fade the frequency, per fish."""
         p = self.model.cpg
         bat = self.model.effects.battery
-        if bat is None:
+        full = bool(np.all(self.amplitude == 1.0))
+        if bat is None and full:
             return p
-        frac = np.clip(self.t_session / bat.over_s, 0.0, 1.0)[:, None]
-        return dataclasses.replace(p, R=np.asarray(p.R) * (1.0 - bat.amplitude_drop * frac),
-                                   f=p.f * (1.0 - bat.frequency_drop * frac))
+        scale = self.amplitude[:, None]
+        f = p.f
+        if bat is not None:
+            frac = np.clip(self.t_session / bat.over_s, 0.0, 1.0)[:, None]
+            scale = scale * (1.0 - bat.amplitude_drop * frac)
+            f = p.f * (1.0 - bat.frequency_drop * frac)
+        return dataclasses.replace(p, R=np.asarray(p.R) * scale, f=f)
 
     def substep(self, u) -> None:
         """Advance every fish by dt (s) under its step input u [N] (rad)."""

@@ -18,6 +18,16 @@ before the first). An action arriving mid-step re-plans the rest of the step fro
 start state, so with a latency under h the boundary poses equal lockstep's. Poses are published
 at 25 Hz, as a camera sees them (dropped frames counted in `camera.dropped`), and at every step
 boundary, that one carrying `k`; each is published `latency` seconds after its exposure.
+
+Stopping (real time): the sim subscribes to obs. At the obs with `done` of the current run, or after
+`--failsafe-s` seconds (default 1.0, 0 = off) without a valid action of the current run, the fish
+stops: the physics fish's CPG amplitudes go to 0 (it coasts to rest), the surrogate fish stays
+put. The stop is latched until the next reset, logged once and shown as info `state.stopped`
+(`end_of_run` or `failsafe`); frames keep coming, without `k`.
+
+Stalls (lockstep): when no action for the current step arrives for RESEND_S seconds (a policy
+that restarted mid-run, say), the sim publishes the step's pose again, every RESEND_S seconds
+until an action comes or the run ends (its done obs); the stall is logged once.
 """
 
 from __future__ import annotations
@@ -37,12 +47,20 @@ from koi.services.helpfmt import HelpFormatter
 
 IDLE_M = 3
 """Action in force before a run's first action: u = 0."""
+RESEND_S = 0.5
+"""Lockstep: seconds without an action before the step's pose is sent again."""
 
 
 class SimService:
     def __init__(self, node: Node, model: SurrogateModel, lockstep: bool, engine: str = "surrogate",
-                 fish_model: FishModel | None = None, camera: Camera | None = None):
+                 fish_model: FishModel | None = None, camera: Camera | None = None, failsafe_s: float = 1.0):
         self.node, self.model, self.lockstep = node, model, lockstep
+        self.failsafe_s = failsafe_s
+        self.stopped: str | None = None  # end_of_run | failsafe, latched until the next reset
+        self.run_over = True  # no run yet, or its done obs was seen
+        self.last_action_at = 0.0  # time.monotonic() of the last valid action (or the reset)
+        self.last_step_pose: Pose | None = None  # lockstep: the pose that starts the step waited for
+        self.stalled = False
         self.engine = engine
         self.fish = make_fish(engine, model, fish_model)
         self.camera = camera
@@ -54,13 +72,26 @@ class SimService:
         self.pending: deque = deque()  # real-time: (due Unix time, Pose) waiting out the latency
         node.subscribe("reset", self.on_reset)
         node.subscribe("action", self.on_action)
-        if not lockstep:
+        node.subscribe("obs", self.on_obs)
+        if lockstep:
+            node.every(0.1, self.on_watch)
+        else:
             node.every(FRAME_PERIOD / 2, self.on_tick)
 
     def state(self) -> dict:
         f = self.fish
         return {"run": f.run, "k": f.k, "x": f.x, "y": f.y, "yaw": f.yaw, "lockstep": self.lockstep,
-                "engine": self.engine}
+                "engine": self.engine, "stopped": self.stopped}
+
+    def stop(self, reason: str) -> None:
+        """Stop the fish (real time), latched until the next reset."""
+        if self.stopped is not None:
+            return
+        self.stopped = reason
+        if hasattr(self.fish, "stop"):
+            self.fish.stop()
+        self.node.counters[f"stopped.{reason}"] += 1
+        self.node.log.info("run %d: fish stopped (%s) at step %d", self.fish.run, reason, self.fish.k)
 
     def publish_pose(self, x: float, y: float, yaw: float, t: float, k: int | None) -> None:
         """Publish the pose seen at simulated time t (through the camera if there is one)."""
@@ -74,6 +105,8 @@ class SimService:
         self.seq += 1
         stamp = (self.t0 + t) if (self.t0 is not None and not self.lockstep) else time.time()
         pose = Pose(self.node.fish, self.seq, stamp, x, y, yaw, self.source, k=k, run=self.fish.run, t=t)
+        if k is not None:
+            self.last_step_pose = pose
         if delay > 0:
             self.pending.append((stamp + delay, pose))
         else:
@@ -83,6 +116,8 @@ class SimService:
         self.fish.reset(msg.run, msg.x, msg.y, msg.yaw)
         self.m_in_force = IDLE_M
         self.pending.clear()
+        self.stopped, self.run_over, self.stalled = None, False, False
+        self.last_action_at = time.monotonic()
         self.node.log.info("reset: run %d at (%.3f, %.3f, %.3f)", msg.run, msg.x, msg.y, msg.yaw)
         if not self.lockstep:
             self.t0, self.next_frame = time.time(), 1
@@ -90,14 +125,38 @@ class SimService:
 
     def on_action(self, msg, _key) -> None:
         f = self.fish
-        if msg.run != f.run or msg.k != f.k:
+        if msg.run != f.run or msg.k != f.k or self.stopped is not None:
             self.node.counters["ignored.action"] += 1
             return
+        self.last_action_at = time.monotonic()
+        if self.stalled:
+            self.stalled = False
+            self.node.log.info("run %d: action %d came, going on", f.run, f.k)
         if self.lockstep:
             f.step(msg.m)
             self.publish_pose(f.x, f.y, f.yaw, f.t, f.k)
         else:
             self.m_in_force = msg.m
+
+    def on_obs(self, msg, _key) -> None:
+        if msg.done and msg.run == self.fish.run:
+            self.run_over = True
+            if not self.lockstep:
+                self.stop("end_of_run")
+
+    def on_watch(self, _now: float) -> None:
+        """Lockstep: send the step's pose again while no action comes for it."""
+        if self.run_over or self.last_step_pose is None or self.last_step_pose.run != self.fish.run:
+            return
+        if time.monotonic() - self.last_action_at < RESEND_S:
+            return
+        if not self.stalled:
+            self.stalled = True
+            self.node.log.warning("run %d: no action for step %d for %.1f s; sending pose %d again every %.1f s",
+                                  self.fish.run, self.fish.k, RESEND_S, self.fish.k, RESEND_S)
+        self.node.counters["resent.pose"] += 1
+        self.node.publish("pose", self.last_step_pose)
+        self.last_action_at = time.monotonic()
 
     def on_tick(self, now: float) -> None:
         """Real-time: publish the frames and step boundaries that are due."""
@@ -105,6 +164,9 @@ class SimService:
             self.node.publish("pose", self.pending.popleft()[1])
         if self.t0 is None:
             return
+        if (self.stopped is None and self.failsafe_s > 0 and not self.run_over
+                and time.monotonic() - self.last_action_at > self.failsafe_s):
+            self.stop("failsafe")
         h, f = self.model.h, self.fish
         while True:
             t_frame = self.next_frame * FRAME_PERIOD
@@ -112,13 +174,18 @@ class SimService:
             t_next = min(t_frame, t_step)
             if self.t0 + t_next > now:
                 return
+            moving = self.stopped is None or hasattr(f, "stop")  # a stopped surrogate fish stays put
             if t_step <= t_frame + 1e-9:
-                f.step(self.m_in_force)
-                self.publish_pose(f.x, f.y, f.yaw, f.t, f.k)
+                if moving:
+                    f.step(self.m_in_force if self.stopped is None else IDLE_M)
+                else:
+                    f.k += 1
+                self.publish_pose(f.x, f.y, f.yaw, t_step, f.k if self.stopped is None else None)
                 if abs(t_step - t_frame) < 1e-9:
                     self.next_frame += 1
             else:
-                x, y, yaw = f.pose_along(self.m_in_force, (t_frame - f.t) / h)
+                m = self.m_in_force if self.stopped is None else IDLE_M
+                x, y, yaw = f.pose_along(m, (t_frame - f.t) / h) if moving else (f.x, f.y, f.yaw)
                 self.publish_pose(x, y, yaw, t_frame, None)
                 self.next_frame += 1
 
@@ -128,6 +195,8 @@ def parser() -> argparse.ArgumentParser:
                                  "physics fish seen by a simulated camera): subscribes reset and action, publishes pose.")
     ap.add_argument("--lockstep", action="store_true",
                     help="step on each action instead of every h seconds of wall time")
+    ap.add_argument("--failsafe-s", type=float, default=1.0, metavar="S",
+                    help="real time: stop the fish after S seconds without a valid action of its run (0: off)")
     add_engine_flags(ap)
     add_zenoh_flags(ap)
     return ap
@@ -141,13 +210,17 @@ def main(argv=None) -> int:
     except (ModelError, FishModelError) as exc:
         print(f"koi sim: error: {exc}", file=sys.stderr)
         return 2
-    config = {"lockstep": args.lockstep, "engine": args.engine, "model": args.model or "embedded",
+    if args.failsafe_s < 0:
+        print("koi sim: error: --failsafe-s must be 0 (off) or a positive number of seconds", file=sys.stderr)
+        return 2
+    config = {"lockstep": args.lockstep, "failsafe_s": args.failsafe_s, "engine": args.engine,
+              "model": args.model or "embedded",
               "model_source": model.source, "fish": args.fish, "prefix": args.prefix}
     if fish_model is not None:
         config.update(fish_model=args.fish_model or "embedded", fish_model_name=fish_model.name,
                       effects=fish_model.effects.on(), camera=spec.__dict__ if spec else None)
     node = Node("sim", args, config)
     camera = Camera(spec, args.camera_seed) if spec else None
-    svc = SimService(node, model, args.lockstep, args.engine, fish_model, camera)
+    svc = SimService(node, model, args.lockstep, args.engine, fish_model, camera, args.failsafe_s)
     node.state = svc.state
     return node.run()

@@ -2,7 +2,8 @@
 
 It is what `koi up` and the loop benchmark use, and what anyone replacing a service can copy:
 publish `path`, wait until guidance reports the path's id in its info state, publish `reset`,
-then read `obs` until one is `done`.
+then read `obs` until one is `done`. It answers the queryable `<prefix>/<fish>/task` with the task
+in force (path, run, reset stamp, last step seen), so a guidance that restarts rejoins the run.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from koi.proto import DecodeError, Keys, Path, Reset, decode, encode
-from koi.services.runtime.bus import declare_publisher
+from koi.proto import DecodeError, Keys, Path, Reset, Task, decode, encode
+from koi.services.runtime.bus import MSGPACK, declare_publisher
 from koi.services.runtime.node import query_info
 from koi.services.up.procs import UpError
 
@@ -39,7 +40,20 @@ class Driver:
         self.dropped = 0
         self._subs = [session.declare_subscriber(keys.fish(fish, t), self._on(t)) for t in ("pose", "obs", "action")]
         self._pub = {t: declare_publisher(session, keys.fish(fish, t)) for t in ("path", "reset")}
+        self.task: Task | None = None  # what the task queryable answers
+        self._task_key = keys.fish(fish, "task")
+        self._task_q = session.declare_queryable(self._task_key, self._on_task_query)
         self.seq = {t: 0 for t in self._pub}  # seq is per publisher and key (proto/README.md)
+
+    def _on_task_query(self, query: zenoh.Query) -> None:
+        task = self.task
+        if task is None:
+            return
+        try:
+            query.reply(self._task_key, encode(Task(task.fish, task.path_id, task.control_points, task.run,
+                                                    task.reset_stamp, task.k, time.time())), encoding=MSGPACK)
+        except Exception:
+            pass  # the querier went away
 
     def _on(self, topic: str):
         def cb(sample: zenoh.Sample) -> None:
@@ -74,6 +88,10 @@ class Driver:
         log.received[topic][msg.k] = t
         if topic == "obs" and msg.done:
             log.done = msg
+        task = self.task
+        if topic == "obs" and task is not None and msg.run == task.run:
+            self.task = Task(task.fish, task.path_id, task.control_points, None if msg.done else task.run,
+                             None if msg.done else task.reset_stamp, None if msg.done else msg.k)
 
     def guidance_path_id(self, timeout: float = 1.0) -> set:
         """The path ids the guidance instances for this fish report."""
@@ -84,6 +102,7 @@ class Driver:
         """Publish the path and wait until guidance holds it."""
         self.seq["path"] += 1
         pts = [[float(x), float(y)] for x, y in control_points]
+        self.task = Task(self.fish, path_id, pts)
         self._pub["path"].put(encode(Path(self.fish, path_id, pts, seq=self.seq["path"])))
         deadline = time.monotonic() + timeout
         while path_id not in self.guidance_path_id():
@@ -97,6 +116,8 @@ class Driver:
         Fails if no message arrives for progress_timeout seconds; check() is called regularly
         (to raise if a service died)."""
         self.seq["reset"] += 1
+        if self.task is not None:
+            self.task = Task(self.fish, self.task.path_id, self.task.control_points, run, time.time(), None)
         self._pub["reset"].put(encode(Reset(self.fish, run, float(start[0]), float(start[1]), float(start[2]),
                                             seq=self.seq["reset"])))
         last = time.monotonic()
@@ -116,6 +137,7 @@ class Driver:
         return log
 
     def close(self) -> None:
+        self._task_q.undeclare()
         for s in self._subs:
             s.undeclare()
         for p in self._pub.values():

@@ -21,6 +21,7 @@ import numpy as np
 
 import koi.services
 from koi.proto import Keys
+from koi.services.guidance import buspath
 from koi.services.guidance.curves import CURVE_KINDS, CurveError, episode_curve, start_near
 from koi.services.guidance.pathfile import PathFileError
 from koi.services.guidance.pathfile import load as load_path
@@ -80,9 +81,14 @@ def parser() -> argparse.ArgumentParser:
 
 
 def plan(args) -> list[tuple[np.ndarray, tuple]]:
-    """(control points, start) for each episode."""
+    """(control points, start) for each episode. A --path file must pass guidance's own rule for
+    a bus path (checked here, not 11 s later in guidance's log)."""
     if args.path:
         P = load_path(args.path)
+        try:
+            buspath.table(P)
+        except buspath.BusPathError as exc:
+            raise PathFileError(f"{args.path}: guidance would refuse this path: {exc}") from None
         return [(P, start_near(np.random.default_rng([args.seed, i]), P)) for i in range(args.episodes)]
     return [episode_curve(args.curve, args.seed, i) for i in range(args.episodes)]
 

@@ -110,3 +110,124 @@ def test_a_flood_of_bad_policy_updates_costs_one_worker(bus):
     assert wait_for(lambda: info_of(s, "policy").counters.get("dropped.policy", 0) == 1)
     log = (bus.log_dir / "policy.log").read_text()
     assert "forged line" not in "\n".join(line for line in log.splitlines() if "flood\\n" not in line)
+
+
+def test_realtime_failsafe_stops_the_fish_and_latches(bus):
+    """No action for --failsafe-s: the fish stops (the surrogate stays put), frames keep coming
+    without k, info says why; a reset swims again; a done obs stops it as end_of_run."""
+    from koi.proto import Obs
+
+    bus.start("sim", "koi.services.sim", ["--failsafe-s", "0.6"])
+    s = bus.client()
+    bus.wait_alive(s, {"sim"})
+    poses = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "pose"), lambda smp: poses.append((time.monotonic(), smp)))
+    t0 = time.monotonic()
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 5, 1.0, 1.0, 0.0)))
+    assert wait_for(lambda: info_of(s, "sim").state.get("stopped") == "failsafe", 5)
+    t_stop = time.monotonic() - t0
+    assert 0.55 < t_stop < 1.5, t_stop
+    time.sleep(0.6)
+    from koi.proto import decode
+
+    late = [decode("pose", smp.payload.to_bytes()) for t, smp in poses if t - t0 > t_stop + 0.2]
+    assert len(late) >= 10 and all(p.k is None for p in late)  # still seen by the camera, no more steps
+    assert len({(p.x, p.y) for p in late}) == 1  # the surrogate fish stays put
+    assert "fish stopped (failsafe)" in (bus.log_dir / "sim.log").read_text()
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 6, 1.0, 1.0, 0.0)))
+    assert wait_for(lambda: info_of(s, "sim").state.get("stopped") is None, 5)
+    s.put(KEYS.fish("fish1", "obs"), encode(Obs("fish1", 6, 1, time.time(), 0, 0.1, 0.0, 0.0, 0.0, 1.0, True,
+                                                "end_of_path", "p")))
+    assert wait_for(lambda: info_of(s, "sim").state.get("stopped") == "end_of_run", 5)
+    sub.undeclare()
+
+
+def test_lockstep_survives_a_policy_restart_mid_run(bus):
+    """SIGKILL the policy mid-run in lockstep: guidance sends the waiting obs again and the sim its
+    pose, and the restarted policy finishes the run."""
+    import signal
+
+    from koi.services.guidance.curves import episode_curve
+
+    bus.start("sim", "koi.services.sim", ["--lockstep"])
+    bus.start("guidance", "koi.services.guidance")
+    policy = bus.start("policy", "koi.services.policy")
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "guidance", "policy"})
+    P, start = episode_curve("bezier6", 3, 0)
+    s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "p", P.tolist())))
+    assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "p")
+    from koi.proto import decode
+
+    obs = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "obs"), lambda smp: obs.append(decode("obs", smp.payload.to_bytes())))
+    policy.proc.send_signal(signal.SIGSTOP)  # frozen: the run waits at step 0
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, *start)))
+    time.sleep(1.3)
+    policy.proc.kill()
+    policy.proc.wait()
+    bus.children.remove(policy)
+    bus.start("policy", "koi.services.policy")
+    assert wait_for(lambda: any(o.done for o in obs), 30)
+    sub.undeclare()
+    c = info_of(s, "guidance").counters
+    assert c.get("resent.obs", 0) >= 2
+    ks = sorted({o.k for o in obs})
+    assert ks == list(range(len(ks))) and len(ks) > 10
+    log = (bus.log_dir / "guidance.log").read_text()
+    assert log.count("no action for obs") == 1  # the stall is logged once
+
+
+def test_a_restarted_guidance_rejoins_the_run_through_the_task_queryable(bus):
+    """SIGKILL guidance mid-run (lockstep): the new one asks koi up's driver for the task, takes the
+    path and the run, and the run finishes."""
+    import threading
+
+    from koi.services.guidance.curves import episode_curve
+    from koi.services.up.driver import Driver
+
+    bus.start("sim", "koi.services.sim", ["--lockstep"])
+    guidance = bus.start("guidance", "koi.services.guidance")
+    policy = bus.start("policy", "koi.services.policy")
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "guidance", "policy"})
+    driver = Driver(s, KEYS, "fish1")
+    P, start = episode_curve("bezier6", 4, 0)
+    driver.send_path("p4", P)
+    import signal
+
+    policy.proc.send_signal(signal.SIGSTOP)  # hold the run at step 0 while guidance is replaced
+    result = {}
+    runner = threading.Thread(target=lambda: result.update(log=driver.run_episode(1, start, 20.0)), daemon=True)
+    runner.start()
+    time.sleep(0.5)
+    guidance.proc.kill()
+    guidance.proc.wait()
+    bus.children.remove(guidance)
+    bus.start("guidance", "koi.services.guidance")
+    bus.wait_alive(s, {"guidance"})
+    time.sleep(0.3)
+    policy.proc.send_signal(signal.SIGCONT)
+    runner.join(40)
+    assert "log" in result and result["log"].done is not None, "the run did not finish"
+    infos = info_of(s, "guidance")
+    assert infos.counters.get("rejoined.task") == 1 and infos.state["path_id"] == "p4"
+    assert "rejoined: path p4, run 1" in (bus.log_dir / "guidance.log").read_text()
+    driver.close()
+
+
+def test_losing_and_regaining_the_router_is_logged_once_each(bus):
+    bus.start("guidance", "koi.services.guidance")
+    s = bus.client()
+    bus.wait_alive(s, {"guidance"})
+    router = next(c for c in bus.children if c.name == "router")
+    router.proc.kill()
+    router.proc.wait()
+    bus.children.remove(router)
+    log = bus.log_dir / "guidance.log"
+    assert wait_for(lambda: "lost the router" in log.read_text(), 10)
+    time.sleep(1.0)
+    bus.start("router2", "koi.services.router", ["--listen", bus.endpoint])
+    assert wait_for(lambda: "router is back" in log.read_text(), 20), log.read_text()
+    text = log.read_text()
+    assert text.count("lost the router") == 1 and text.count("router is back") == 1

@@ -152,7 +152,7 @@ def test_no_router_is_a_clear_error(koi):
 
 
 def test_realtime_sim_publishes_25_hz_and_steps_every_h(bus):
-    bus.start("sim", "koi.services.sim")
+    bus.start("sim", "koi.services.sim", ["--failsafe-s", "0"])  # no policy here: keep swimming
     s = bus.client()
     bus.wait_alive(s, {"sim"})
     poses = []
@@ -173,7 +173,7 @@ def test_realtime_sim_publishes_25_hz_and_steps_every_h(bus):
 
 def test_step_clock_guidance_numbers_steps_itself(bus):
     """With --step-clock, guidance ignores the poses' k and takes the latest pose every h."""
-    bus.start("sim", "koi.services.sim")
+    bus.start("sim", "koi.services.sim", ["--failsafe-s", "0"])  # no policy here: keep swimming
     bus.start("guidance", "koi.services.guidance", ["--step-clock"])
     s = bus.client()
     bus.wait_alive(s, {"sim", "guidance"})
@@ -184,6 +184,10 @@ def test_step_clock_guidance_numbers_steps_itself(bus):
     s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 2, 0.5, 0.9, 0.0)))
     time.sleep(1.8)
     sub.undeclare()
+    firsts = {}
+    for t, o in obs:  # without a policy guidance sends each obs again after 0.5 s: same seq, keep the first
+        firsts.setdefault(o.seq, (t, o))
+    obs = sorted(firsts.values(), key=lambda item: item[1].seq)
     ks = [o.k for _, o in obs]
     assert ks[:3] == [0, 1, 2] and all(o.run == 2 for _, o in obs)
     gaps = [b[0] - a[0] for a, b in zip(obs, obs[1:])]

@@ -188,3 +188,17 @@ def test_up_refuses_bad_numbers_and_places(tmp_path, koi):
         assert p.returncode == 2 and "cannot create" in p.stderr and "Traceback" not in p.stderr
     p = koi("up", "--sim", "--out", "/proc/koi-cannot-write-here")
     assert p.returncode == 2 and "cannot create" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_bad_files_fail_with_one_line(tmp_path, koi):
+    """Non-UTF-8 JSON for every file flag, and a zero-length path checked by guidance's rule up front."""
+    latin = tmp_path / "latin.json"
+    latin.write_bytes(b'{"control_points": [[0.3, 1.0], [2.7, 1.0]], "name": "caf\xe9"}')
+    for args in (["up", "--sim", "--path", str(latin)], ["sim", "--model", str(latin)],
+                 ["eval", "los", "--model", str(latin), "--out", str(tmp_path / "e")]):
+        p = koi(*args)
+        assert p.returncode == 2 and "not UTF-8" in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
+    zero = tmp_path / "zero.json"
+    zero.write_text('{"control_points": [[1.0, 1.0], [1.0, 1.0]]}')
+    p = koi("up", "--sim", "--path", str(zero), "--out", str(tmp_path / "z"))
+    assert p.returncode == 2 and "guidance would refuse" in p.stderr and "too short" in p.stderr
