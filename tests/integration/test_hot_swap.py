@@ -72,6 +72,8 @@ def test_hot_swap_in_real_time(bus, tmp_path, koi):
     pub = s.declare_publisher(KEYS.policy("fish1"))
     time.sleep(0.2)
     pub.put(encode(PolicyUpdate("fish1", "bad1", "koi-checkpoint", "0" * 64, blob, time.time(), "test")))
+    while not query_info(s, "koi/svc/policy/*/info")[0].counters.get("rejected.policy") and time.time() < deadline:
+        time.sleep(0.05)  # checked before the next comes (two at once: the newest wins, the first is superseded)
     garbage = b"\x00not a checkpoint"
     pub.put(encode(PolicyUpdate("fish1", "bad2", "koi-checkpoint", hashlib.sha256(garbage).hexdigest(), garbage,
                                 time.time(), "test")))
