@@ -15,6 +15,7 @@ from koi.proto import MESSAGE_TYPES, DecodeError, decode, encode
 from koi.services.guidance import buspath
 from koi.services.guidance.pathfile import PathFileError
 from koi.services.guidance.pathfile import load as load_path
+from koi.services.radio import frames as radio
 from koi.services.record.mcapfile import Recording, RecordingError
 from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.surrogate import ModelError, SurrogateModel
@@ -91,7 +92,25 @@ def path_file(data: bytes) -> None:
         pass
 
 
+_FISH_RX = radio.Receiver(radio.TO_FISH, bytes(range(32)))
+_GATEWAY_RX = radio.Receiver(radio.TO_GATEWAY, None)
+
+
+def radio_frames(data: bytes) -> None:
+    """The radio receivers (a keyed fish, an unkeyed gateway) on a byte stream: FrameError only."""
+    for chunk in radio.Deframer().feed(b"\x00" + data + b"\x00"):
+        for rx in (_FISH_RX, _GATEWAY_RX):
+            if chunk is None:
+                rx.bad_frame("length")
+                continue
+            try:
+                rx.accept(chunk, 0.0)
+            except radio.FrameError:
+                pass
+
+
 TARGETS = {f"decode_{t}": message(t) for t in MESSAGE_TYPES}
+TARGETS["radio_frames"] = radio_frames
 TARGETS.update({"mcap": mcap, "surrogate_model": surrogate_model, "fish_model": fish_model, "path_file": path_file})
 
 
@@ -118,4 +137,9 @@ def seeds() -> dict[str, list[bytes]]:
     out["surrogate_model"].append(sim.joinpath("surrogate.json").read_bytes())
     out["fish_model"].append(sim.joinpath("physics_fish.json").read_bytes())
     out["path_file"] += [b'{"control_points": [[0.3, 1.0], [1.5, 1.6], [2.7, 1.0]]}', b"[[0, 0], [1, 1]]"]
+    key = bytes(range(32))
+    out["radio_frames"] += [radio.to_wire(radio.encode(radio.Command(5, 6, 350, 0), 1, key)),
+                            radio.to_wire(radio.encode(radio.Heartbeat(0), 65535, key)),
+                            radio.to_wire(radio.encode(radio.Ack(1, -90, 0), 7)),
+                            radio.to_wire(radio.encode(radio.Telemetry(7400, 0, 10, 2), 8))]
     return out
