@@ -104,14 +104,15 @@ def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool
            pause: Pause | None = None, stop: threading.Event | None = None, settle: float = 0.5,
            exclude=None) -> dict:
     """Publish the recording; returns {"messages", "wall_s", "lateness": [s per message, the last
-    LATENESS_KEPT]}. `keys` picks channels (key expressions), `exclude` drops channels.
+    LATENESS_KEPT], "first_due": time.perf_counter() at which the first message was due}. `keys`
+    picks channels (key expressions), `exclude` drops channels.
 
     Every publisher is declared first, and the replay waits until each has a matching subscriber,
     at most `settle` seconds (a publisher declared at its first put can miss the subscribers for a
     moment). After a pause or a single step, the timing starts again from the next message."""
     rng = rec.time_range()
     if rng is None:
-        return {"messages": 0, "wall_s": 0.0, "lateness": []}
+        return {"messages": 0, "wall_s": 0.0, "lateness": [], "first_due": None}
     t_first = rng[0]
     a = None if start is None else t_first + start
     b = None if end is None else t_first + end
@@ -128,13 +129,16 @@ def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool
     wait_matched(pubs.values(), settle)
     n, lateness = 0, deque(maxlen=LATENESS_KEPT)
     t_begin = time.perf_counter()
+    first_due = None
     while topics:
         t0_wall, t0_log = None, None
         for m in rec.messages(start=a, end=b, topics=topics):
             if stop is not None and stop.is_set():
-                return {"messages": n, "wall_s": time.perf_counter() - t_begin, "lateness": list(lateness)}
+                return {"messages": n, "wall_s": time.perf_counter() - t_begin, "lateness": list(lateness),
+                        "first_due": first_due}
             if t0_wall is None:
                 t0_wall, t0_log = time.perf_counter(), m.log_time
+                first_due = t0_wall if first_due is None else first_due
             if pause is not None and pause.paused:
                 stepped = False
                 while pause.paused and not (stepped := pause.take_step()):
@@ -156,7 +160,7 @@ def replay(session: zenoh.Session, rec: Recording, rate: float = 1.0, fast: bool
             break
     for p in pubs.values():
         p.undeclare()
-    return {"messages": n, "wall_s": time.perf_counter() - t_begin, "lateness": list(lateness)}
+    return {"messages": n, "wall_s": time.perf_counter() - t_begin, "lateness": list(lateness), "first_due": first_due}
 
 
 def parser() -> argparse.ArgumentParser:

@@ -6,8 +6,8 @@
 ends. `train_ppo` drives rsl-rl's OnPolicyRunner one iteration at a time so that the paper's stop
 rule decides when training ends.
 
-rsl-rl's own multi-GPU mode (torchrun with WORLD_SIZE > 1, device cuda:<local rank>) uses NCCL
-only; it cannot run on a machine without GPUs, so it is not tested here.
+PPO runs in one process: rsl-rl's own multi-GPU mode (torchrun, NCCL, one GPU per process) is not
+wired into Koi, and `koi train` refuses PPO under torchrun (data-parallel workers are A2C's).
 """
 
 from __future__ import annotations

@@ -210,8 +210,8 @@ def main(argv=None) -> int:
             algo.optimizer.load_state_dict(resume["optimizer"])
     else:
         if ranks.world > 1:
-            ap.exit(2, "koi train: error: PPO across processes is rsl-rl's multi-GPU mode (NCCL, one GPU per process); "
-                       "use --algo a2c for CPU workers\n")
+            ap.exit(2, "koi train: error: PPO runs in one process (Koi does not wire in rsl-rl's multi-GPU mode); "
+                       "data-parallel workers under torchrun are --algo a2c's\n")
         from koi.services.policy.learn.rsl import PPO
 
         algo = PPO(env, on_finished, tuple(a.hidden), a.lr, a.rollout, a.entropy, a.gamma, device)

@@ -46,9 +46,10 @@ def test_every_step_follows_table_1(m):
 
 
 def test_speed_ramp_is_eq_5():
-    k = np.arange(6)
-    np.testing.assert_allclose(speed(k, 0.3, 1.15), (1 - 1.15 ** -k) * 0.3)
-    assert speed(np.array([0]), 0.3, 1.15)[0] == 0.0
+    """v(k) = (1 - 1.15^-k) 0.3 m/s, as numbers worked out by hand (not the code's expression)."""
+    expected = [0.0, 0.0391304348, 0.0731568998, 0.1027451303, 0.1284740264, 0.1508469795]
+    np.testing.assert_allclose(speed(np.arange(6), 0.3, 1.15), expected, atol=1e-9)
+    assert speed(np.array([50]), 0.3, 1.15)[0] == pytest.approx(0.29972, abs=1e-5)  # 1.15^50 = 1083.7: near V_max
 
 
 def test_fish_moves_in_its_first_step():
