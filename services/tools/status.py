@@ -1,4 +1,7 @@
-"""`koi status`: the services alive on the bus (from liveliness), with version and counters."""
+"""`koi status`: the services alive on the bus (from liveliness), with version and counters.
+
+`--require SERVICE` (repeatable) makes it a healthcheck: exit 1, naming what is missing, when any
+of those services has no live token (compose's `healthcheck`, scripts)."""
 
 from __future__ import annotations
 
@@ -35,6 +38,8 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi status", description="List the Koi services alive on the bus.")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     ap.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies (default 2)")
+    ap.add_argument("--require", action="append", default=[], metavar="SERVICE",
+                    help="exit 1 unless this service is alive (repeatable; a healthcheck)")
     add_zenoh_flags(ap, fish=False)
     return ap
 
@@ -57,6 +62,10 @@ def main(argv=None) -> int:
             counters = r.get("counters") or {}
             text = " ".join(f"{k}={v}" for k, v in sorted(counters.items())) or r.get("error", "")
             print(f"{r['service']:<10} {r['instance']:<28} {r.get('version', '?'):<8} {text}")
+    missing = sorted(set(args.require) - {r["service"] for r in rows})
+    if missing:
+        print(f"koi status: not alive under {args.prefix}/svc: {', '.join(missing)}", file=sys.stderr)
+        return 1
     return 0 if rows else 1
 
 

@@ -123,6 +123,10 @@ def test_status_and_echo(bus, koi):
     assert p.returncode == 0 and "sim" in p.stdout and "router" in p.stdout, p.stderr
     p = koi("status", "--connect", bus.endpoint, "--json")
     assert {r["service"] for r in json.loads(p.stdout)} >= {"sim", "router"}
+    p = koi("status", "--connect", bus.endpoint, "--require", "sim", "--require", "router")
+    assert p.returncode == 0, p.stderr
+    p = koi("status", "--connect", bus.endpoint, "--require", "sim", "--require", "radio", "--require", "tracker")
+    assert p.returncode == 1 and "not alive under koi/svc: radio, tracker" in p.stderr
 
     import subprocess
     import sys
