@@ -8,6 +8,9 @@ from koi.proto.codec import ENCODING, MAX_PAYLOAD_BYTES, DecodeError, EncodeErro
 from koi.proto.keys import Keys
 from koi.proto.messages import (
     MESSAGE_TYPES,
+    Applied,
+    Arm,
+    Telemetry,
     POSE_SOURCES,
     REASONS,
     SCHEMA_VERSION,
@@ -22,6 +25,9 @@ from koi.proto.messages import (
 )
 
 __all__ = [
+    "Applied",
+    "Arm",
+    "Telemetry",
     "ENCODING",
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",

@@ -15,7 +15,8 @@ from typing import Any
 
 import msgpack
 
-from koi.proto.messages import MESSAGE_TYPES, POLICY_FORMATS, POSE_SOURCES, REASONS, SCHEMA_VERSION, Path
+from koi.proto.messages import (FISH_STATES, GATEWAY_STATES, LINK_STATES, MESSAGE_TYPES, MODES, POLICY_FORMATS,
+                                POSE_SOURCES, REASONS, SCHEMA_VERSION, Path)
 
 MAX_PAYLOAD_BYTES = 1 << 20
 """Largest payload the decoder accepts (1 MiB); anything larger is rejected unread."""
@@ -149,6 +150,12 @@ def _check_semantics(type_name: str, msg: Any) -> None:
         raise DecodeError(f"action.m: must be in 0..{N_ACTIONS - 1}, got {msg.m}")
     if type_name in ("path", "task"):
         msg.control_points = _control_points(msg, type_name)
+    if type_name == "telemetry":
+        for name, allowed in (("state", FISH_STATES), ("link", LINK_STATES), ("gateway", GATEWAY_STATES)):
+            if getattr(msg, name) not in allowed:
+                raise DecodeError(f"telemetry.{name}: {getattr(msg, name)!r} is not one of {', '.join(allowed)}")
+    if type_name == "applied" and msg.mode not in MODES:
+        raise DecodeError(f"applied.mode: must be 0, 1 or 2, got {msg.mode}")
     if type_name == "policy" and msg.format not in POLICY_FORMATS:
         raise DecodeError(f"policy.format: {msg.format!r} is not one of {', '.join(POLICY_FORMATS)}")
 

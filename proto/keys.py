@@ -1,6 +1,7 @@
 """Key expressions of the wire contract.
 
-Per fish: `<prefix>/<fish>/pose|obs|action|path|reset`, and the queryable `<prefix>/<fish>/task`. Per service instance: the liveliness token
+Per fish: `<prefix>/<fish>/pose|obs|action|path|reset|arm|telemetry|applied`, and the queryable
+`<prefix>/<fish>/task`. Per service instance: the liveliness token
 `<prefix>/svc/<service>/<instance>` and the queryable `<prefix>/svc/<service>/<instance>/info`.
 """
 
@@ -8,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-FISH_TOPICS = ("pose", "obs", "action", "path", "reset", "task")
+FISH_TOPICS = ("pose", "obs", "action", "path", "reset", "task", "arm", "telemetry", "applied")
 _FORBIDDEN = set("/*$#?")
 
 

@@ -21,6 +21,13 @@ POSE_SOURCES = ("sim", "camera-sim", "tracker", "replay")
 REASONS = ("off_path", "end_of_path", "time_limit")
 """Why a run ended (`Obs.reason`); None while the run goes on."""
 
+FISH_STATES = ("swimming", "stopped", "link_lost")
+"""What the fish's firmware reports (`Telemetry.state`): link_lost = stopped by its own link timeout."""
+LINK_STATES = ("ok", "lost")
+GATEWAY_STATES = ("armed", "failsafe", "disarmed")
+MODES = (0, 1, 2)
+"""Command modes: 0 swim, 1 stop (the CPG's amplitudes go to 0), 2 straight (swim with u = 0)."""
+
 
 @dataclass
 class Pose:
@@ -112,6 +119,48 @@ class Task:
 
 
 @dataclass
+class Arm:
+    """Arm the radio gateway for run `run` (nil: for the run of the next action), as a reset does."""
+
+    fish: str
+    stamp: float
+    seq: int | None = None
+    run: int | None = None
+
+
+@dataclass
+class Telemetry:
+    """The radio link and the fish's firmware as the gateway sees them."""
+
+    fish: str
+    stamp: float
+    seq: int
+    frame_seq: int
+    battery_v: float
+    state: str
+    rx_ok: int
+    rx_bad: int
+    link: str
+    gateway: str
+    last_ack_seq: int | None = None
+    rtt_s: float | None = None
+    trips: int = 0
+
+
+@dataclass
+class Applied:
+    """What the fish's firmware applies now (u in rad, mode), published on every change."""
+
+    fish: str
+    stamp: float
+    seq: int
+    frame_seq: int
+    k: int
+    u: float
+    mode: int
+
+
+@dataclass
 class PolicyUpdate:
     """A learned policy for the policy services serving `name`, sent on `<prefix>/policy/<name>`.
 
@@ -150,6 +199,9 @@ MESSAGE_TYPES: dict[str, type] = {
     "path": Path,
     "reset": Reset,
     "task": Task,
+    "arm": Arm,
+    "telemetry": Telemetry,
+    "applied": Applied,
     "policy": PolicyUpdate,
     "info": Info,
 }

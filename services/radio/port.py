@@ -1,0 +1,105 @@
+"""A serial port behind a URL (pyserial: `/dev/ttyUSB0`, a pty or a symlink to one, `loop://`,
+`socket://host:port`, `rfc2217://...`) that survives the device going away: a reader thread
+reads what comes, splits it into frames' chunks (`frames.Deframer`) and hands them on; when the
+port fails it is closed and reopened with backoff (0.1 s doubling to 2 s), and the owner is told
+once when it is lost and once when it is back."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+import serial
+
+from koi.services.radio.frames import Deframer
+
+BACKOFF = (0.1, 2.0)
+
+
+class PortError(RuntimeError):
+    """A port that cannot be opened at start; the text names the URL and the reason."""
+
+
+class Port:
+    def __init__(self, url: str, baud: int, on_chunk: Callable[[bytes | None, float], None] = lambda c, t: None,
+                 on_state: Callable[[str, str], None] = lambda state, why: None):
+        """Open the port (PortError if that fails) and start reading; `on_chunk` and `on_state`
+        may be set later (a service opens the port before its bus session, to fail early)."""
+        self.url, self.baud = url, baud
+        self.on_chunk, self.on_state = on_chunk, on_state
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.ser = self._open()  # the first open must work: a wrong URL is an error, not a retry
+        self.up = True
+        self.bytes_out = 0
+        self._thread = threading.Thread(target=self._read_loop, daemon=True, name="radio-port")
+        self._thread.start()
+
+    def _open(self):
+        try:
+            return serial.serial_for_url(self.url, baudrate=self.baud, timeout=0.05, write_timeout=1.0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise PortError(f"cannot open {self.url}: {exc}") from None
+
+    def write(self, data: bytes) -> bool:
+        """Write the bytes (whole); False if the port is down (the frame is lost, as on a radio)."""
+        with self._lock:
+            ser = self.ser if self.up else None
+            if ser is None:
+                return False
+            try:
+                ser.write(data)
+                ser.flush()
+                self.bytes_out += len(data)
+                return True
+            except (serial.SerialException, OSError) as exc:
+                self._lost(str(exc))
+                return False
+
+    def _lost(self, why: str) -> None:
+        if self.up:
+            self.up = False
+            try:
+                self.ser.close()
+            except Exception:
+                pass
+            self.on_state("lost", why)
+
+    def _read_loop(self) -> None:
+        deframer = Deframer()
+        delay = BACKOFF[0]
+        while not self._stop.is_set():
+            if not self.up:
+                if self._stop.wait(delay):
+                    return
+                try:
+                    ser = self._open()
+                except PortError:
+                    delay = min(delay * 2, BACKOFF[1])
+                    continue
+                with self._lock:
+                    self.ser, self.up = ser, True
+                deframer = Deframer()  # bytes before the first 0x00 after opening are not a frame
+                delay = BACKOFF[0]
+                self.on_state("back", self.url)
+                continue
+            try:
+                data = self.ser.read(256)
+            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+                with self._lock:
+                    self._lost(str(exc))
+                continue
+            if data:
+                now = time.monotonic()
+                for chunk in deframer.feed(data):
+                    self.on_chunk(chunk, now)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        with self._lock:
+            try:
+                self.ser.close()
+            except Exception:
+                pass
