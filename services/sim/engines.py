@@ -77,6 +77,48 @@ class PhysicsSingleFish:
         self._set_pose()
 
 
+class RadioPhysicsFish:
+    """One physics fish driven by the commands its firmware applies (`koi radio emulate`'s
+    `applied`: u in rad and a mode), as they come, in real time: from each swim command's arrival
+    X_c = u for h/2, then 0 until the next (eq. 2 timed by the radio, not by a step clock); mode 1
+    takes the CPG's amplitude targets to 0 (the fish coasts), mode 2 swims with u = 0. `t` is the
+    time since the reset (s); the fish starts stopped until a swim command comes."""
+
+    def __init__(self, model: FishModel):
+        self.model = model
+        self.fish = PhysicsFish(1, model)
+        self.fish.amplitude[:] = 0.0
+        self.u = 0.0
+        self.t = 0.0
+        self.run, self.k = -1, 0
+        self._set_pose()
+
+    def _set_pose(self) -> None:
+        x, y, yaw = self.fish.pose()
+        self.x, self.y, self.yaw = float(x[0]), float(y[0]), float(wrap_angle(yaw[0]))
+
+    def reset(self, run: int, x: float, y: float, yaw: float) -> None:
+        amplitude = self.fish.amplitude.copy()
+        self.fish.reset(x, y, yaw)
+        self.fish.amplitude[:] = amplitude
+        self.run, self.k, self.t = run, 0, 0.0
+        self._set_pose()
+
+    def command(self, u: float, mode: int) -> None:
+        """A command applied now: its offset stroke starts here."""
+        self.fish.end_step(np.array([self.u]))
+        self.u = float(u) if mode == 0 else 0.0
+        self.fish.amplitude[:] = 0.0 if mode == 1 else 1.0
+
+    def advance_to(self, t: float) -> None:
+        """Integrate to `t` seconds after the reset."""
+        dt = t - self.t
+        if dt > 0:
+            self.fish.advance(np.array([self.u]), float(self.fish.tau[0]) + dt)
+            self.t = t
+            self._set_pose()
+
+
 def make_fish(engine: str, table: SurrogateModel, fish_model: FishModel | None = None):
     """A fish of `engine`: the surrogate with `table`, or the physics fish (`fish_model`, the
     shipped default if None) driven by `table`'s inputs X^m."""

@@ -25,6 +25,12 @@ stops: the physics fish's CPG amplitudes go to 0 (it coasts to rest), the surrog
 put. The stop is latched until the next reset, logged once and shown as info `state.stopped`
 (`end_of_run` or `failsafe`); frames keep coming, without `k`.
 
+Radio (`--radio`, real time and the physics engine only): the fish is driven by what its firmware
+applies (`<prefix>/<fish>/applied`, from `koi radio emulate`), not by actions, so that policy ->
+radio -> serial -> firmware -> physics fish -> camera runs with no hardware; the sim's own failsafe
+timer is off (the radio and the emulator decide), and its poses are the camera's, without `k`
+(guidance runs with `--step-clock`, as with a tracker).
+
 Stalls (lockstep): when no action for the current step arrives for RESEND_S seconds (a policy
 that restarted mid-run, say), the sim publishes the step's pose again, every RESEND_S seconds
 until an action comes or the run ends (its done obs); the stall is logged once.
@@ -40,7 +46,7 @@ from collections import deque
 from koi.proto import Pose
 from koi.services.runtime import Node, add_zenoh_flags
 from koi.services.sim.camera import FRAME_PERIOD, SOURCE, Camera
-from koi.services.sim.engines import add_engine_flags, camera_spec, load_engine, make_fish
+from koi.services.sim.engines import RadioPhysicsFish, add_engine_flags, camera_spec, load_engine, make_fish
 from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.surrogate import ModelError, SurrogateModel
 from koi.services.helpfmt import HelpFormatter
@@ -53,8 +59,10 @@ RESEND_S = 0.5
 
 class SimService:
     def __init__(self, node: Node, model: SurrogateModel, lockstep: bool, engine: str = "surrogate",
-                 fish_model: FishModel | None = None, camera: Camera | None = None, failsafe_s: float = 1.0):
+                 fish_model: FishModel | None = None, camera: Camera | None = None, failsafe_s: float = 1.0,
+                 radio: bool = False):
         self.node, self.model, self.lockstep = node, model, lockstep
+        self.radio = radio
         self.failsafe_s = failsafe_s
         self.stopped: str | None = None  # end_of_run | failsafe, latched until the next reset
         self.run_over = True  # no run yet, or its done obs was seen
@@ -62,7 +70,7 @@ class SimService:
         self.last_step_pose: Pose | None = None  # lockstep: the pose that starts the step waited for
         self.stalled = False
         self.engine = engine
-        self.fish = make_fish(engine, model, fish_model)
+        self.fish = RadioPhysicsFish(fish_model or FishModel.default()) if radio else make_fish(engine, model, fish_model)
         self.camera = camera
         self.source = SOURCE if camera else "sim"
         self.seq = 0
@@ -71,6 +79,10 @@ class SimService:
         self.next_frame = 0
         self.pending: deque = deque()  # real-time: (due Unix time, Pose) waiting out the latency
         node.subscribe("reset", self.on_reset)
+        if radio:
+            node.subscribe("applied", self.on_applied)
+            node.every(FRAME_PERIOD / 2, self.on_tick_radio)
+            return
         node.subscribe("action", self.on_action)
         node.subscribe("obs", self.on_obs)
         if lockstep:
@@ -121,7 +133,7 @@ class SimService:
         self.node.log.info("reset: run %d at (%.3f, %.3f, %.3f)", msg.run, msg.x, msg.y, msg.yaw)
         if not self.lockstep:
             self.t0, self.next_frame = time.time(), 1
-        self.publish_pose(self.fish.x, self.fish.y, self.fish.yaw, 0.0, 0)
+        self.publish_pose(self.fish.x, self.fish.y, self.fish.yaw, 0.0, None if self.radio else 0)
 
     def on_action(self, msg, _key) -> None:
         f = self.fish
@@ -137,6 +149,25 @@ class SimService:
             self.publish_pose(f.x, f.y, f.yaw, f.t, f.k)
         else:
             self.m_in_force = msg.m
+
+    # --- radio ------------------------------------------------------------------------------------
+    def on_applied(self, msg, _key) -> None:
+        if self.t0 is not None:
+            self.fish.advance_to(time.time() - self.t0)
+        self.fish.command(msg.u, msg.mode)
+        self.node.counters[f"applied.mode{msg.mode}"] += 1
+
+    def on_tick_radio(self, now: float) -> None:
+        """Radio: the camera's frames every 40 ms, the fish integrated up to each."""
+        while self.pending and self.pending[0][0] <= now:
+            self.node.publish("pose", self.pending.popleft()[1])
+        if self.t0 is None:
+            return
+        while self.t0 + self.next_frame * FRAME_PERIOD <= now:
+            t_frame = self.next_frame * FRAME_PERIOD
+            self.fish.advance_to(t_frame)
+            self.publish_pose(self.fish.x, self.fish.y, self.fish.yaw, t_frame, None)
+            self.next_frame += 1
 
     def on_obs(self, msg, _key) -> None:
         if msg.done and msg.run == self.fish.run:
@@ -195,6 +226,9 @@ def parser() -> argparse.ArgumentParser:
                                  "physics fish seen by a simulated camera): subscribes reset and action, publishes pose.")
     ap.add_argument("--lockstep", action="store_true",
                     help="step on each action instead of every h seconds of wall time")
+    ap.add_argument("--radio", action="store_true",
+                    help="physics engine, real time: swim by what the fish's firmware applies (koi radio emulate's "
+                         "applied) instead of by actions")
     ap.add_argument("--failsafe-s", type=float, default=1.0, metavar="S",
                     help="real time: stop the fish after S seconds without a valid action of its run (0: off)")
     add_engine_flags(ap)
@@ -210,10 +244,15 @@ def main(argv=None) -> int:
     except (ModelError, FishModelError) as exc:
         print(f"koi sim: error: {exc}", file=sys.stderr)
         return 2
+    if args.radio and (args.lockstep or args.engine != "physics"):
+        print("koi sim: error: --radio needs --engine physics in real time (no --lockstep): the radio's commands "
+              "come on the wall clock", file=sys.stderr)
+        return 2
     if args.failsafe_s < 0:
         print("koi sim: error: --failsafe-s must be 0 (off) or a positive number of seconds", file=sys.stderr)
         return 2
-    config = {"lockstep": args.lockstep, "failsafe_s": args.failsafe_s, "engine": args.engine,
+    config = {"lockstep": args.lockstep, "radio": args.radio, "failsafe_s": 0.0 if args.radio else args.failsafe_s,
+              "engine": args.engine,
               "model": args.model or "embedded",
               "model_source": model.source, "fish": args.fish, "prefix": args.prefix}
     if fish_model is not None:
@@ -221,6 +260,6 @@ def main(argv=None) -> int:
                       effects=fish_model.effects.on(), camera=spec.__dict__ if spec else None)
     node = Node("sim", args, config)
     camera = Camera(spec, args.camera_seed) if spec else None
-    svc = SimService(node, model, args.lockstep, args.engine, fish_model, camera, args.failsafe_s)
+    svc = SimService(node, model, args.lockstep, args.engine, fish_model, camera, args.failsafe_s, args.radio)
     node.state = svc.state
     return node.run()

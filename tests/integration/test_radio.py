@@ -149,3 +149,31 @@ def test_a_port_that_goes_away_is_reopened(bus, link):
     n = info_of(s, "emulator").counters.get("rx.ok", 0)
     assert wait_for(lambda: info_of(s, "emulator").counters.get("rx.ok", 0) > n + 2, 5)
     assert gw.alive() and fw.alive()
+
+
+def test_policy_radio_firmware_physics_fish_camera_loop(bus, link):
+    """policy -> radio -> serial -> firmware -> physics fish -> camera -> guidance (step clock):
+    a short run goes to its end with no hardware, and the recording of it holds the chain."""
+    from koi.proto import Path
+    from koi.services.up.driver import Driver
+
+    bus.start("sim", "koi.services.sim", ["--engine", "physics", "--radio"])
+    bus.start("guidance", "koi.services.guidance", ["--step-clock"])
+    bus.start("policy", "koi.services.policy")
+    gw, fw, s = start_pair(bus, link)
+    bus.wait_alive(s, {"sim", "guidance", "policy"})
+    applied, sub = collect(s, "applied")
+    poses, sub_p = collect(s, "pose")
+    driver = Driver(s, KEYS, "fish1")
+    driver.send_path("line", [[0.4, 1.0], [1.6, 1.0]])
+    log = driver.run_episode(1, (0.45, 0.97, 0.0), progress_timeout=10.0)
+    sub.undeclare()
+    sub_p.undeclare()
+    assert log.done is not None and log.done.reason == "end_of_path", log.done
+    assert sum(1 for _, a in applied if a.mode == 0) >= 3
+    assert {p.source for _, p in poses} == {"camera-sim"} and all(p.k is None for _, p in poses)
+    xs = [p.x for _, p in poses]
+    assert max(xs) > 1.4  # it swam along the line
+    c = info_of(s, "sim").counters
+    assert c.get("applied.mode0", 0) >= 3 and c.get("rx.action", 0) == 0  # driven by the firmware, not the actions
+    driver.close()
