@@ -84,8 +84,10 @@ class Port:
                 delay = BACKOFF[0]
                 self.on_state("back", self.url)
                 continue
-            try:
-                data = self.ser.read(256)
+            try:  # one byte (or the 50 ms timeout), then whatever else is already there: no batching delay
+                data = self.ser.read(1)
+                if data and self.ser.in_waiting:
+                    data += self.ser.read(self.ser.in_waiting)
             except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
                 with self._lock:
                     self._lost(str(exc))
