@@ -44,10 +44,9 @@ def session(endpoint):
     return open_session(argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[]))
 
 
-def round_trip(link: Link, n: int) -> tuple[np.ndarray, float]:
-    acks: dict[int, float] = {}
-    got = threading.Event()
-    rx = F.Receiver(F.TO_GATEWAY)
+def accepted(types, handler):
+    """A port's on_chunk that hands each frame a Receiver accepts to handler(frame)."""
+    rx = F.Receiver(types)
 
     def on_chunk(chunk, t):
         if chunk is None:
@@ -56,11 +55,21 @@ def round_trip(link: Link, n: int) -> tuple[np.ndarray, float]:
             frame = rx.accept(chunk, t)
         except F.FrameError:
             return
+        handler(frame)
+
+    return on_chunk
+
+
+def round_trip(link: Link, n: int) -> tuple[np.ndarray, float]:
+    acks: dict[int, float] = {}
+    got = threading.Event()
+
+    def on_frame(frame):
         if isinstance(frame.body, F.Ack):
             acks[frame.body.acked_seq] = time.perf_counter()
             got.set()
 
-    port = Port(link.paths[0], 57600, on_chunk)
+    port = Port(link.paths[0], 57600, accepted(F.TO_GATEWAY, on_frame))
     seq = F.SeqCounter(1)
     rtts = []
     try:
@@ -90,22 +99,15 @@ def round_trip(link: Link, n: int) -> tuple[np.ndarray, float]:
 def failsafe(link: Link, endpoint: str, trials: int) -> np.ndarray:
     stops: list[float] = []
     arrived = threading.Event()
-    rx = F.Receiver(F.TO_FISH)
+    waiting = threading.Event()
 
-    def on_chunk(chunk, t):
-        if chunk is None:
-            return
-        try:
-            frame = rx.accept(chunk, t)
-        except F.FrameError:
-            return
+    def on_frame(frame):
         if isinstance(frame.body, F.Command) and frame.body.mode == F.MODE_STOP and waiting.is_set():
             stops.append(time.perf_counter())
             waiting.clear()
             arrived.set()
 
-    waiting = threading.Event()
-    far = Port(link.paths[1], 57600, on_chunk)
+    far = Port(link.paths[1], 57600, accepted(F.TO_FISH, on_frame))
     s = session(endpoint)
     resets = declare_publisher(s, KEYS.fish("fish1", "reset"))
     actions = declare_publisher(s, KEYS.fish("fish1", "action"))

@@ -13,7 +13,7 @@ import time
 from koi.proto import Applied
 from koi.services.helpfmt import HelpFormatter
 from koi.services.radio.firmware import FirmwareCore
-from koi.services.radio.port import Port, PortError
+from koi.services.radio.port import Port, PortError, serve
 from koi.services.radio.service import add_port_flags, load_key_flag
 from koi.services.runtime import Node, add_zenoh_flags
 
@@ -25,9 +25,7 @@ class EmulatorService:
         self.published_changes = 0
         self.applied_seq = 0
         self.port = port
-        port.on_chunk = lambda chunk, t: node.call_soon(self.on_chunk, chunk, t)
-        port.on_state = lambda state, why: node.call_soon(self.on_port, state, why)
-        node.at_close(self.port.close)
+        serve(port, node, self.on_chunk)
         node.every(0.01, self.on_tick)
 
     def state(self) -> dict:
@@ -62,12 +60,6 @@ class EmulatorService:
         if state == 0 and self.core.state == 2:
             self.node.log.warning("no valid frame for %.1f s: stopped by its own link timeout", 1.0)
         self._publish_change()
-
-    def on_port(self, state: str, why: str) -> None:
-        if state == "lost":
-            self.node.log.warning("serial port lost (%s): reopening with backoff", why)
-        else:
-            self.node.log.info("serial port back: %s", why)
 
 
 def parser() -> argparse.ArgumentParser:

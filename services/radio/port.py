@@ -105,3 +105,18 @@ class Port:
                 self.ser.close()
             except Exception:
                 pass
+
+
+def serve(port: Port, node, on_chunk: Callable[[bytes | None, float], None]) -> None:
+    """Run a port inside a service: its chunks go to `on_chunk(chunk, t)` on the node's loop, its
+    losses and returns are logged there once each, and it closes with the node."""
+
+    def on_state(state: str, why: str) -> None:
+        if state == "lost":
+            node.log.warning("serial port lost (%s): reopening with backoff", why)
+        else:
+            node.log.info("serial port back: %s", why)
+
+    port.on_chunk = lambda chunk, t: node.call_soon(on_chunk, chunk, t)
+    port.on_state = lambda state, why: node.call_soon(on_state, state, why)
+    node.at_close(port.close)

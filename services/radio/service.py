@@ -17,7 +17,7 @@ import time
 from koi.services.helpfmt import HelpFormatter
 from koi.services.radio import frames as F
 from koi.services.radio.gateway import GatewayCore
-from koi.services.radio.port import Port, PortError
+from koi.services.radio.port import Port, PortError, serve
 from koi.services.runtime import Node, add_zenoh_flags
 
 MODES = {"stop": F.MODE_STOP, "straight": F.MODE_STRAIGHT}
@@ -32,9 +32,7 @@ class RadioService:
         node.subscribe("obs", self.on_obs)
         node.subscribe("arm", self.on_arm)
         self.port = port
-        port.on_chunk = lambda chunk, t: node.call_soon(self.on_chunk, chunk, t)
-        port.on_state = lambda state, why: node.call_soon(self.on_port, state, why)
-        node.at_close(self.port.close)
+        serve(port, node, self.on_chunk)
         node.every(0.01, self.on_tick)
 
     def state(self) -> dict:
@@ -93,12 +91,6 @@ class RadioService:
         if self.core.rx.resyncs > self.node.counters.get("seq.resync", 0):
             self.node.counters["seq.resync"] = self.core.rx.resyncs
             self.node.log.info("seq resync: took the fish's frames from seq %d", frame.seq if frame else -1)
-
-    def on_port(self, state: str, why: str) -> None:
-        if state == "lost":
-            self.node.log.warning("serial port lost (%s): reopening with backoff", why)
-        else:
-            self.node.log.info("serial port back: %s", why)
 
 
 def add_port_flags(ap: argparse.ArgumentParser) -> None:
