@@ -51,7 +51,10 @@ class EmulatorService:
                 self.node.counters[f"bad.{reason}"] = n
 
     def on_chunk(self, chunk, t: float) -> None:
+        resyncs = self.core.rx.resyncs
         self._write(self.core.on_chunk(chunk, t))
+        if self.core.rx.resyncs > resyncs:
+            self.node.log.info("seq resync: took the gateway's frames from seq %s", self.core.rx.last_seq)
         self._publish_change()
 
     def on_tick(self, _t: float) -> None:

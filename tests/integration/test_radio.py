@@ -177,3 +177,29 @@ def test_policy_radio_firmware_physics_fish_camera_loop(bus, link):
     c = info_of(s, "sim").counters
     assert c.get("applied.mode0", 0) >= 3 and c.get("rx.action", 0) == 0  # driven by the firmware, not the actions
     driver.close()
+
+
+def test_a_noisy_link_is_counted_and_a_restarted_gateway_is_resynced(bus, link, tmp_path):
+    """Byte loss and bit flips on the link: frames rejected per reason, nothing crashes; a keyed
+    gateway that restarts (a new random seq) is taken again after the fish's resync."""
+    key = tmp_path / "radio.key"
+    key.write_bytes(bytes(range(32)))
+    gw, fw, s = start_pair(bus, link, ["--key", str(key)], ["--key", str(key)])
+    assert wait_for(lambda: info_of(s, "emulator").counters.get("rx.ok", 0) >= 3, 5)
+    link.loss, link.flip = 0.05, 0.05
+    time.sleep(2.0)
+    link.loss = link.flip = 0.0
+    c = info_of(s, "emulator").counters
+    assert c.get("rx.bad", 0) >= 2 and sum(v for k, v in c.items() if k.startswith("bad.")) == c["rx.bad"]
+    ok = info_of(s, "emulator").counters.get("rx.ok", 0)
+    assert wait_for(lambda: info_of(s, "emulator").counters.get("rx.ok", 0) > ok + 3, 5)  # clean again
+    gw.proc.kill()
+    gw.proc.wait()
+    bus.children.remove(gw)
+    before = info_of(s, "emulator").counters.get("rx.ok", 0)
+    bus.start("radio", "koi.services.radio", ["--port", link.paths[0], "--key", str(key)])
+    # its random first seq is either inside the window (taken at once) or not (taken after 2.5 s
+    # of nothing accepted: "seq resync" in the fish's log); either way within a few seconds
+    assert wait_for(lambda: info_of(s, "emulator").counters.get("rx.ok", 0) > before + 3, 10)
+    log = (bus.log_dir / "emulator.log").read_text()
+    assert fw.alive() and "Traceback" not in log
