@@ -123,10 +123,14 @@ def seeds() -> dict[str, list[bytes]]:
     out: dict[str, list[bytes]] = {name: [] for name in TARGETS}
     for _key, kind, msg in sample_messages():
         out[f"decode_{kind}"].append(encode(msg))
-    from koi.proto import Info, Task
+    from koi.proto import Applied, Arm, Info, Task, Telemetry
 
     out["decode_info"].append(encode(Info("sim", "h-1", "0.1.0", {"a": 1}, {"rx.pose": 3}, {"run": 1})))
     out["decode_task"].append(encode(Task("fish1", "p", [[0.3, 1.0], [2.7, 1.0]], 1, 1.7e9, 4, 1.7e9)))
+    out["decode_arm"] += [encode(Arm("fish1", 1.7e9, 1, 3)), encode(Arm("fish1", 1.7e9))]
+    out["decode_telemetry"].append(encode(Telemetry("fish1", 1.7e9, 1, 9, 7.4, "swimming", 10, 1, "ok", "armed", 8,
+                                                    0.0004, 0)))
+    out["decode_applied"].append(encode(Applied("fish1", 1.7e9, 1, 9, 5, 0.35, 0)))
     out["decode_pose"].append(msgpack.packb({"schema": 1, "fish": "f", "seq": 1, "stamp": 0, "x": 1, "y": 1, "yaw": 0,
                                              "source": "sim"}))
     mc = os.path.join(_DIR, "seed.mcap")

@@ -67,6 +67,9 @@ def test_commands_reach_the_fish_and_the_failsafe_trips_and_latches(bus, link):
     time.sleep(0.3)
     assert info_of(s, "radio").state["gateway"] == "failsafe"
     assert info_of(s, "emulator").state["state"] == "stopped"
+    n = info_of(s, "emulator").counters.get("rx.ok", 0)
+    time.sleep(1.0)  # tripped, the gateway repeats its stop every 0.2 s
+    assert info_of(s, "emulator").counters.get("rx.ok", 0) - n >= 4
     assert any(t.gateway == "failsafe" and t.trips == 1 for _, t in telemetry)
     assert wait_for(lambda: any(t.link == "ok" and t.battery_v > 7 for _, t in telemetry), 3)
     # a new run re-arms; its done obs disarms without a trip
@@ -80,6 +83,13 @@ def test_commands_reach_the_fish_and_the_failsafe_trips_and_latches(bus, link):
     time.sleep(1.2)
     assert info_of(s, "radio").counters.get("trips") == 1  # no second trip
     assert info_of(s, "emulator").state["state"] == "stopped"
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "koi.services.cli", "radio", "arm", "--run", "3", "--connect", bus.endpoint],
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 0, p.stderr
+    assert wait_for(lambda: info_of(s, "radio").state["gateway"] == "armed" and info_of(s, "radio").state["armed_run"] == 3)
     sub_a.undeclare()
     sub_t.undeclare()
 
