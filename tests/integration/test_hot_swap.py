@@ -88,7 +88,8 @@ def test_hot_swap_in_real_time(bus, tmp_path, koi):
         assert actions[k][1] < poses[k + 1].stamp, f"action {k} arrived after its step ended"
     names = [actions[k][0].policy for k in range(K)]
     swap = names.index(b_name)
-    assert names[:swap] == [a_name] * swap and names[swap:] == [b_name] * (K - swap) and 3 <= swap <= 9
+    # the push starts after action 3 and needs 2-4 s (a process that loads torch): the swap lands mid-run
+    assert names[:swap] == [a_name] * swap and names[swap:] == [b_name] * (K - swap) and 3 <= swap <= 12
     assert [actions[k][0].m for k in range(K)] == [3] * swap + [4] * (K - swap)
     (info,) = query_info(s, "koi/svc/policy/*/info")
     assert info.counters.get("swapped.policy") == 1 and info.counters.get("rejected.policy") == 2
