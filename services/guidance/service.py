@@ -53,6 +53,7 @@ class GuidanceService:
         self.ended: set[int] = set()
         self.last: tuple[int, int] | None = None  # (run, k) of the last observation
         self.seq = 0
+        self.last_pose_key: tuple[int, int] | None = None  # (run, seq) of the last pose observed
         self.in_run: int | None = None  # the run in progress: from its reset or pose 0 to its done obs
         self.run_active_at = 0.0  # time.monotonic() of the last sign of life of that run
         node.subscribe("path", self.on_path)
@@ -145,6 +146,11 @@ class GuidanceService:
         if self.follower is None:
             self.node.counters["nopath.pose"] += 1
             return
+        if k == 0 and not self.step_clock and self.last_pose_key == (run, pose.seq) and self.last == (run, 0):
+            # the same pose 0 again (the lockstep sim re-sends the pose its step waits on): not a new start
+            self.node.counters["ignored.pose"] += 1
+            return
+        self.last_pose_key = (run, pose.seq)
         if k == 0:  # pose 0 starts the run afresh, also a run number seen before
             self.ended.discard(run)
             if self.last is not None and self.last[0] == run:
