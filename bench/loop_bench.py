@@ -29,6 +29,7 @@ from koi.services.guidance.curves import episode_curve  # noqa: E402
 from koi.services.runtime.flags import zenoh_config  # noqa: E402
 from koi.services.up import procs  # noqa: E402
 from koi.services.up.driver import Driver  # noqa: E402
+from koi.services.runtime.bus import AliveWatch  # noqa: E402
 from koi.services.up.main import wait_alive  # noqa: E402
 
 
@@ -50,7 +51,9 @@ def main() -> int:
         children.append(procs.start("policy", "koi.services.policy", common, logs))
         s = zenoh.open(zenoh_config(_ap.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])))
         keys = Keys()
-        wait_alive(s, keys, children, 20)
+        watch = AliveWatch(s, keys.all_tokens)
+        wait_alive(watch, children, 20)
+        watch.close()
         driver = Driver(s, keys, "fish1")
         plan = [episode_curve(a.curve, a.seed, i) for i in range(a.episodes)]
         latencies, step_times, n_steps, loop_s = [], [], 0, 0.0
