@@ -303,7 +303,7 @@ class Receiver:
     `accept(chunk, now)` returns the Frame or raises FrameError; `rx_ok` and `rx_bad` (and
     `bad[reason]`) count what it saw. With a key, d = (seq - last accepted) mod 65536 must be in
     1..32767, except right after start or RESYNC_S seconds of nothing accepted: then any valid
-    frame is taken (`resyncs` counts those, after the first)."""
+    frame is taken whatever its seq (`resyncs` counts those, the first one at start included)."""
 
     def __init__(self, accept: frozenset, key: bytes | None = None):
         self.types, self.key = accept, key
@@ -329,7 +329,7 @@ class Receiver:
             self.rx_bad += 1
             self.bad[exc.reason] += 1
             raise
-        if resync and self.last_seq is not None:
+        if resync:
             self.resyncs += 1
         self.last_seq, self.last_at = frame.seq, now
         self.rx_ok += 1

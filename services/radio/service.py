@@ -90,7 +90,7 @@ class RadioService:
             self._telemetry()
         if self.core.rx.resyncs > self.node.counters.get("seq.resync", 0):
             self.node.counters["seq.resync"] = self.core.rx.resyncs
-            self.node.log.info("seq resync: took the fish's frames from seq %d", frame.seq if frame else -1)
+            self.node.log.info("seq resync: took the fish's frames from seq %s", self.core.rx.last_seq)
 
 
 def add_port_flags(ap: argparse.ArgumentParser) -> None:

@@ -129,7 +129,7 @@ def test_keyed_receiver_rejects_unsigned_wrong_and_replayed_frames_and_resyncs()
     # a sender that restarted (a random seq) is taken after 2.5 s of nothing accepted
     with pytest.raises(F.FrameError):
         rx.accept(wire(cmd, 100), 2.0)
-    assert rx.accept(wire(cmd, 100), 0.3 + F.RESYNC_S).seq == 100 and rx.resyncs == 1
+    assert rx.accept(wire(cmd, 100), 0.3 + F.RESYNC_S).seq == 100 and rx.resyncs == 2  # at start, and now
     assert rx.rx_ok == 4 and rx.rx_bad == 6
 
 
