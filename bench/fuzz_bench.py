@@ -8,7 +8,11 @@ error; anything else, a hang or a memory blow-up is a finding and fails the run.
 target: inputs, seconds, inputs per second, peak RSS, result.
 
     pip install -e '.[bench]'        # atheris
-    python bench/fuzz_bench.py [--runs N] [--targets a,b] [--timeout S] [--rss-mb MB]
+    python bench/fuzz_bench.py [--runs N] [--targets a,b] [--timeout S] [--rss-mb MB] [--plain]
+
+--plain runs a seeded random-and-mutation fuzzer in this process instead of atheris (no coverage
+guidance, no instrumentation, so several times faster; the same targets and seeds, and the same
+mutations as the test suite's hypothesis strategy: bit flips, cuts, inserts, special bytes).
 """
 
 from __future__ import annotations
@@ -41,6 +45,56 @@ def child(name: str, runs: int, timeout: int, rss_mb: int, seed: int) -> None:
     atheris.Fuzz()
 
 
+def mutate(rng, pool: list[bytes]) -> bytes:
+    """A random input, or a valid seed with 1-6 mutations."""
+    if not pool or rng.random() < 0.2:
+        return rng.randbytes(rng.randrange(0, 256))
+    data = bytearray(rng.choice(pool))
+    for _ in range(rng.randrange(1, 7)):
+        op, i = rng.randrange(4), rng.randrange(max(1, len(data)))
+        if op == 0 and data:
+            data[i] ^= 1 << rng.randrange(8)
+        elif op == 1:
+            del data[i:i + rng.randrange(1, 17)]
+        elif op == 2:
+            data[i:i] = rng.randbytes(rng.randrange(1, 17))
+        elif data:
+            data[i] = rng.choice([0x00, 0xFF, 0x7F, 0x80, 0xC0, 0xC1, 0xCB, 0xDC, 0xDE, 0x5B, 0x7B])
+    return bytes(data)
+
+
+def plain(names, runs: int, timeout: float, seed: int) -> int:
+    """The in-process fuzzer of --plain; prints a row per target, returns the number of findings."""
+    import random
+
+    from tests.fuzz.targets import TARGETS, seeds
+
+    pools = seeds()
+    findings = 0
+    print(f"{'target':<16} {'inputs':>9} {'s':>8} {'inputs/s':>9} {'peak RSS MB':>11}  result (plain)")
+    for name in names:
+        rng, target = random.Random(seed), TARGETS[name]
+        t0, slowest, result = time.perf_counter(), 0.0, "ok"
+        for i in range(runs):
+            data = mutate(rng, pools[name])
+            t = time.perf_counter()
+            try:
+                target(data)
+            except Exception as exc:  # a target lets only its documented error through: this is a finding
+                result = f"FINDING at input {i}: {type(exc).__name__}: {exc} (input {data[:64].hex()})"
+                break
+            slowest = max(slowest, time.perf_counter() - t)
+            if slowest > timeout:
+                result = f"FINDING: input {i} took {slowest:.1f} s"
+                break
+        wall = time.perf_counter() - t0
+        findings += result != "ok"
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"{name:<16} {i + 1:>9} {wall:>8.1f} {(i + 1) / wall:>9.0f} {rss:>11.0f}  {result}; slowest input "
+              f"{slowest * 1e3:.1f} ms", flush=True)
+    return findings
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=1_000_000, help="inputs per target (default 1,000,000)")
@@ -48,6 +102,7 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=int, default=10, help="seconds one input may take (default 10)")
     ap.add_argument("--rss-mb", type=int, default=2048, help="memory limit of a target process, MB (default 2048)")
     ap.add_argument("--seed", type=int, default=1, help="libFuzzer seed (default 1)")
+    ap.add_argument("--plain", action="store_true", help="a seeded mutation fuzzer in this process, not atheris")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
@@ -57,6 +112,8 @@ def main(argv=None) -> int:
     from tests.fuzz.targets import TARGETS
 
     names = a.targets.split(",") if a.targets else sorted(TARGETS)
+    if a.plain:
+        return 1 if plain(names, a.runs, a.timeout, a.seed) else 0
     print(f"{'target':<16} {'inputs':>9} {'s':>8} {'inputs/s':>9} {'peak RSS MB':>11}  result")
     failed = 0
     for name in names:
