@@ -12,6 +12,7 @@ import time
 
 from koi.proto import Applied
 from koi.services.helpfmt import HelpFormatter
+from koi.services.radio import frames as F
 from koi.services.radio.firmware import FirmwareCore
 from koi.services.radio.port import Port, PortError, serve
 from koi.services.radio.service import add_port_flags, load_key_flag
@@ -30,7 +31,7 @@ class EmulatorService:
 
     def state(self) -> dict:
         c = self.core
-        return {"state": ("swimming", "stopped", "link_lost")[c.state], "u": c.u(), "mode": c.mode, "k": c.k,
+        return {"state": F.FISH_STATES[c.state], "u": c.u(), "mode": c.mode, "k": c.k,
                 "joints": c.joint_angles(), "port": "up" if self.port.up else "down"}
 
     def _write(self, frames) -> None:

@@ -19,6 +19,8 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
+from koi.proto.messages import FISH_STATES, GATEWAY_STATES  # noqa: F401 (the frames' state numbers index these)
+
 VERSION = 1
 FLAG_SIGNED = 0x01
 COMMAND, HEARTBEAT, ACK, TELEMETRY = 0x01, 0x02, 0x81, 0x82
@@ -36,10 +38,8 @@ MODE_SWIM, MODE_STOP, MODE_STRAIGHT = 0, 1, 2
 M_NONE = 0xFF
 """The `m` of a COMMAND that carries no action (modes stop and straight)."""
 U_MAX_MRAD = 1000
-GATEWAY_STATES = ("armed", "failsafe", "disarmed")
-"""HEARTBEAT `state` 0, 1, 2."""
-FISH_STATES = ("swimming", "stopped", "link_lost")
-"""TELEMETRY `state` 0, 1, 2 (2: stopped by its own link timeout)."""
+# HEARTBEAT `state` 0, 1, 2 are GATEWAY_STATES[0..2]; TELEMETRY `state` 0, 1, 2 are FISH_STATES[0..2]
+# (2: stopped by its own link timeout): the names the bus carries (koi.proto.messages)
 SEQ_WINDOW = 32767
 RESYNC_S = 2.5
 """A keyed receiver that accepted nothing for this long (or since start) takes the next valid

@@ -318,13 +318,6 @@ class Recording:
                 return out
         return {}
 
-    def type_of(self, topic: str) -> str | None:
-        """The message type of a channel's topic (Koi's metadata, else by key)."""
-        for cid, ch in self.channels.items():
-            if ch.topic == topic:
-                return self._types.get(cid)
-        return type_of_key(topic)
-
     def messages(self, keys=None, start: float | None = None, end: float | None = None,
                  topics=None) -> Iterator[RecordedMessage]:
         """Messages in receive order (log time), optionally those whose topic intersects the key

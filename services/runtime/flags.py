@@ -60,17 +60,6 @@ def log_level(value: str) -> str:
     return level
 
 
-def default_log_level() -> str:
-    """KOI_LOG if set (checked like the flag), else INFO."""
-    env = os.environ.get("KOI_LOG")
-    if env is None:
-        return "INFO"
-    try:
-        return log_level(env)
-    except argparse.ArgumentTypeError as exc:
-        raise FlagError(f"KOI_LOG: {exc}") from None
-
-
 def add_logging_flags(ap: argparse.ArgumentParser) -> None:
     """--log-level (default: KOI_LOG or INFO)."""
     # argparse passes a string default through `type` too: a bad KOI_LOG is refused like a bad flag
@@ -102,11 +91,6 @@ def add_zenoh_flags(ap: argparse.ArgumentParser, fish: bool = True, mode: str = 
     k.add_argument("--instance", type=_chunk("instance"), default=None,
                    help="instance name in the liveliness token (default: <host>-<pid>)")
     add_logging_flags(k)
-
-
-def resolve_log_level(args) -> str:
-    """The --log-level flag, else KOI_LOG, else INFO (raises FlagError on a bad KOI_LOG)."""
-    return getattr(args, "log_level", None) or default_log_level()
 
 
 def default_instance() -> str:
@@ -213,9 +197,9 @@ class _IsoFormatter(logging.Formatter):
         return time.strftime("%Y-%m-%dT%H:%M:%S", self.converter(record.created)) + f".{int(record.msecs):03d}Z"
 
 
-def setup_logging(name: str, level: str | None = "INFO") -> logging.Logger:
+def setup_logging(name: str, level: str = "INFO") -> logging.Logger:
     """One line per event on stderr: ISO time (UTC, ms), service, level, message."""
-    level = log_level(level) if level else default_log_level()
+    level = log_level(level)
     root = logging.getLogger()
     if not root.handlers:
         handler = logging.StreamHandler(sys.stderr)

@@ -27,7 +27,7 @@ from koi.services.guidance.pathfile import PathFileError
 from koi.services.guidance.pathfile import load as load_path
 from koi.services.loop import episode_record
 from koi.services.runtime.bus import AliveWatch
-from koi.services.runtime.flags import FlagError, add_zenoh_flags, open_session, resolve_log_level
+from koi.services.runtime.flags import FlagError, add_zenoh_flags, open_session
 from koi.services.runtime.node import query_info
 from koi.services.runtime.version import git_revision
 from koi.services.up import procs
@@ -160,10 +160,6 @@ def main(argv=None) -> int:
         ap.error(f"--port {args.port}: a TCP port is 0 (a free one) to 65535")
     if not args.timeout > 0:
         ap.error(f"--timeout {args.timeout}: must be a positive number of seconds")
-    try:
-        log_level = resolve_log_level(args)
-    except FlagError:
-        return 2
     if args.policy != "los" and not Path(args.policy).is_file():
         ap.error(f"--policy {args.policy}: no such file (give los, or a policy.pt / policy.onnx)")
     try:
@@ -188,7 +184,7 @@ def main(argv=None) -> int:
             return 2
         endpoints = [f"tcp/127.0.0.1:{port}"]
     endpoint = endpoints[0]
-    passed = ["--log-level", log_level] + (["--config", args.config] if args.config else [])
+    passed = ["--log-level", args.log_level] + (["--config", args.config] if args.config else [])
     for item in args.cfg:
         passed += ["--cfg", item]
     common = [x for e in endpoints for x in ("--connect", e)] + ["--mode", args.mode or "client"] + passed

@@ -27,7 +27,7 @@ def conf_value(conf, key):
 def test_log_level_any_case(text, monkeypatch):
     assert parse(["--log-level", text]).log_level == text.upper()
     monkeypatch.setenv("KOI_LOG", text)
-    assert flags.resolve_log_level(parse([])) == text.upper()
+    assert parse([]).log_level == text.upper()
 
 
 def test_bad_log_levels_are_refused(monkeypatch, capsys):
