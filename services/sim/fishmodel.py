@@ -35,20 +35,26 @@ class Body:
     length: tuple = (0.20, 0.065, 0.065, 0.113)  # m; sums to 0.443 m (the paper's robot)
     mass: tuple = (0.61, 0.09, 0.08, 0.07)  # kg; sums to 0.85 kg
     height: tuple = (0.12, 0.07, 0.05, 0.04)  # mean depth of each link including fins, m
-    fin_span: float = 0.2  # caudal fin span at the trailing edge, m (feeds Lighthill's m_TE)
+    fin_span: float = 0.3  # caudal fin span at the trailing edge, m (feeds Lighthill's m_TE)
     C_N: tuple = (1.0, 1.0, 1.0, 1.0)  # normal drag coefficients
-    C_f: float = 0.006  # skin friction coefficient
-    C_D_head: float = 0.3  # the head's form drag on A_front
+    C_f: float = 0.004  # skin friction coefficient
+    C_D_head: float = 0.2  # the head's form drag on A_front
     A_front: float = 0.0045  # frontal area, m^2
     beta: float = 1.0  # Lighthill's added-mass factor
     axial_ratio: float = 0.07  # axial over lateral added mass
-    w_sep: float = 0.07  # separation scale of the fin's normal velocity, m/s (0: no saturation)
+    w_sep: float = 0.05  # separation scale of the fin's normal velocity, m/s (0: no saturation)
+    stall_angle: float = 0.0  # the fin's stall angle of attack, rad: the separation scale grows by |u_te| tan(this)
 
 
 @dataclass(frozen=True)
 class Servo:
-    w: float = 25.0  # natural frequency of the critically damped servo, rad/s
-    rate: float = 8.0  # rate limit, rad/s
+    """The joints' R/C servos (`physics.PhysicsFish.servo_torque`): a DC motor behind gears,
+    driven by a position controller whose voltage saturates at the supply."""
+
+    stall_torque: float = 0.14  # torque at rest and full drive, N m
+    no_load_speed: float = 8.7  # speed at full drive and no load, rad/s
+    gain: float = 6.0  # drive per position error, 1/rad: full drive beyond 1/6 rad
+    inertia: float = 0.002  # the motor's rotor inertia seen at the output (x gear ratio^2), kg m^2
     bias: tuple = (0.0, 0.0, 0.0)  # calibrated actuator asymmetry: rest angle of each joint, rad
     asymmetry: float = 0.0  # calibrated actuator asymmetry: commands to the right (< 0) are scaled by 1 + this
 

@@ -12,12 +12,22 @@ Model (SI units; angles counter-clockwise; the tank frame of the project, origin
   positive u turns the fish left, as in Table 1.
 - Actuation: the CPG (`koi.services.sim.cpg`, eq. 1-2, u(k) applied as eq. 2) gives the commanded
   joint angles; the calibrated actuator asymmetry scales commands to the right (negative) by
-  1 + `servo.asymmetry` and adds the rest angles `servo.bias` (plus the joint-bias effect); each
-  servo tracks that as a critically damped second-order system of natural frequency `servo.w`
-  (rad/s), its rate limited to `servo.rate` (rad/s).
-- Free motion: the head's (X, Y, theta) follow from Newton-Euler for the whole body with the
-  joint angles prescribed (Boyer, Porez & Khalil 2006): total force and total moment about the
-  head's centre are linear in (X'', Y'', theta'') and solved per fish (a 3 x 3 system).
+  1 + `servo.asymmetry` and adds the rest angles `servo.bias` (plus the joint-bias effect). Each
+  joint is an R/C servo, not a prescribed angle: a DC motor behind gears whose position controller
+  drives it with a voltage proportional to the error, saturating at the supply, so its torque is
+  T_m = stall_torque (clip(gain (cmd - phi), -1, 1) - phi' / no_load_speed) (`servo_torque`), and
+  the joint moves as that torque, less its reflected rotor inertia, can move the links behind it
+  against the water (`servo_motion`). The small beat of the straight gait needs a fraction of the
+  stall torque; eq. 2's offset strokes (X_c = u on every joint for half a step, the whole tail
+  swinging by up to 3 u twice a beat) need several times the stall torque at the speed the CPG
+  asks, so the servos saturate and the strokes come slower and smaller. Without that limit the
+  strokes out-swim the beat (with servos ten times as strong every turning input swims
+  1.65-2.1 x as far per step as u = 0).
+- Free motion: Newton-Euler for the chain (Boyer, Porez & Khalil 2006): the head's
+  (X'', Y'', theta'') and the joints' phi'' solve one 6 x 6 linear system per fish: the whole
+  body's force and moment balance about the head's centre, and at each joint the moment of the
+  links behind it against the servo's torque (`equations`). The same rows give the joint
+  torques of any prescribed motion (`prescribed`).
 - Fluid forces per link, with the link's velocity relative to the water (the current subtracted)
   split into its tangential part v_t and normal part v_n:
   * resistive: F_t = -1/2 rho C_f A_wet |v_t| v_t (skin friction, A_wet = 2 h l),
@@ -31,12 +41,20 @@ Model (SI units; angles counter-clockwise; the tank frame of the project, origin
     s^2 beta with s the fin's span, t the tail tangent toward the head, u and w the tip's
     tangential and normal velocity relative to the water);
   * flow separation at the fin: the theory assumes attached flow at the trailing edge. A fin
-    swept sideways faster than it moves forward stalls; the model lets the normal velocity that
-    feeds F_TE saturate smoothly, w_eff = w_sep tanh(w / w_sep) (`w_sep`, m/s, calibrated), and the
-    resistive normal force of the fin link carries the rest. Without it the one-sided strokes
-    that eq. 2's offsets make (the whole tail swings by 3 u every step) out-swim the CPG's own
-    beat several times over, which the real robot (Table 1: the same D for every input) does not.
+    swept sideways fast stalls; the model lets the normal velocity that feeds F_TE saturate
+    smoothly, w_eff = w_s tanh(w / w_s) with w_s = `w_sep` + |u| tan(`stall_angle`) (m/s;
+    calibrated, the stall-angle part off in the shipped fish), and the resistive normal force of
+    the fin link carries the rest.
   Thrust and turning come out of these forces on the bending body: nothing is prescribed.
+- What it matches and what it does not (bench/physics_calibration.py --seeds 0 1 2 3; README "The
+  physics fish"): the fitted D at u = 0 is 0.97-1.05 x Table 1's, each input's D 0.95-1.20 x, no
+  held input swims more than 1.15 x as far per step as u = 0, and the beat turns are 0.71-1.25 x
+  Table 1's for |u| >= 0.09. It does not match the per-half-beat split of the turn (the head's yaw
+  recoil lands on the step boundaries differently: at u = 0 A is about +0.12 / -0.17 rad against
+  Table 1's +0.01 / -0.04, at u = +0.35 0.27 / 0.22 against 0.24 / 0.38); the largest inputs turn
+  least like Table 1 (0.71-0.82 x: their strokes saturate the servos); random input sequences that
+  alternate the side of the strokes swim faster than any held input (the paper's V_max rule gives
+  0.47 m/s against 0.30).
 - Effects (each off by default, `Effects`): a water current (uniform or the circulation cell a
   pump drives in the tank; every fluid force sees the relative velocity, and a non-uniform flow
   adds (m + M_a) Du_c/Dt, Froude-Krylov plus added mass, the body being neutrally buoyant); a
@@ -123,6 +141,15 @@ class PhysicsFish:
                 a[i, j] = -self.l[j]
             a[i, i] = -self.l[i] / 2
         self.a = a
+        # d alpha_i / dz for z = (X'', Y'', theta'', phi_1'', phi_2'', phi_3''): link i turns
+        # with the head and against every joint ahead of it (theta_i = theta - sum_{j <= i} phi_j)
+        S = np.zeros((L, 6))
+        S[:, 2] = 1.0
+        for i in range(1, L):
+            S[i, 3:3 + i] = -1.0
+        self.S = S
+        self.behind = np.tril(np.ones((L, L))).T.copy()  # [o, i]: link i is link o or behind it
+        self.behind[0] = 1.0  # R, the head's centre: every link
         # contact points (walls): the nose, the three joints and the tail tip, each on a link at
         # an offset along it from its centre
         self.pt_link = np.array([0, 1, 2, 3, 3])
@@ -221,22 +248,55 @@ class PhysicsFish:
         return u[..., 0:1] * dx + u[..., 1:2] * dy
 
     # --- dynamics ---------------------------------------------------------------------------------
-    def accelerations(self, q, qd, phi, phid, phidd):
-        """(X'', Y'', theta'') [N, 3] from Newton-Euler with the joint motion prescribed."""
+    def link_state(self, q, qd, phi, phid):
+        """Per link [N, L]: angle th (rad), its cos and sin (tangent e = (c, s) toward the head,
+        normal n = (-s, c)), angular rate om (rad/s), centre relative to R (rx, ry, m) and centre
+        velocity (vx, vy, m/s): v_i = R' + sum_j a_ij om_j n_j."""
         n = q.shape[0]
-        th = self.link_angles(q, phi)  # [N, L]
-        cum_d = np.concatenate([np.zeros((n, 1)), -np.cumsum(phid, axis=1)], axis=1)
-        cum_dd = np.concatenate([np.zeros((n, 1)), -np.cumsum(phidd, axis=1)], axis=1)
-        om = qd[:, 2:3] + cum_d  # link angular rates, rad/s
-        c, s = np.cos(th), np.sin(th)  # tangent e = (c, s) toward the head, normal n = (-s, c)
-        rx, ry = c @ self.a.T, s @ self.a.T  # link centre relative to R
-        # link centre velocity v_i = R' + sum_j a_ij om_j n_j
+        th = self.link_angles(q, phi)
+        om = qd[:, 2:3] + np.concatenate([np.zeros((n, 1)), -np.cumsum(phid, axis=1)], axis=1)
+        c, s = np.cos(th), np.sin(th)
+        rx, ry = c @ self.a.T, s @ self.a.T
         vx = qd[:, 0:1] + (-s * om) @ self.a.T
         vy = qd[:, 1:2] + (c * om) @ self.a.T
-        # link centre acceleration a_i = R'' + theta'' w_i + b_i
-        wx, wy = (-s) @ self.a.T, c @ self.a.T
-        bx = (-s * cum_dd - c * om**2) @ self.a.T
-        by = (c * cum_dd - s * om**2) @ self.a.T
+        return th, c, s, om, rx, ry, vx, vy
+
+    def wall_force(self):
+        """The walls' total contact force on each fish now [N, 2] (N); zero without walls."""
+        if self.model.effects.walls is None:
+            return np.zeros((self.n, 2))
+        th, _, _, om, rx, ry, vx, vy = self.link_state(self.q, self.qd, self.phi, self.phid)
+        fx, fy, _, _ = self.contact(self.q, th, rx, ry, vx, vy, om)
+        return np.stack([fx.sum(1), fy.sum(1)], -1)
+
+    def equations(self, q, qd, phi, phid):
+        """The equations of motion, linear in z = (X'', Y'', theta'', phi_1'', phi_2'', phi_3''):
+        (M [N, 6, 6], f [N, 6]). Rows 0-2 are the whole body's force and moment balance about the
+        head's centre R: M[:, :3] z = f[:, :3]. Row 2 + j (j = 1..3) is the moment that joint j's
+        servo must apply to the links behind it for the motion z: T_j = M[:, 2 + j] z - f[:, 2 + j]
+        (N m, along phi_j, the direction in which phi_j grows).
+
+        Newton-Euler for the chain (Boyer, Porez & Khalil 2006): link i's centre accelerates as
+        a_i = R'' + sum_k a_ik n_k alpha_k + b_i with alpha_k = theta'' - sum_{j <= k} phi_j'' the
+        links' angular accelerations and b_i the centripetal part; each link needs the force
+        E_i = M_i a_i + g_i - F_i (M_i its mass plus added mass, g_i the velocity part of the
+        fluid momentum's rate, F_i the resistive forces) and the moment
+        H_i = I_i alpha_i + munk_i - tau_i. The body's balance sums them over all links against
+        the trailing-edge force and the wall contacts; the moment about joint j sums them over
+        the links behind it."""
+        n = q.shape[0]
+        L = len(self.l)
+        th, c, s, om, rx, ry, vx, vy = self.link_state(q, qd, phi, phid)
+        # d alpha_i / dz = S[i] and d a_i / dz = Ja[:, i] ([N, L, 2, 6]); centripetal b_i
+        S = self.S
+        Ja = np.zeros((n, L, 2, 6))
+        Ja[:, :, 0, 0] = 1.0
+        Ja[:, :, 1, 1] = 1.0
+        # sum_k a_ik n_k S_k: [N, L, 6] per component
+        Ja[:, :, 0, 2:] = (-s[:, None, :] * self.a) @ S[:, 2:]
+        Ja[:, :, 1, 2:] = (c[:, None, :] * self.a) @ S[:, 2:]
+        bx = (-c * om**2) @ self.a.T
+        by = (-s * om**2) @ self.a.T
         centres = np.stack([q[:, 0:1] + rx, q[:, 1:2] + ry], -1)
         ux, uy = vx, vy  # velocity relative to the water
         flow = self.current_at(centres)
@@ -275,39 +335,83 @@ class PhysicsFish:
             tvx, tvy = tvx - tf[:, 0], tvy - tf[:, 1]
         u_te = tvx * c[:, -1] + tvy * s[:, -1]
         w_te = -tvx * s[:, -1] + tvy * c[:, -1]
-        w_sep = self.model.body.w_sep
-        if w_sep > 0:
-            w_te = w_sep * np.tanh(w_te / w_sep)
+        w_sep = self.model.body.w_sep + np.abs(u_te) * math.tan(self.model.body.stall_angle)
+        if np.any(w_sep > 0):
+            w_te = w_sep * np.tanh(w_te / np.where(w_sep > 0, w_sep, 1.0))
         gain = self.m_te * self.wall_gain(q[:, 0] + tip_rx, q[:, 1] + tip_ry)
         f_t = gain * 0.5 * w_te**2
         f_n = -gain * u_te * w_te
-        F_te_x = f_t * c[:, -1] - f_n * s[:, -1]
-        F_te_y = f_t * s[:, -1] + f_n * c[:, -1]
-        # force balance: sum_i M_i a_i = sum_i (F_i - g_i) + F_TE + contact
-        # moment about R: sum_i [r_i x (M_i a_i + g_i) + Itot_i (theta'' + cum_dd_i) + munk_i]
-        #                 = sum_i [r_i x F_i + tau_i] + r_tip x F_TE + contact moments
-        A = np.empty((n, 3, 3))
-        rhs = np.empty((n, 3))
-        A[:, 0, 0] = Mxx.sum(1)
-        A[:, 0, 1] = Mxy.sum(1)
-        A[:, 0, 2] = (Mxx * wx + Mxy * wy).sum(1)
-        A[:, 1, 0] = A[:, 0, 1]
-        A[:, 1, 1] = Myy.sum(1)
-        A[:, 1, 2] = (Mxy * wx + Myy * wy).sum(1)
-        A[:, 2, 0] = (rx * Mxy - ry * Mxx).sum(1)
-        A[:, 2, 1] = (rx * Myy - ry * Mxy).sum(1)
-        A[:, 2, 2] = (rx * (Mxy * wx + Myy * wy) - ry * (Mxx * wx + Mxy * wy) + Itot).sum(1)
-        ex = Fx - gx - (Mxx * bx + Mxy * by)
-        ey = Fy - gy - (Mxy * bx + Myy * by)
-        rhs[:, 0] = ex.sum(1) + F_te_x
-        rhs[:, 1] = ey.sum(1) + F_te_y
-        rhs[:, 2] = (rx * ey - ry * ex + tau - Itot * cum_dd - munk).sum(1) + tip_rx * F_te_y - tip_ry * F_te_x
+        # external point forces [N, P] at points (px, py) relative to R, on links pl: the
+        # trailing edge and the wall contacts
+        pfx = [f_t * c[:, -1] - f_n * s[:, -1]]
+        pfy = [f_t * s[:, -1] + f_n * c[:, -1]]
+        ppx, ppy, plink = [tip_rx], [tip_ry], [L - 1]
         if self.model.effects.walls is not None:
-            fx, fy, mz = self.contact(q, th, rx, ry, vx, vy, om)
-            rhs[:, 0] += fx
-            rhs[:, 1] += fy
-            rhs[:, 2] += mz
-        return solve3(A, rhs)
+            cfx, cfy, cpx, cpy = self.contact(q, th, rx, ry, vx, vy, om)
+            pfx += list(cfx.T)
+            pfy += list(cfy.T)
+            ppx += list(cpx.T)
+            ppy += list(cpy.T)
+            plink += list(self.pt_link)
+        pfx, pfy, ppx, ppy = (np.stack(v, -1) for v in (pfx, pfy, ppx, ppy))
+        plink = np.asarray(plink)
+        # per link: E_i = Ec_i z + E0_i, H_i = Hc_i z + H0_i
+        Ecx = Mxx[..., None] * Ja[:, :, 0] + Mxy[..., None] * Ja[:, :, 1]  # [N, L, 6]
+        Ecy = Mxy[..., None] * Ja[:, :, 0] + Myy[..., None] * Ja[:, :, 1]
+        E0x = Mxx * bx + Mxy * by + gx - Fx
+        E0y = Mxy * bx + Myy * by + gy - Fy
+        Hc = Itot[None, :, None] * S[None]  # [1, L, 6]
+        H0 = munk - tau
+        # the moments about R (row 2) and about joint j, the head end of link j (rows 2 + j), each
+        # over the links behind that point (W) and the point forces on them (Wp)
+        ox = np.concatenate([np.zeros((n, 1)), rx[:, 1:] + self.l[1:] / 2 * c[:, 1:]], 1)  # [N, L]
+        oy = np.concatenate([np.zeros((n, 1)), ry[:, 1:] + self.l[1:] / 2 * s[:, 1:]], 1)
+        W = self.behind  # [L, L]: W[o, i] = 1 when link i is behind point o
+        Wp = W[:, plink]
+        lx = W * (rx[:, None, :] - ox[:, :, None])  # [N, L, L]
+        ly = W * (ry[:, None, :] - oy[:, :, None])
+        rows = lx @ Ecy - ly @ Ecx + W @ Hc[0]  # [N, L, 6]
+        const = (lx * E0y[:, None, :] - ly * E0x[:, None, :]).sum(-1) + H0 @ W.T
+        qx = ppx[:, None, :] - ox[:, :, None]
+        qy = ppy[:, None, :] - oy[:, :, None]
+        ext = (Wp * (qx * pfy[:, None, :] - qy * pfx[:, None, :])).sum(-1)
+        M = np.empty((n, 6, 6))
+        f = np.empty((n, 6))
+        M[:, 0] = Ecx.sum(1)
+        M[:, 1] = Ecy.sum(1)
+        f[:, 0] = pfx.sum(1) - E0x.sum(1)
+        f[:, 1] = pfy.sum(1) - E0y.sum(1)
+        M[:, 2], f[:, 2] = rows[:, 0], ext[:, 0] - const[:, 0]
+        # the servo's moment on link j is counter-clockwise, -T_j (phi_j grows clockwise)
+        M[:, 3:], f[:, 3:] = -rows[:, 1:], const[:, 1:] - ext[:, 1:]
+        return M, f
+
+    def prescribed(self, q, qd, phi, phid, phidd):
+        """The head's accelerations (X'', Y'', theta'') [N, 3] and the joint torques T [N, 3] (N m)
+        when the joints move with accelerations phidd [N, 3] whatever it takes (ideal servos)."""
+        M, f = self.equations(q, qd, phi, phid)
+        qdd = solve3(M[:, :3, :3], f[:, :3] - np.einsum("nij,nj->ni", M[:, :3, 3:], phidd))
+        z = np.concatenate([qdd, phidd], -1)
+        return qdd, np.einsum("nij,nj->ni", M[:, 3:], z) - f[:, 3:]
+
+    def servo_torque(self, phi, phid, cmd):
+        """The torque (N m, along phi) each servo's motor gives at its output: an R/C servo drives
+        its DC motor with a voltage proportional to the position error, saturating at the supply
+        (full drive beyond 1 / `gain` rad of error), and the motor's torque falls linearly with
+        speed, from `stall_torque` at rest to 0 at `no_load_speed` (back EMF):
+        T_m = stall_torque (clip(gain (cmd - phi), -1, 1) - phid / no_load_speed)."""
+        sv = self.model.servo
+        return sv.stall_torque * (np.clip(sv.gain * (cmd - phi), -1.0, 1.0) - phid / sv.no_load_speed)
+
+    def servo_motion(self, q, qd, phi, phid, cmd):
+        """z = (X'', Y'', theta'', phi'') [N, 6] under the servos' torques: the joints are not
+        prescribed, each moves as its motor's torque (`servo_torque`) less the load and the
+        motor's own inertia reflected through the gears (`servo.inertia`) allow:
+        T_j(z) = T_m,j - J_r phi_j''."""
+        M, f = self.equations(q, qd, phi, phid)
+        M[:, 3:, 3:] += self.model.servo.inertia * np.eye(3)
+        f[:, 3:] += self.servo_torque(phi, phid, cmd)
+        return np.linalg.solve(M, f[..., None])[..., 0]
 
     def wall_gain(self, x, y):
         """Factor on the trailing-edge force near a wall (1 away from walls or without them)."""
@@ -320,8 +424,8 @@ class PhysicsFish:
 
     def contact(self, q, th, rx, ry, vx, vy, om):
         """Wall contact: each contact point closer to a wall than the body's half width is pushed
-        back by a spring-damper normal force (no friction); returns the total force (N) and its
-        moment about R (N m), each [N]."""
+        back by a spring-damper normal force (no friction); returns the forces (N) and the points
+        relative to R (m), each [N, 5] (nose, joints 1-3, tail tip)."""
         w = self.model.effects.walls
         Lx, Ly = self.model.effects.tank
         li = self.pt_link
@@ -338,7 +442,7 @@ class PhysicsFish:
                                     (r0 - py, pvy, 1.0, fy), (py - (Ly - r0), pvy, -1.0, fy)):
             f = np.where(pen > 0, w.stiffness * pen - w.damping * sign * vel, 0.0)
             out += sign * np.maximum(f, 0.0)
-        return fx.sum(1), fy.sum(1), (prx * fy - pry * fx).sum(1)
+        return fx, fy, prx, pry
 
     # --- integration ------------------------------------------------------------------------------
     def x_command(self, tau, u):
@@ -377,12 +481,10 @@ class PhysicsFish:
         if asym:
             cmd = np.where(cmd < 0, cmd * (1.0 + asym), cmd)
         cmd = cmd + self.joint_bias
-        w, rate = self.model.servo.w, self.model.servo.rate
 
         def deriv(q, qd, phi, phid):
-            phidd = w * w * (cmd - phi) - 2.0 * w * phid
-            phidd = np.where((np.abs(phid) >= rate) & (phidd * phid > 0), 0.0, phidd)
-            return qd, self.accelerations(q, qd, phi, phid, phidd), phid, phidd
+            z = self.servo_motion(q, qd, phi, phid, cmd)
+            return qd, z[:, :3], phid, z[:, 3:]
 
         s0 = (self.q, self.qd, self.phi, self.phid)
         k1 = deriv(*s0)

@@ -127,7 +127,7 @@ def test_realtime_failsafe_stops_the_fish_and_latches(bus):
     assert wait_for(lambda: info_of(s, "sim").state.get("stopped") == "failsafe", 5)
     t_stop = time.monotonic() - t0
     assert 0.55 < t_stop < 1.5, t_stop
-    time.sleep(0.6)
+    time.sleep(1.0)  # 0.8 s of frames after the stop: 20 at 25 Hz
     from koi.proto import decode
 
     late = [decode("pose", smp.payload.to_bytes()) for t, smp in poses if t - t0 > t_stop + 0.2]

@@ -36,15 +36,15 @@ def test_a_uniform_current_carries_the_fish_along():
     t = len(inputs) * 0.5
     np.testing.assert_allclose(f1.centre_of_mass()[0], f0.centre_of_mass()[0] + c * t, atol=1e-9)
     np.testing.assert_allclose(f1.q[0, 2], f0.q[0, 2], atol=1e-9)
-    # started at rest on the ground instead, the water drags it along the current
+    # started at rest on the ground instead, not swimming (the CPG's amplitude target 0), the
+    # water carries it along the current (0.5 m in 10 s at most)
     f2 = PhysicsFish(1, BASE.with_effects(current=Current(kind="uniform", velocity=tuple(c))))
     f2.reset(1.5, 1.0, 0.0)
-    f0.reset(1.5, 1.0, 0.0)
+    f2.amplitude[:] = 0.0
     for _ in range(20):
-        f0.step(np.array([0.0]))
         f2.step(np.array([0.0]))
-    drift = f2.centre_of_mass()[0] - f0.centre_of_mass()[0]
-    assert 0.05 < drift[1] < 0.5 and abs(drift[0]) < 0.1
+    drift = f2.centre_of_mass()[0] - np.array([1.5, 1.0])
+    assert 0.1 < drift[1] < 0.5, drift
 
 
 def test_the_pump_field_has_no_flow_through_the_walls_and_the_fish_drifts_with_it():
@@ -107,11 +107,27 @@ def test_the_walls_stop_the_fish_without_a_clamp_and_without_them_it_leaves():
     walls = Walls()
     free, _ = swim(BASE, 0.0, 30, x=2.2, y=1.0)
     assert free[-1, 0, 0] > 3.0  # open water: it swims through where the wall would be
-    P, fish = swim(BASE.with_effects(walls=walls), 0.0, 30, x=2.2, y=1.0)
-    assert P[:, 0, 0].max() < 3.0 - walls.half_width
+    fish = PhysicsFish(1, BASE.with_effects(walls=walls))
+    fish.reset(2.2, 1.0, 0.0)
+    x, vx, force = [], [], []
+    for _ in range(30):
+        for _ in range(round(fish.model.cpg.h / fish.model.dt)):
+            fish.substep(np.array([0.0]))
+            x.append(fish.centre_of_mass()[0, 0])
+            force.append(fish.wall_force()[0])
+        fish.end_step(np.array([0.0]))
+    x, force = np.array(x), np.array(force)
+    vx = np.diff(x) / fish.model.dt
+    assert x.max() < 3.0 - walls.half_width
     assert fish.points()[..., 0].max() < 3.0  # no part of the body is through the wall
-    # it was pushed by contact forces, not clamped: it is at rest against the wall or turned away
-    assert P[-1, 0, 0] > 2.6
+    # pushed back by a contact force (pointing away from the wall at x = 3), not clamped: the
+    # velocity toward the wall turns around over several substeps, no single jump
+    hit = int(np.argmax(np.abs(force[:, 0]) > 0))
+    assert hit > 0 and force[:, 0].min() < -1.0 and force[:, 0].max() <= 0.0
+    before, after = vx[hit - 5], vx[hit:].min()
+    assert before > 0.15 and after < 0.0
+    assert np.abs(np.diff(vx[hit - 5:])).max() < 0.5 * (before - after)
+    assert x[-1] > 2.6  # at rest against the wall or turned away along it
 
 
 def test_the_wall_raises_the_thrust_of_a_fish_swimming_along_it():
