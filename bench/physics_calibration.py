@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from koi.services.sim.calibration import check_bounds, experiment_fit, summary_line  # noqa: E402
+from koi.services.sim.calibration import check_bounds, experiment_fit, experiment_fits, summary_line  # noqa: E402
 from koi.services.sim.experiment import table_text  # noqa: E402
 from koi.services.sim.fishmodel import FishModel  # noqa: E402
 from koi.services.sim.surrogate import SurrogateModel  # noqa: E402
@@ -47,14 +47,15 @@ def main() -> int:
     if not a.scan:
         ok_all = True
         print(f"fish model: {model.source}")
-        for i, seed in enumerate(a.seeds):
-            t = time.perf_counter()
-            f = experiment_fit(model, seed)
+        t = time.perf_counter()
+        fits = experiment_fits(model, a.seeds)
+        print(f"{len(a.seeds)} seed(s) in {time.perf_counter() - t:.1f} s")
+        for i, (seed, f) in enumerate(zip(a.seeds, fits)):
             if i == 0:
                 print(table_text(f, SurrogateModel.default()))
             ok, _ = check_bounds(f.model)
             ok_all &= ok
-            print(f"seed {seed} ({time.perf_counter() - t:.1f} s): {summary_line(f.model)}", flush=True)
+            print(f"seed {seed}: {summary_line(f.model)}", flush=True)
         if a.strong_servo:
             strong = dataclasses.replace(model, servo=dataclasses.replace(s, stall_torque=10 * s.stall_torque))
             print(f"servos 10 x as strong, seed {a.seeds[0]}: {summary_line(experiment_fit(strong, a.seeds[0]).model)}")

@@ -34,12 +34,18 @@ TURN_FROM = 0.09  # rad: the turn bounds hold for |u| >= this
 
 def experiment_fit(fish_model: FishModel, seed: int = 0) -> Fit:
     """The table the paper's experiment measures on the physics fish (Table 1's inputs)."""
-    from koi.services.sim.experiment import physics_runs, protocol
+    return experiment_fits(fish_model, [seed])[0]
+
+
+def experiment_fits(fish_model: FishModel, seeds) -> list[Fit]:
+    """The tables of the experiment with each seed (the seed draws the random-input runs), run
+    in two batches."""
+    from koi.services.sim.experiment import physics_runs, protocols
     from koi.services.sim.fit import fit
 
     paper = SurrogateModel.default()
-    runs = protocol(lambda acts: physics_runs(fish_model, paper.X, acts), seed)
-    return fit(runs, paper.h, paper, f"koi experiment on the physics engine ({fish_model.name})")
+    every = protocols(lambda acts: physics_runs(fish_model, paper.X, acts), seeds)
+    return [fit(runs, paper.h, paper, f"koi experiment on the physics engine ({fish_model.name})") for runs in every]
 
 
 def check_bounds(table: SurrogateModel, paper: SurrogateModel | None = None) -> tuple[bool, list[str]]:

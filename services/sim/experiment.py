@@ -63,13 +63,26 @@ def physics_runs(fish_model: FishModel, X, actions: np.ndarray) -> np.ndarray:
     return out
 
 
+def protocol_actions(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's two experiments' inputs (indices m - 1): the held runs [M G_R, K_R] (the same
+    for every seed) and the seeded random runs [G_C, K_C]."""
+    const = np.repeat(np.arange(M), G_R)[:, None] * np.ones((1, K_R), dtype=np.int64)
+    return const, np.random.default_rng(seed).integers(0, N_ACTIONS, (G_C, K_C))
+
+
 def protocol(run_batch, seed: int = 0) -> list[Run]:
     """The paper's two experiments on an engine: run_batch(actions [N, K]) -> poses [N, K+1, 3]."""
-    const = np.repeat(np.arange(M), G_R)[:, None] * np.ones((1, K_R), dtype=np.int64)
-    rand = np.random.default_rng(seed).integers(0, N_ACTIONS, (G_C, K_C))
-    runs = [Run(p, a, "constant") for p, a in zip(run_batch(const), const)]
-    runs += [Run(p, a, "random") for p, a in zip(run_batch(rand), rand)]
-    return runs
+    return protocols(run_batch, [seed])[0]
+
+
+def protocols(run_batch, seeds) -> list[list[Run]]:
+    """The experiments for several seeds, in two batches: the held runs once (they do not depend
+    on the seed) and every seed's random runs together (batched fish are independent)."""
+    const, _ = protocol_actions()
+    rand = [protocol_actions(s)[1] for s in seeds]
+    held = [Run(p, a, "constant") for p, a in zip(run_batch(const), const)]
+    poses = run_batch(np.concatenate(rand))
+    return [held + [Run(p, a, "random") for p, a in zip(poses[i * G_C:(i + 1) * G_C], r)] for i, r in enumerate(rand)]
 
 
 def runs_from_recording(path, fish: str | None = None) -> list[Run]:

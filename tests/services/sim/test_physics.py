@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 
-from koi.services.sim.calibration import check_bounds, experiment_fit
+from koi.services.sim.calibration import check_bounds, experiment_fit, experiment_fits
 from koi.services.sim.cpg import CPGParams
 from koi.services.sim import cpg
 from koi.services.sim.fishmodel import FishModel
@@ -187,10 +187,13 @@ def test_batched_fish_are_independent():
 
 
 def test_the_shipped_fish_meets_the_calibration_bounds():
-    """The issue's bounds on the table the paper's experiment measures on the shipped fish."""
-    fit = experiment_fit(DEFAULT)
-    ok, why = check_bounds(fit.model)
-    assert ok, why
-    # and the check itself can fail: the uncalibrated symmetric body misses Table 1's asymmetry
-    ok, why = check_bounds(experiment_fit(SYMMETRIC).model)
-    assert not ok and any("x Table 1" in w for w in why)
+    """The issue's bounds on the tables the paper's experiment measures on the shipped fish, with
+    seed 0 and three more seeds (the seed draws the random-input runs)."""
+    fits = experiment_fits(DEFAULT, [0, 1, 2, 3])
+    for seed, fit in enumerate(fits):
+        ok, why = check_bounds(fit.model)
+        assert ok, (seed, why)
+    # and the check itself can fail: servos ten times as strong out-swim the straight fish
+    strong = dataclasses.replace(DEFAULT, servo=dataclasses.replace(DEFAULT.servo, stall_torque=1.4))
+    ok, why = check_bounds(experiment_fit(strong).model)
+    assert not ok and any("as far per step as the straight fish" in w for w in why)
