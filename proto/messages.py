@@ -45,6 +45,9 @@ class Pose:
     run: int | None = None
     t: float | None = None
     """Simulated seconds since the reset (simulated poses only)."""
+    quality: float | None = None
+    """The tracker's confidence in [0, 1]: 1 measured with both markers, lower when bridged by the
+    filter or partly seen; None from sources without one."""
 
 
 @dataclass

@@ -11,6 +11,9 @@ from array_api_compat import array_namespace
 
 def wrap_angle(a):
     """Wrap radians to (-pi, pi] (proto/README.md: headings and relative angles)."""
+    if isinstance(a, (int, float)):
+        w = math.remainder(a, 2.0 * math.pi)  # in [-pi, pi]
+        return math.pi if w == -math.pi else w
     xp = array_namespace(a)
     w = xp.remainder(a + math.pi, 2.0 * math.pi) - math.pi
     return xp.where(w == -math.pi, xp.full_like(w, math.pi), w)

@@ -14,6 +14,7 @@ COMMANDS = {
     "policy": ("koi.services.policy.service", "observation in, action out (koi policy push PATH: send a policy)"),
     "train": ("koi.services.policy.learn.train", "train a policy on the batched surrogate (A2C or PPO)"),
     "eval": ("koi.services.policy.learn.evaluate", "the paper's Table 2: a policy against the LOS baseline"),
+    "tracker": ("koi.services.tracker.service", "the overhead camera to the fish's pose (calibrate, track, render)"),
     "radio": ("koi.services.radio.service", "the radio gateway to the fish (koi radio emulate: the firmware in software)"),
     "experiment": ("koi.services.sim.experiment", "the paper's experiment: fit a surrogate table to a fish or a recording"),
     "record": ("koi.services.record.recorder", "record the bus to MCAP"),

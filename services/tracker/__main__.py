@@ -1,0 +1,5 @@
+import sys
+
+from koi.services.tracker.service import main
+
+sys.exit(main())

@@ -1,0 +1,201 @@
+"""The synthetic camera: the tank seen from above, with a fish whose body bends with its joints.
+
+Draws, through a calibration's homography (so a tilted camera is a calibration whose corners
+are not a rectangle), the tank floor with uneven lighting and vignetting, the walls around it,
+moving caustic ripples, window glare, the robot (a rigid head, two servo links and the
+peduncle with its caudal fin, bent by the joint angles as the physics fish is: link i points
+along yaw - phi_1 - ... - phi_i), its red head marker and yellow tail marker, then sensor noise
+and lens blur. Ground truth is the pose it was given: (x, y) the point the calibration's
+`cog_behind_head_marker_m` puts behind the head marker, yaw the head's heading.
+
+Every random choice (lighting field, glare spots, ripple directions, noise) comes from the seed;
+`Look` holds the magnitudes, so a benchmark can render with seeds and magnitudes not used while
+developing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from koi.services.tracker.calibration import TANK_CORNERS, Calibration
+
+# the robot's outline along its spine, from the nose (s = 0) backwards, m
+HEAD_MARKER_FROM_NOSE = 0.025
+LINKS = (0.2, 0.065, 0.065, 0.113)  # head, servo links, peduncle with the fin (the physics fish's)
+TAIL_MARKER_FROM_NOSE = 0.2 + 0.065 + 0.04  # on the second servo link
+MARKER_RADIUS = {"head": 0.016, "tail": 0.013}  # m
+_WIDTH = ((0.0, 0.012), (0.03, 0.040), (0.08, 0.052), (0.15, 0.048), (0.2, 0.040), (0.265, 0.032),
+          (0.33, 0.024), (0.37, 0.016), (0.40, 0.014))  # (s, full width), m; the fin beyond
+BODY_BGR = (58, 62, 70)
+MARKER_BGR = {"head": (30, 30, 215), "tail": (30, 210, 235)}
+
+
+@dataclass(frozen=True)
+class Look:
+    """How hard the image is. Magnitudes in 8-bit grey levels unless said."""
+
+    lighting: float = 0.25  # relative swing of the floor's brightness across the tank
+    vignette: float = 0.2  # relative darkening at the image's corners
+    ripples: float = 18.0  # caustic brightness
+    glare_spots: int = 2
+    glare: float = 120.0  # peak added brightness of a glare spot
+    noise: float = 4.0  # sensor noise sigma
+    blur: float = 0.8  # Gaussian blur sigma, px (0: none)
+
+
+def default_calibration(size=(1280, 720), tilt: float = 0.02) -> Calibration:
+    """A camera over the 3 x 2 m tank filling most of an image of `size` (w, h), tank (0, 0) at
+    the bottom-left, the far side a little narrower by `tilt` (a camera not quite square to the
+    water)."""
+    w, h = size
+    mx, my = 0.06 * w, 0.06 * h
+    sx = (w - 2 * mx) / TANK_CORNERS[1, 0]
+    sy = (h - 2 * my) / TANK_CORNERS[2, 1]
+    s = min(sx, sy)
+    ox, oy = (w - s * 3.0) / 2, (h - s * 2.0) / 2
+    k = tilt * s * 3.0
+    corners = [[ox, h - oy], [ox + 3.0 * s, h - oy], [ox + 3.0 * s - k, oy], [ox + k, oy]]
+    return Calibration.from_corners(corners, size)
+
+
+def spine(x, y, yaw, joints, cog_behind_marker: float):
+    """Points along the robot's spine [n, 2] (m) with their arc length from the nose [n] and the
+    direction of each point's link [n] (rad)."""
+    phi = np.zeros(3) if joints is None else np.asarray(joints, dtype=np.float64)
+    e = np.array([math.cos(yaw), math.sin(yaw)])
+    nose = np.array([x, y]) + (cog_behind_marker + HEAD_MARKER_FROM_NOSE) * e
+    angles = [yaw, yaw - phi[0], yaw - phi[0] - phi[1], yaw - phi.sum()]
+    pts, ss, dirs = [nose], [0.0], [yaw]
+    p, s = nose, 0.0
+    for L, a in zip(LINKS, angles):
+        n = max(2, int(round(L / 0.01)))
+        d = np.array([math.cos(a), math.sin(a)])
+        for i in range(1, n + 1):
+            pts.append(p - d * L * i / n)
+            ss.append(s + L * i / n)
+            dirs.append(a)
+        p, s = p - d * L, s + L
+    return np.array(pts), np.array(ss), np.array(dirs)
+
+
+def point_at(pts, ss, s):
+    """The spine point at arc length s (m) from the nose."""
+    i = int(np.clip(np.searchsorted(ss, s), 1, len(ss) - 1))
+    f = (s - ss[i - 1]) / (ss[i] - ss[i - 1])
+    return pts[i - 1] + f * (pts[i] - pts[i - 1])
+
+
+class Renderer:
+    """Frames of one tank and camera; `render` draws one (BGR uint8, the calibration's size)."""
+
+    def __init__(self, cal: Calibration, seed: int = 0, look: Look = Look()):
+        self.cal = cal
+        self.look = look
+        self.rng = np.random.default_rng(seed)
+        w, h = cal.image_size
+        self.size = (w, h)
+        self.H_img = np.linalg.inv(cal.homography)  # tank m -> px
+        self.H_img /= self.H_img[2, 2]
+        self._background()
+        self._ripple_setup()
+        self._glare_setup()
+
+    # --- static parts -----------------------------------------------------------------------------
+    def _background(self) -> None:
+        w, h = self.size
+        rng, look = self.rng, self.look
+        u, v = np.meshgrid(np.linspace(-1, 1, w, dtype=np.float32), np.linspace(-1, 1, h, dtype=np.float32))
+        gain = np.ones((h, w), np.float32)
+        for _ in range(3):  # smooth, uneven lighting
+            fx, fy, ph = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.2), rng.uniform(0, 2 * math.pi)
+            gain += look.lighting / 3 * np.cos(math.pi * (fx * u + fy * v) + ph).astype(np.float32)
+        gain *= 1.0 - look.vignette * (u**2 + v**2) / 2
+        floor = np.array([196, 188, 172], np.float32)  # a pale tank floor, BGR
+        wall = np.array([110, 112, 104], np.float32)
+        img = gain[..., None] * floor
+        inside = np.zeros((h, w), np.uint8)
+        cv2.fillPoly(inside, [np.round(self.to_px(TANK_CORNERS)).astype(np.int32)], 1, cv2.LINE_AA)
+        img = np.where(inside[..., None] > 0, img, gain[..., None] * wall)
+        self.inside = inside
+        self.base_u8 = np.clip(img, 0, 255).astype(np.uint8)
+        self.noise_buf = np.zeros((h, w, 3), np.int16)
+
+    def _ripple_setup(self) -> None:
+        w, h = self.size
+        self.rw, self.rh = max(8, w // 4), max(8, h // 4)
+        u, v = np.meshgrid(np.arange(self.rw, dtype=np.float32), np.arange(self.rh, dtype=np.float32))
+        self.ru, self.rv = u, v
+        self.inside_small = cv2.resize(self.inside.astype(np.float32), (self.rw, self.rh), interpolation=cv2.INTER_AREA)
+        self.waves = [(self.rng.uniform(0, 2 * math.pi), self.rng.uniform(0.08, 0.2), self.rng.uniform(0.6, 1.6),
+                       self.rng.uniform(0, 2 * math.pi)) for _ in range(3)]
+
+    def _glare_setup(self) -> None:
+        w, h = self.size
+        g = np.zeros((h, w), np.float32)
+        for _ in range(self.look.glare_spots):
+            cx, cy = self.rng.uniform(0.15 * w, 0.85 * w), self.rng.uniform(0.15 * h, 0.85 * h)
+            ax, ay = self.rng.uniform(0.02, 0.06) * w, self.rng.uniform(0.01, 0.04) * h
+            u, v = np.meshgrid(np.arange(w, dtype=np.float32) - cx, np.arange(h, dtype=np.float32) - cy)
+            g += np.exp(-((u / ax) ** 2 + (v / ay) ** 2))
+        self.glare_u8 = cv2.cvtColor(np.clip(self.look.glare * np.minimum(g, 1.2), 0, 255).astype(np.uint8),
+                                     cv2.COLOR_GRAY2BGR)
+
+    # --- per frame --------------------------------------------------------------------------------
+    def to_px(self, xy) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64)
+        p = xy @ self.H_img[:, :2].T + self.H_img[:, 2]
+        return p[..., :2] / p[..., 2:3]
+
+    def ripples(self, t: float) -> np.ndarray:
+        """The caustic pattern at time t (s) inside the tank, full size, grey levels (uint8)."""
+        acc = np.zeros((self.rh, self.rw), np.float32)
+        for ang, k, om, ph in self.waves:
+            acc += np.cos(k * (math.cos(ang) * self.ru + math.sin(ang) * self.rv) - om * t + ph)
+        caustic = np.minimum(np.maximum(acc - 1.0, 0.0) ** 2 * (self.look.ripples / 4.0), 255.0) * self.inside_small
+        return cv2.resize(caustic.astype(np.uint8), self.size, interpolation=cv2.INTER_LINEAR)
+
+    def render(self, x: float, y: float, yaw: float, joints=None, t: float = 0.0, fish: bool = True) -> np.ndarray:
+        """One frame with the fish at pose (x, y, yaw) (m, rad; the calibration's point and the
+        head's heading) and joint angles `joints` [3] (rad), at time t (s)."""
+        look = self.look
+        img = self.base_u8.copy()
+        if look.ripples > 0:
+            cv2.add(img, cv2.cvtColor(self.ripples(t), cv2.COLOR_GRAY2BGR), dst=img)
+        if fish:
+            self._draw_fish(img, x, y, yaw, joints)
+        if look.glare_spots:
+            cv2.add(img, self.glare_u8, dst=img)
+        if look.blur > 0:
+            img = cv2.GaussianBlur(img, (0, 0), look.blur)
+        if look.noise > 0:
+            cv2.randn(self.noise_buf, 0.0, look.noise)
+            img = cv2.add(img, self.noise_buf, dtype=cv2.CV_8U)
+        return img
+
+    def _draw_fish(self, img, x, y, yaw, joints) -> None:
+        pts, ss, dirs = spine(x, y, yaw, joints, self.cal.cog_behind_head_marker_m)
+        wid = np.interp(ss, [s for s, _ in _WIDTH], [w for _, w in _WIDTH])
+        nrm = np.stack([-np.sin(dirs), np.cos(dirs)], -1)
+        left, right = pts + nrm * wid[:, None] / 2, pts - nrm * wid[:, None] / 2
+        body = np.concatenate([left, right[::-1]])
+        # the caudal fin: a forked plate at the end of the peduncle
+        tip, d = pts[-1], np.array([math.cos(dirs[-1]), math.sin(dirs[-1])])
+        n = np.array([-d[1], d[0]])
+        fin_root = point_at(pts, ss, ss[-1] - 0.05)
+        fin = np.array([fin_root + 0.008 * n, tip - 0.03 * d + 0.055 * n, tip - 0.012 * d, tip - 0.03 * d - 0.055 * n,
+                        fin_root - 0.008 * n])
+        for poly in (body, fin):
+            cv2.fillPoly(img, [self._int(poly)], BODY_BGR, cv2.LINE_AA, shift=4)
+        for name, s in (("head", HEAD_MARKER_FROM_NOSE), ("tail", TAIL_MARKER_FROM_NOSE)):
+            c = point_at(pts, ss, s)
+            r = MARKER_RADIUS[name]
+            ang = np.linspace(0, 2 * math.pi, 24, endpoint=False)
+            ring = c + r * np.stack([np.cos(ang), np.sin(ang)], -1)
+            cv2.fillPoly(img, [self._int(ring)], MARKER_BGR[name], cv2.LINE_AA, shift=4)
+
+    def _int(self, xy) -> np.ndarray:
+        return np.round(self.to_px(xy) * 16).astype(np.int32)

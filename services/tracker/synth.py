@@ -1,0 +1,106 @@
+"""`koi tracker render --out DIR`: a synthetic overhead video with ground truth.
+
+A physics fish (walls on) swims for `--seconds` under a simple steering rule (it heads for
+points on an ellipse round the tank's centre, with a seeded wobble, so the run has turns and
+passes near the walls); every 0.04 s the renderer (`koi.services.tracker.render`) draws the frame.
+Writes DIR/video.avi (MJPG, 25 fps), DIR/truth.jsonl (`frame`, `t`, `x`, `y`, `yaw`, `joints`:
+the pose the tracker should report and the joint angles), DIR/calibration.json (the synthetic
+camera's) and DIR/frame0.png (the empty tank, for `koi tracker calibrate --image`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from koi.services.helpfmt import HelpFormatter
+from koi.services.tracker.render import Look, Renderer, default_calibration
+
+FPS = 25.0
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi tracker render",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, metavar="DIR")
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--size", default="1280x720", help="WxH: 1280x720 or 1920x1080 (or any)")
+    ap.add_argument("--seed", type=int, default=0, help="the fish's wobble and the look's random choices")
+    ap.add_argument("--tilt", type=float, default=0.02, help="the far side's narrowing (a camera not square to the water)")
+    for f in ("lighting", "vignette", "ripples", "glare", "noise", "blur"):
+        ap.add_argument(f"--{f}", type=float, default=getattr(Look(), f), help=f"Look.{f}")
+    ap.add_argument("--glare-spots", type=int, default=Look().glare_spots)
+    return ap
+
+
+def steer(x, y, yaw, t, rng_phase) -> float:
+    """u (rad) toward a point ahead on an ellipse round the tank's centre."""
+    a = math.atan2((y - 1.0) / 0.6, (x - 1.5) / 1.1) + 0.6
+    tx, ty = 1.5 + 1.1 * math.cos(a), 1.0 + 0.6 * math.sin(a)
+    want = math.atan2(ty - y, tx - x) + 0.35 * math.sin(0.4 * t + rng_phase)
+    err = math.remainder(want - yaw, 2 * math.pi)
+    X = np.array([-0.26, -0.18, -0.09, 0.0, 0.18, 0.26, 0.35])
+    return float(X[np.argmin(np.abs(X - np.clip(0.6 * err, -0.26, 0.35)))])
+
+
+def main(argv=None) -> int:
+    from koi.services.sim.fishmodel import FishModel, Walls
+    from koi.services.sim.physics import PhysicsFish
+
+    ap = parser()
+    a = ap.parse_args(argv)
+    try:
+        w, h = (int(v) for v in a.size.lower().split("x"))
+    except ValueError:
+        ap.error(f"--size must be WxH, got {a.size!r}")
+    if w < 64 or h < 64:
+        ap.error("--size must be at least 64x64")
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cal = default_calibration((w, h), a.tilt)
+    cal.save(out / "calibration.json")
+    look = Look(lighting=a.lighting, vignette=a.vignette, ripples=a.ripples, glare_spots=a.glare_spots, glare=a.glare,
+                noise=a.noise, blur=a.blur)
+    ren = Renderer(cal, seed=a.seed, look=look)
+    cv2.imwrite(str(out / "frame0.png"), ren.render(0, 0, 0, fish=False))
+    writer = cv2.VideoWriter(str(out / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
+    if not writer.isOpened():
+        print("koi tracker render: error: OpenCV cannot write MJPG video here", file=sys.stderr)
+        return 2
+    rng = np.random.default_rng(a.seed)
+    fish = PhysicsFish(1, FishModel.default().with_effects(walls=Walls()))
+    fish.reset(0.5, 0.5 + rng.uniform(0, 0.3), 0.3)
+    phase = rng.uniform(0, 2 * math.pi)
+    dt = fish.model.dt
+    per_frame = round(1 / FPS / dt)
+    per_step = round(fish.model.cpg.h / dt)
+    n_frames = int(a.seconds * FPS)
+    u = 0.0
+    with open(out / "truth.jsonl", "w") as truth:
+        for i in range(n_frames * per_frame):
+            if i % per_step == 0:
+                if i:
+                    fish.end_step(np.array([u]))
+                x, y, yaw = (float(v[0]) for v in fish.pose())
+                u = steer(x, y, yaw, i * dt, phase)
+            fish.substep(np.array([u]))
+            if (i + 1) % per_frame == 0:
+                k = (i + 1) // per_frame - 1
+                x, y, yaw = (float(v[0]) for v in fish.pose())
+                joints = fish.phi[0].tolist()
+                writer.write(ren.render(x, y, yaw, joints, t=k / FPS))
+                truth.write(json.dumps({"frame": k, "t": round(k / FPS, 6), "x": x, "y": y,
+                                        "yaw": math.remainder(yaw, 2 * math.pi), "joints": joints}) + "\n")
+    writer.release()
+    print(f"{n_frames} frames ({w}x{h}, {FPS:g} fps) in {out}/video.avi; truth in {out}/truth.jsonl")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
