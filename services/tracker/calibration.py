@@ -41,14 +41,16 @@ class CalibrationError(ValueError):
 
 def homography_from_corners(corners_px) -> np.ndarray:
     """The 3 x 3 homography from pixels to tank metres that takes the four corners (tank (0, 0),
-    (3, 0), (3, 2), (0, 2)) to the tank's corners."""
-    import cv2
-
+    (3, 0), (3, 2), (0, 2)) exactly to the tank's corners (the 8 x 8 linear system, in float64)."""
     src = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
-    H, _ = cv2.findHomography(src, TANK_CORNERS, 0)
-    if H is None:
+    A, b = np.zeros((8, 8)), np.zeros(8)
+    for i, ((u, v), (x, y)) in enumerate(zip(src, TANK_CORNERS)):
+        A[2 * i] = [u, v, 1, 0, 0, 0, -u * x, -v * x]
+        A[2 * i + 1] = [0, 0, 0, u, v, 1, -u * y, -v * y]
+        b[2 * i], b[2 * i + 1] = x, y
+    if abs(np.linalg.det(A)) < 1e-12 or np.linalg.cond(A) > 1e14:
         raise CalibrationError("the four corners do not define a homography (three of them on a line?)")
-    return H / H[2, 2]
+    return np.append(np.linalg.solve(A, b), 1.0).reshape(3, 3)
 
 
 def apply_homography(H, pts) -> np.ndarray:

@@ -15,8 +15,9 @@
 4. Position: the point `cog_behind_head_marker_m` behind the head marker on that axis.
 
 `detect` returns a Detection or None (no head marker, or no silhouette around it); with the
-tail marker missing, the axis comes from the silhouette alone, its sign from the previous
-heading, and the quality falls to 0.7.
+tail marker missing (glare washes it out), the axis comes from the silhouette alone, its sign
+from the previous heading or else from the body's bulk behind the head marker, and the quality
+falls to 0.7.
 """
 
 from __future__ import annotations
@@ -119,13 +120,12 @@ class Detector:
         head_px = (head[0] + u0, head[1] + v0)
         tail_px = None if tail is None else (tail[0] + u0, tail[1] + v0)
         head_xy = cal.to_tank(np.array(head_px))
+        guess = None
         if tail_px is not None:
             d = head_xy - cal.to_tank(np.array(tail_px))
             guess = math.atan2(d[1], d[0])
         elif previous_yaw is not None:
             guess = previous_yaw
-        else:
-            return None
         # the silhouette near the head only: a patch around the head marker
         r = (HEAD_PATCH_BEHIND_M + HEAD_DISK_M + 0.01) / self.m_per_px
         a0, b0 = int(max(0, head[0] - r)), int(max(0, head[1] - r))
@@ -138,6 +138,9 @@ class Detector:
         if len(us) < 20:
             return None
         pts = cal.to_tank(np.stack([us + (u0 + a0) + 0.0, vs + (v0 + b0) + 0.0], -1))
+        if guess is None:  # no tail marker, no track: the head points away from the body's bulk
+            d = head_xy - pts.mean(0)
+            guess = math.atan2(d[1], d[0])
         yaw = guess
         for _ in range(3):
             e = np.array([math.cos(yaw), math.sin(yaw)])

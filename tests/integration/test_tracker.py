@@ -1,0 +1,92 @@
+"""The tracker as real processes: the live service on a video file publishes the fish's pose at
+the file's rate; the offline tool and the calibration tool on a rendered video; clear errors."""
+
+import json
+import math
+import time
+
+import numpy as np
+import pytest
+
+from koi.proto import decode
+from koi.proto.keys import Keys
+
+KEYS = Keys("koi")
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory):
+    """A rendered 3 s video (640 x 360, 25 fps) with its truth and calibration."""
+    from koi.services.tracker.synth import main
+
+    out = tmp_path_factory.mktemp("video")
+    assert main(["--out", str(out), "--seconds", "3", "--size", "640x360", "--seed", "5"]) == 0
+    return out
+
+
+def truth_and_poses(out, poses_file):
+    truth = [json.loads(line) for line in open(out / "truth.jsonl")]
+    poses = [json.loads(line) for line in open(poses_file)]
+    return truth, poses
+
+
+def test_offline_track_matches_the_truth_frame_by_frame(video, tmp_path, koi):
+    r = koi("tracker", "track", str(video / "video.avi"), "--calibration", str(video / "calibration.json"),
+            "--out", str(tmp_path / "poses.jsonl"))
+    assert r.returncode == 0, r.stderr
+    assert "frames/s" in r.stdout
+    truth, poses = truth_and_poses(video, tmp_path / "poses.jsonl")
+    assert len(poses) == len(truth) == 75
+    assert [p["frame"] for p in poses] == list(range(75)) and poses[1]["t"] == pytest.approx(0.04)
+    err = [math.hypot(p["x"] - t["x"], p["y"] - t["y"]) for p, t in zip(poses, truth)]
+    yaw = [abs(math.remainder(p["yaw"] - t["yaw"], 2 * math.pi)) for p, t in zip(poses, truth)]
+    # 640 x 360 through MJPG: about 5 mm per pixel
+    assert np.median(err) < 0.006 and np.percentile(err, 95) < 0.012, err
+    assert np.degrees(np.median(yaw)) < 1.5, np.degrees(yaw)
+    assert all(0 < p["quality"] <= 1 for p in poses)
+
+
+def test_calibrate_finds_the_tank_outline(video, tmp_path, koi):
+    r = koi("tracker", "calibrate", "--image", str(video / "frame0.png"), "--out", str(tmp_path / "cal.json"))
+    assert r.returncode == 0, r.stderr
+    assert "RMS distance" in r.stdout and "tank (0, 0)" in r.stdout
+    found = np.array(json.loads((tmp_path / "cal.json").read_text())["corners_px"])
+    true = np.array(json.loads((video / "calibration.json").read_text())["corners_px"])
+    assert np.max(np.hypot(*(found - true).T)) < 1.5  # px
+    r = koi("tracker", "calibrate", "--image", str(video / "frame0.png"), "--corners", "1,2 3,4",
+            "--out", str(tmp_path / "x.json"))
+    assert r.returncode == 2 and "four points" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_bad_calibration_and_missing_camera_fail_with_a_message(video, tmp_path, koi):
+    (tmp_path / "bad.json").write_text('{"schema": 1}')
+    r = koi("tracker", "--source", str(video / "video.avi"), "--calibration", str(tmp_path / "bad.json"))
+    assert r.returncode == 2 and "missing image_size" in r.stderr and "Traceback" not in r.stderr
+    r = koi("tracker", "--source", "/dev/video97", "--calibration", str(video / "calibration.json"))
+    assert r.returncode == 2 and "/dev/video97" in r.stderr and "cannot open" in r.stderr
+    r = koi("tracker", "--source", str(tmp_path / "none.avi"), "--calibration", str(video / "calibration.json"))
+    assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_the_live_service_on_a_video_file_publishes_poses_at_the_files_rate(video, bus):
+    s = bus.client()
+    got = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "pose"), lambda smp: got.append((time.monotonic(), smp.payload.to_bytes())))
+    child = bus.start("tracker", "koi.services.tracker", ["--source", str(video / "video.avi"),
+                                                           "--calibration", str(video / "calibration.json")])
+    deadline = time.monotonic() + 20
+    while child.alive() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not child.alive(), "the tracker did not exit at the end of the video"
+    assert child.proc.returncode == 0, child.log_tail()
+    sub.undeclare()
+    poses = [decode("pose", b) for _, b in got]
+    assert len(poses) >= 70 and all(p.source == "tracker" and p.k is None and p.quality is not None for p in poses)
+    assert [p.seq for p in poses] == list(range(poses[0].seq, poses[0].seq + len(poses)))
+    stamps = np.diff([p.stamp for p in poses])
+    np.testing.assert_allclose(np.median(stamps), 0.04, atol=1e-6)  # the frames' capture times
+    arrivals = np.diff([t for t, _ in got])
+    assert 0.03 < np.median(arrivals) < 0.05  # published at the file's rate, not as fast as it decodes
+    truth = [json.loads(line) for line in open(video / "truth.jsonl")]
+    last = poses[-1]
+    assert math.hypot(last.x - truth[-1]["x"], last.y - truth[-1]["y"]) < 0.012
