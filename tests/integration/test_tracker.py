@@ -90,3 +90,65 @@ def test_the_live_service_on_a_video_file_publishes_poses_at_the_files_rate(vide
     truth = [json.loads(line) for line in open(video / "truth.jsonl")]
     last = poses[-1]
     assert math.hypot(last.x - truth[-1]["x"], last.y - truth[-1]["y"]) < 0.012
+
+
+def test_an_mjpeg_stream_on_loopback_is_tracked_and_a_dropout_is_retried(bus, tmp_path):
+    """An HTTP MJPEG camera served by the test: poses flow; the camera goes away for a while
+    (connections refused, the stream cut): the tracker keeps running, says `retrying` in its info,
+    and tracks again when it is back."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    import cv2
+
+    from koi.services.tracker.render import Renderer, default_calibration
+    from tests.integration.test_services import info_of, wait_for
+
+    cal = default_calibration((640, 360))
+    cal.save(tmp_path / "cal.json")
+    ren = Renderer(cal, seed=1)
+    frames = [cv2.imencode(".jpg", ren.render(1.0 + 0.004 * i, 1.0, 0.0, t=0.04 * i))[1].tobytes() for i in range(50)]
+    up = threading.Event()
+    up.set()
+
+    class Camera(BaseHTTPRequestHandler):
+        def do_GET(self):
+            if not up.is_set():
+                self.send_error(503)
+                return
+            self.send_response(200)
+            self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+            self.end_headers()
+            try:
+                i = 0
+                while up.is_set():
+                    f = frames[i % len(frames)]
+                    self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(f) + f + b"\r\n")
+                    i += 1
+                    time.sleep(0.04)
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+
+        def log_message(self, *args):
+            pass
+
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), Camera)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        s = bus.client()
+        got = []
+        s.declare_subscriber(KEYS.fish("fish1", "pose"), lambda smp: got.append(decode("pose", smp.payload.to_bytes())))
+        bus.start("tracker", "koi.services.tracker", ["--source", f"http://127.0.0.1:{srv.server_address[1]}/cam.mjpg",
+                                                       "--calibration", str(tmp_path / "cal.json")])
+        bus.wait_alive(s, {"tracker"})
+        assert wait_for(lambda: len(got) >= 20, 15)
+        assert abs(got[-1].y - 1.0) < 0.01 and got[-1].source == "tracker"
+        up.clear()  # the camera goes away
+        assert wait_for(lambda: info_of(s, "tracker").state["state"] == "retrying", 10)
+        n = len(got)
+        up.set()
+        assert wait_for(lambda: info_of(s, "tracker").state["state"] == "up" and len(got) > n + 10, 20)
+        info = info_of(s, "tracker")
+        assert info.counters["source.dropouts"] >= 1 and info.counters["detections"] >= 30
+    finally:
+        srv.shutdown()
