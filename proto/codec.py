@@ -141,6 +141,13 @@ def _check_value(type_name: str, spec: _FieldSpec, value: Any) -> Any:
 def _check_semantics(type_name: str, msg: Any) -> None:
     if type_name == "pose" and msg.source not in POSE_SOURCES:
         raise DecodeError(f"pose.source: {msg.source!r} is not one of {', '.join(POSE_SOURCES)}")
+    if type_name == "pose" and msg.joints is not None:
+        j = msg.joints
+        if len(j) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in j):
+            raise DecodeError("pose.joints: must be three finite numbers (rad)")
+        msg.joints = [float(v) for v in j]
+    if type_name == "pose" and msg.quality is not None and not 0.0 <= msg.quality <= 1.0:
+        raise DecodeError(f"pose.quality: must be in [0, 1], got {msg.quality}")
     if type_name == "obs":
         if msg.t_a not in (0, 1):
             raise DecodeError(f"obs.t_a: must be 0 or 1, got {msg.t_a}")

@@ -1,6 +1,7 @@
 """Key expressions of the wire contract.
 
-Per fish: `<prefix>/<fish>/pose|obs|action|path|reset|arm|telemetry|applied`, and the queryable
+Per fish: `<prefix>/<fish>/pose|obs|action|path|reset|arm|telemetry|applied|truth` (truth carries
+the pose type), and the queryable
 `<prefix>/<fish>/task`. Per service instance: the liveliness token
 `<prefix>/svc/<service>/<instance>` and the queryable `<prefix>/svc/<service>/<instance>/info`.
 """
@@ -9,7 +10,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-FISH_TOPICS = ("pose", "obs", "action", "path", "reset", "task", "arm", "telemetry", "applied")
+FISH_TOPICS = ("pose", "obs", "action", "path", "reset", "task", "arm", "telemetry", "applied", "truth")
+TOPIC_TYPES = {"truth": "pose"}
+"""Topics whose message type has another name (every other topic carries the type of its name)."""
+
+
+def topic_type(topic: str) -> str:
+    """The message type carried on a fish topic: `truth` carries pose, the rest their own name."""
+    return TOPIC_TYPES.get(topic, topic)
 _FORBIDDEN = set("/*$#?")
 
 
@@ -56,7 +64,7 @@ class Keys:
         """The message type carried on `key` ("pose", ...), or None if the key is not a fish topic."""
         parts = key.split("/")
         if key.startswith(self.prefix + "/") and parts[-1] in FISH_TOPICS and len(parts) == len(self.prefix.split("/")) + 2:
-            return parts[-1]
+            return topic_type(parts[-1])
         if parts[-1] == "info" and "svc" in parts:
             return "info"
         if len(parts) >= 2 and parts[-2] == "policy":

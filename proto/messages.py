@@ -48,6 +48,8 @@ class Pose:
     quality: float | None = None
     """The tracker's confidence in [0, 1]: 1 measured with both markers, lower when bridged by the
     filter or partly seen; None from sources without one."""
+    joints: list | None = None
+    """The joint angles phi_1..3 (rad) of a simulated fish, on `truth` (for the synthetic camera)."""
 
 
 @dataclass

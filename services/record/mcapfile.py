@@ -38,7 +38,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from koi.proto import Keys, decode
-from koi.proto.keys import FISH_TOPICS
+from koi.proto.keys import FISH_TOPICS, topic_type
 from koi.proto.schemas import schema_bytes
 
 MESSAGE_ENCODING = "msgpack"
@@ -151,7 +151,7 @@ def type_of_key(key: str) -> str | None:
     `<prefix>/<fish>/<topic>`, `<prefix>/svc/<service>/<instance>/info`, `<prefix>/policy/<name>`."""
     parts = key.split("/")
     if len(parts) >= 3 and parts[-1] in FISH_TOPICS:
-        return parts[-1]
+        return topic_type(parts[-1])
     if len(parts) >= 5 and parts[-1] == "info" and parts[-4] == "svc":
         return "info"
     if len(parts) >= 3 and parts[-2] == "policy":

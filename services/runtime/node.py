@@ -27,7 +27,7 @@ import zenoh
 
 import koi.services
 from koi.proto import DecodeError, EncodeError, Info, Keys, decode, encode
-from koi.proto.keys import FISH_TOPICS
+from koi.proto.keys import FISH_TOPICS, topic_type
 from koi.services.runtime.bus import MSGPACK, declare_publisher
 from koi.services.runtime.flags import default_instance, open_session, setup_logging
 
@@ -93,7 +93,7 @@ class Node:
         def on_sample(sample: zenoh.Sample) -> None:
             key_expr = str(sample.key_expr)
             try:
-                msg = decode(topic, sample.payload.to_bytes())
+                msg = decode(topic_type(topic), sample.payload.to_bytes())
                 _check_owner(topic, msg, key_expr)
             except DecodeError as exc:
                 self.count_and_log(f"dropped.{topic}", "dropped bad %s on %s: %s", topic, key_expr, exc)

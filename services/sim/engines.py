@@ -48,6 +48,10 @@ class PhysicsSingleFish:
     def t(self) -> float:
         return self.k * self.h
 
+    def joints(self) -> list[float]:
+        """The joint angles phi_1..3 now (rad), as the last pose was taken."""
+        return self.fish.phi[0].tolist()
+
     def reset(self, run: int, x: float, y: float, yaw: float) -> None:
         self.run, self.k = run, 0
         self.fish.reset(x, y, yaw)
@@ -96,6 +100,10 @@ class RadioPhysicsFish:
     def _set_pose(self) -> None:
         x, y, yaw = self.fish.pose()
         self.x, self.y, self.yaw = float(x[0]), float(y[0]), float(wrap_angle(yaw[0]))
+
+    def joints(self) -> list[float]:
+        """The joint angles phi_1..3 now (rad)."""
+        return self.fish.phi[0].tolist()
 
     def reset(self, run: int, x: float, y: float, yaw: float) -> None:
         amplitude = self.fish.amplitude.copy()

@@ -31,6 +31,11 @@ radio -> serial -> firmware -> physics fish -> camera runs with no hardware; the
 timer is off (the radio and the emulator decide), and its poses are the camera's, without `k`
 (guidance runs with `--step-clock`, as with a tracker).
 
+Truth (`--truth`, real time): the same frames and step boundaries go out on
+`<prefix>/<fish>/truth` instead, the truth with the joint angles (`joints`), source "sim", and
+nothing on `pose`: a synthetic camera (`koi tracker --source synthetic:`) renders them and its
+tracker publishes the poses (guidance runs with `--step-clock`).
+
 Stalls (lockstep): when no action for the current step arrives for RESEND_S seconds (a policy
 that restarted mid-run, say), the sim publishes the step's pose again, every RESEND_S seconds
 until an action comes or the run ends (its done obs); the stall is logged once.
@@ -60,9 +65,10 @@ RESEND_S = 0.5
 class SimService:
     def __init__(self, node: Node, model: SurrogateModel, lockstep: bool, engine: str = "surrogate",
                  fish_model: FishModel | None = None, camera: Camera | None = None, failsafe_s: float = 1.0,
-                 radio: bool = False):
+                 radio: bool = False, truth: bool = False):
         self.node, self.model, self.lockstep = node, model, lockstep
         self.radio = radio
+        self.truth = truth
         self.failsafe_s = failsafe_s
         self.stopped: str | None = None  # end_of_run | failsafe, latched until the next reset
         self.run_over = True  # no run yet, or its done obs was seen
@@ -106,7 +112,15 @@ class SimService:
         self.node.log.info("run %d: fish stopped (%s) at step %d", self.fish.run, reason, self.fish.k)
 
     def publish_pose(self, x: float, y: float, yaw: float, t: float, k: int | None) -> None:
-        """Publish the pose seen at simulated time t (through the camera if there is one)."""
+        """Publish the pose seen at simulated time t (through the camera if there is one); with
+        --truth, the truth and the joint angles on `truth` instead."""
+        if self.truth:
+            self.seq += 1
+            stamp = (self.t0 + t) if self.t0 is not None else time.time()
+            joints = self.fish.joints() if hasattr(self.fish, "joints") else None
+            self.node.publish("truth", Pose(self.node.fish, self.seq, stamp, x, y, yaw, "sim", k=k, run=self.fish.run,
+                                            t=t, joints=joints))
+            return
         delay = 0.0
         if self.camera:
             if k is None and self.camera.dropped():
@@ -231,6 +245,9 @@ def parser() -> argparse.ArgumentParser:
                          "applied) instead of by actions")
     ap.add_argument("--failsafe-s", type=float, default=1.0, metavar="S",
                     help="real time: stop the fish after S seconds without a valid action of its run (0: off)")
+    ap.add_argument("--truth", action="store_true",
+                    help="real time: publish the truth with the joint angles on <prefix>/<fish>/truth for a synthetic "
+                         "camera (koi tracker --source synthetic:) and nothing on pose; no camera model")
     add_engine_flags(ap)
     add_zenoh_flags(ap)
     return ap
@@ -248,10 +265,15 @@ def main(argv=None) -> int:
         print("koi sim: error: --radio needs --engine physics in real time (no --lockstep): the radio's commands "
               "come on the wall clock", file=sys.stderr)
         return 2
+    if args.truth and (args.lockstep or args.radio):
+        print("koi sim: error: --truth runs in real time (no --lockstep) and not with --radio", file=sys.stderr)
+        return 2
+    if args.truth:
+        spec = None  # the synthetic camera sees the truth; its own noise is the renderer's
     if args.failsafe_s < 0:
         print("koi sim: error: --failsafe-s must be 0 (off) or a positive number of seconds", file=sys.stderr)
         return 2
-    config = {"lockstep": args.lockstep, "radio": args.radio, "failsafe_s": 0.0 if args.radio else args.failsafe_s,
+    config = {"lockstep": args.lockstep, "radio": args.radio, "truth": args.truth, "failsafe_s": 0.0 if args.radio else args.failsafe_s,
               "engine": args.engine,
               "model": args.model or "embedded",
               "model_source": model.source, "fish": args.fish, "prefix": args.prefix}
@@ -260,6 +282,7 @@ def main(argv=None) -> int:
                       effects=fish_model.effects.on(), camera=spec.__dict__ if spec else None)
     node = Node("sim", args, config)
     camera = Camera(spec, args.camera_seed) if spec else None
-    svc = SimService(node, model, args.lockstep, args.engine, fish_model, camera, args.failsafe_s, args.radio)
+    svc = SimService(node, model, args.lockstep, args.engine, fish_model, camera, args.failsafe_s, args.radio,
+                     args.truth)
     node.state = svc.state
     return node.run()

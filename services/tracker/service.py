@@ -1,7 +1,8 @@
 """`koi tracker --source S --calibration FILE`: the overhead camera to the fish's pose.
 
 Reads frames from `--source` (a V4L2 camera `/dev/videoN` or an index, a video file, an
-RTSP/HTTP stream: `koi.services.tracker.sources`), finds the fish in each (marker mode:
+RTSP/HTTP stream: `koi.services.tracker.sources`; or `synthetic:[WxH]`: the sim's truth,
+`koi sim --truth`, rendered by the synthetic camera), finds the fish in each (marker mode:
 `koi.services.tracker.detect`), filters the track (`koi.services.tracker.track`) and publishes
 `<prefix>/<fish>/pose` (source `tracker`, `stamp` = the frame's capture time, `quality`) at the
 camera's rate. A live source that drops out is reopened with a backoff (0.5 s doubling to 8 s);
@@ -30,16 +31,15 @@ from koi.services.tracker.sources import Source, SourceError
 BACKOFF = (0.5, 8.0)  # s: first retry, longest wait
 
 
-def add_calibration_flag(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--calibration", required=True, metavar="FILE", help="calibration file (koi tracker calibrate)")
-
-
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi tracker", description=__doc__.split("\n\n")[0],
                                  epilog="subcommands: koi tracker calibrate | track | render (each has --help)")
     ap.add_argument("--source", required=True, metavar="S",
-                    help="/dev/videoN or an index (V4L2), a video file, or an rtsp:// or http:// stream")
-    add_calibration_flag(ap)
+                    help="/dev/videoN or an index (V4L2), a video file, an rtsp:// or http:// stream, or synthetic:[WxH] "
+                         "(render the sim's truth: koi sim --truth)")
+    ap.add_argument("--calibration", metavar="FILE",
+                    help="calibration file (koi tracker calibrate); with synthetic: the synthetic camera's if omitted")
+    ap.add_argument("--seed", type=int, default=0, help="synthetic: the look's random choices (lighting, glare, noise)")
     ap.add_argument("--bridge-s", type=float, default=0.5, metavar="S",
                     help="publish the filter's prediction for at most this long without a detection, s")
     ap.add_argument("--loop", action="store_true", help="a video file: play it again from the start at its end")
@@ -53,6 +53,62 @@ def load_calibration(path: str, tool: str) -> Calibration:
     except CalibrationError as exc:
         print(f"koi {tool}: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+class SyntheticService:
+    """`--source synthetic:[WxH]`: each truth frame of the sim (`<prefix>/<fish>/truth`, with the
+    joint angles) is rendered by the synthetic camera and tracked like a camera's frame; frames
+    more than 0.2 s old when their turn comes are skipped (`synthetic.skipped`), as a camera that
+    cannot keep up drops frames."""
+
+    def __init__(self, node: Node, cal: Calibration, bridge_s: float, seed: int):
+        from koi.services.tracker.render import Renderer
+
+        self.node = node
+        self.renderer = Renderer(cal, seed=seed)
+        self.tracker = FrameTracker(cal, bridge_s)
+        self.seq = 0
+        self.fps = 0.0
+        self._times: list[float] = []
+        node.subscribe("truth", self.on_truth)
+
+    def state(self) -> dict:
+        return {"source": "synthetic", "kind": "synthetic", "state": "up", "fps": round(self.fps, 2)}
+
+    def on_truth(self, msg, _key) -> None:
+        if time.time() - msg.stamp > 0.2:
+            self.node.counters["synthetic.skipped"] += 1
+            return
+        frame = self.renderer.render(msg.x, msg.y, msg.yaw, msg.joints, t=msg.t or 0.0)
+        pose = self.tracker.step(frame, msg.stamp)
+        self._times = (self._times + [msg.stamp])[-50:]
+        if len(self._times) > 1:
+            self.fps = (len(self._times) - 1) / max(1e-9, self._times[-1] - self._times[0])
+        for e in self.tracker.events:
+            (self.node.log.info if e == "acquired" else self.node.log.warning)("track %s", e)
+        self.tracker.events.clear()
+        for k, v in self.tracker.counters.items():
+            self.node.counters[k] = v
+        if pose is not None:
+            self.node.publish("pose", Pose(self.node.fish, self.seq, msg.stamp, pose.x, pose.y, pose.yaw, "tracker",
+                                           quality=round(pose.quality, 4)))
+            self.seq += 1
+
+
+def synthetic_size(spec: str) -> tuple[int, int] | None:
+    """(w, h) of `synthetic:[WxH]` (default 1280x720), None for any other source."""
+    if not spec.startswith("synthetic:"):
+        return None
+    rest = spec[len("synthetic:"):]
+    if not rest:
+        return (1280, 720)
+    try:
+        w, h = (int(v) for v in rest.lower().split("x"))
+    except ValueError:
+        raise SourceError(f"source {spec!r}: synthetic:WxH, e.g. synthetic:1280x720") from None
+    if w < 64 or h < 64:
+        raise SourceError(f"source {spec!r}: the synthetic camera needs at least 64x64")
+    return (w, h)
 
 
 class TrackerService:
@@ -147,14 +203,31 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.bridge_s >= 0:
         ap.error("--bridge-s must be >= 0")
-    cal = load_calibration(args.calibration, "tracker")
+    try:
+        size = synthetic_size(args.source)
+    except SourceError as exc:
+        print(f"koi tracker: error: {exc}", file=sys.stderr)
+        return 2
+    if args.calibration is None and size is None:
+        ap.error("--calibration is required (koi tracker calibrate writes one)")
+    if args.calibration is not None:
+        cal = load_calibration(args.calibration, "tracker")
+    else:
+        from koi.services.tracker.render import default_calibration
+
+        cal = default_calibration(size)
+    config = {"source": args.source, "calibration": args.calibration or "synthetic", "bridge_s": args.bridge_s,
+              "fish": args.fish, "prefix": args.prefix, "image_size": list(cal.image_size)}
+    if size is not None:
+        node = Node("tracker", args, config)
+        svc = SyntheticService(node, cal, args.bridge_s, args.seed)
+        node.state = svc.state
+        return node.run()
     try:
         source = Source(args.source)
     except SourceError as exc:
         print(f"koi tracker: error: {exc}", file=sys.stderr)
         return 2
-    config = {"source": args.source, "calibration": args.calibration, "bridge_s": args.bridge_s, "fish": args.fish,
-              "prefix": args.prefix, "image_size": list(cal.image_size)}
     node = Node("tracker", args, config)
     svc = TrackerService(node, source, cal, args.bridge_s, args.loop)
     node.state = svc.state

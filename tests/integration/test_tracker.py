@@ -152,3 +152,31 @@ def test_an_mjpeg_stream_on_loopback_is_tracked_and_a_dropout_is_retried(bus, tm
         assert info.counters["source.dropouts"] >= 1 and info.counters["detections"] >= 30
     finally:
         srv.shutdown()
+
+
+def test_the_synthetic_camera_renders_the_sims_truth_and_the_tracker_publishes_the_pose(bus):
+    """sim --truth (physics fish, real time) -> truth with joints -> synthetic camera -> tracker ->
+    pose: nothing but the tracker publishes pose, and its poses follow the truth within a few mm."""
+    from koi.proto import Reset
+
+    s = bus.client()
+    truth, poses = [], []
+    s.declare_subscriber(KEYS.fish("fish1", "truth"), lambda smp: truth.append(decode("pose", smp.payload.to_bytes())))
+    s.declare_subscriber(KEYS.fish("fish1", "pose"), lambda smp: poses.append(decode("pose", smp.payload.to_bytes())))
+    bus.start("sim", "koi.services.sim", ["--engine", "physics", "--truth", "--failsafe-s", "0"])
+    bus.start("tracker", "koi.services.tracker", ["--source", "synthetic:640x360"])
+    bus.wait_alive(s, {"sim", "tracker"})
+    from koi.proto import encode
+
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, 1.0, 1.0, 0.3)))
+    from tests.integration.test_services import wait_for
+
+    assert wait_for(lambda: len(poses) >= 40, 20)
+    assert all(p.source == "tracker" for p in poses)  # the sim sends nothing on pose
+    assert truth and all(t.source == "sim" and t.joints is not None and len(t.joints) == 3 for t in truth)
+    by_stamp = {round(t.stamp, 6): t for t in truth}
+    matched = [(p, by_stamp[round(p.stamp, 6)]) for p in poses if round(p.stamp, 6) in by_stamp]
+    assert len(matched) >= 30
+    err = [math.hypot(p.x - t.x, p.y - t.y) for p, t in matched]
+    assert np.median(err) < 0.008, err
+    assert max(abs(math.remainder(p.yaw - t.yaw, 2 * math.pi)) for p, t in matched[5:]) < math.radians(5)
