@@ -15,7 +15,9 @@ are ignored and counted (`ignored.action`).
 Real-time (default): the fish steps every h = 0.5 s from the reset. Step k moves under the
 action in force: action k if it has arrived, else the latest one of the run (u = 0, m = 3,
 before the first). An action arriving mid-step re-plans the rest of the step from the step's
-start state, so with a latency under h the boundary poses equal lockstep's. Poses are published
+start state, so with a latency under h the boundary poses equal lockstep's. An action of the next
+step that comes up to 0.1 s before this sim's own boundary (a step clock elsewhere, guidance's
+with a camera, ticked first) is kept and put in force at the boundary (`early.action`). Poses are published
 at 25 Hz, as a camera sees them (dropped frames counted in `camera.dropped`), and at every step
 boundary, that one carrying `k`; each is published `latency` seconds after its exposure.
 
@@ -60,6 +62,9 @@ IDLE_M = 3
 """Action in force before a run's first action: u = 0."""
 RESEND_S = 0.5
 """Lockstep: seconds without an action before the step's pose is sent again."""
+EARLY_S = 0.1
+"""Real time: an action of the next step this close (s) before the step starts is kept for it."""
+"""Lockstep: seconds without an action before the step's pose is sent again."""
 
 
 class SimService:
@@ -81,6 +86,7 @@ class SimService:
         self.source = SOURCE if camera else "sim"
         self.seq = 0
         self.m_in_force = IDLE_M
+        self.early = None  # real time: the next step's action, come before the step (EARLY_S)
         self.t0: float | None = None  # real-time: Unix time of the reset
         self.next_frame = 0
         self.pending: deque = deque()  # real-time: (due Unix time, Pose) waiting out the latency
@@ -141,6 +147,7 @@ class SimService:
     def on_reset(self, msg, _key) -> None:
         self.fish.reset(msg.run, msg.x, msg.y, msg.yaw)
         self.m_in_force = IDLE_M
+        self.early = None
         self.pending.clear()
         self.stopped, self.run_over, self.stalled = None, False, False
         self.last_action_at = time.monotonic()
@@ -151,8 +158,18 @@ class SimService:
 
     def on_action(self, msg, _key) -> None:
         f = self.fish
+        if (not self.lockstep and self.stopped is None and msg.run == f.run and msg.k == f.k + 1
+                and self.t0 is not None and self.t0 + (f.k + 1) * self.model.h - time.time() < EARLY_S):
+            # the next step's action, a moment before this sim's own boundary (a step clock
+            # elsewhere ticked first): in force from that boundary
+            self.early = msg
+            self.last_action_at = time.monotonic()
+            self.node.counters["early.action"] += 1
+            return
         if msg.run != f.run or msg.k != f.k or self.stopped is not None:
             self.node.counters["ignored.action"] += 1
+            self.node.log.debug("ignored action run %s k %s: the fish is in run %s step %s%s", msg.run, msg.k, f.run, f.k,
+                                f", stopped ({self.stopped})" if self.stopped else "")
             return
         self.last_action_at = time.monotonic()
         if self.stalled:
@@ -225,6 +242,8 @@ class SimService:
                     f.step(self.m_in_force if self.stopped is None else IDLE_M)
                 else:
                     f.k += 1
+                if self.early is not None and (self.early.run, self.early.k) == (f.run, f.k):
+                    self.m_in_force, self.early = self.early.m, None
                 self.publish_pose(f.x, f.y, f.yaw, t_step, f.k if self.stopped is None else None)
                 if abs(t_step - t_frame) < 1e-9:
                     self.next_frame += 1

@@ -5,7 +5,9 @@ A constant-velocity Kalman filter (cv2.KalmanFilter) on (x, y, vx, vy) and anoth
 predict to that time; with a detection, correct and publish the corrected state (quality = the
 detection's); without one, publish the prediction while the last detection is less than
 `bridge_s` old (quality falling linearly from 0.9 toward 0 over the bridge), then the track is
-lost and frames give None until a detection starts it again. The published pose is the filtered
+lost and frames give None until a detection starts it again. A detection more than `jump_m`
+(0.25 m) from the prediction also starts a new track (the fish was carried to a new start:
+filtering across the jump would smear it). The published pose is the filtered
 state at the frame's own time: no lag beyond the filter's smoothing (README: measured).
 
 Process noise: a white acceleration of `accel` m/s^2 (the head sways with the tail beat) and a
@@ -45,8 +47,9 @@ def _cv_filter(meas_sigma: float) -> cv2.KalmanFilter:
 
 class Track:
     def __init__(self, bridge_s: float = 0.5, accel: float = 3.0, yaw_accel: float = 40.0, pos_sigma: float = 0.002,
-                 yaw_sigma: float = 0.01):
+                 yaw_sigma: float = 0.01, jump_m: float = 0.25):
         self.bridge_s = bridge_s
+        self.jump_m = jump_m
         self.accel, self.yaw_accel = accel, yaw_accel
         self.pos_sigma, self.yaw_sigma = pos_sigma, yaw_sigma
         self.kx = self.ky = self.kyaw = None
@@ -96,6 +99,11 @@ class Track:
             self._start(t, d)
             return self._pose(d.quality, True)
         self._predict(t)
+        if d is not None and np.hypot(d.x - float(self.kx.statePre[0, 0]), d.y - float(self.ky.statePre[0, 0])) > self.jump_m:
+            # far from where the track says: the fish was carried (a new run's start), not swimming
+            self.lost += 1
+            self._start(t, d)
+            return self._pose(d.quality, True)
         if d is not None:
             self.kx.correct(np.array([[d.x]]))
             self.ky.correct(np.array([[d.y]]))

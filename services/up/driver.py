@@ -30,12 +30,14 @@ class RunLog:
     actions: dict = field(default_factory=dict)
     received: dict = field(default_factory=lambda: defaultdict(dict))  # topic -> k -> recv time
     done: object = None
+    frames: list = field(default_factory=list)  # (recv time, pose) of poses without k (a camera's)
 
 
 class Driver:
     def __init__(self, session: zenoh.Session, keys: Keys, fish: str):
         self.session, self.keys, self.fish = session, keys, fish
         self.runs: dict[int, RunLog] = defaultdict(RunLog)
+        self.current_run: int | None = None
         self.events: queue.Queue = queue.Queue()
         self.dropped = 0
         self._subs = [session.declare_subscriber(keys.fish(fish, t), self._on(t)) for t in ("pose", "obs", "action")]
@@ -82,6 +84,10 @@ class Driver:
 
     def _store(self, topic: str, msg, t: float) -> None:
         if topic == "pose" and (msg.k is None or msg.run is None):
+            # a camera's pose (no k, maybe no run): kept for the run in progress, for step clocks
+            run = msg.run if msg.run is not None else self.current_run
+            if run is not None:
+                self.runs[run].frames.append((t, msg))
             return
         log = self.runs[msg.run]
         getattr(log, {"pose": "poses", "obs": "obs", "action": "actions"}[topic])[msg.k] = msg
@@ -122,6 +128,7 @@ class Driver:
                                             seq=self.seq["reset"])))
         last = time.monotonic()
         log = self.runs[run]
+        self.current_run = run
         while log.done is None:
             check()
             if self._drain(0.2):
@@ -144,10 +151,23 @@ class Driver:
             p.undeclare()
 
 
+def step_pose(log: RunLog, k: int):
+    """The pose that starts step k: the one carrying k, or (poses from a camera, guidance on its
+    step clock) the last camera pose received before observation k."""
+    if k in log.poses:
+        return log.poses[k]
+    t_obs = log.received["obs"].get(k)
+    if t_obs is None:
+        return None
+    before = [p for t, p in log.frames if t <= t_obs]
+    return before[-1] if before else None
+
+
 def complete(log: RunLog) -> bool:
     """Whether a finished run has every pose and obs 0..K and every action 0..K-1."""
     K = log.done.k
-    return all(k in log.poses and k in log.obs for k in range(K + 1)) and all(k in log.actions for k in range(K))
+    return (all(step_pose(log, k) is not None and k in log.obs for k in range(K + 1))
+            and all(k in log.actions for k in range(K)))
 
 
 def steps_of(log: RunLog) -> list[dict]:
@@ -155,9 +175,10 @@ def steps_of(log: RunLog) -> list[dict]:
     K = log.done.k
     steps = []
     for k in range(K + 1):
-        if k not in log.poses or k not in log.obs:
+        p = step_pose(log, k)
+        if p is None or k not in log.obs:
             raise UpError(f"run {log.done.run}: pose or obs {k} missing")
-        p, o, a = log.poses[k], log.obs[k], log.actions.get(k)
+        o, a = log.obs[k], log.actions.get(k)
         if a is None and k < K:
             raise UpError(f"run {log.done.run}: action {k} missing")
         steps.append({"k": k, "x": p.x, "y": p.y, "yaw": p.yaw, "v": o.v, "d": o.d, "alpha": o.alpha,

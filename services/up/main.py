@@ -56,6 +56,14 @@ def parser() -> argparse.ArgumentParser:
                     help="the sim's fish: surrogate (a table) or physics (the physics fish seen by the camera model)")
     ap.add_argument("--fish-model", metavar="FILE", help="with --engine physics: the fish model file (default: shipped)")
     ap.add_argument("--camera-off", action="store_true", help="with --engine physics: no camera model (the truth)")
+    ap.add_argument("--camera", choices=("model", "tracker"), default="model",
+                    help="tracker: the sim publishes its truth, the synthetic camera renders it and the tracker publishes "
+                         "the poses (guidance on its step clock); implies --realtime and no camera model")
+    ap.add_argument("--no-compare", action="store_true",
+                    help="with --camera tracker: skip the second run on the sim's truth (--realtime --camera-off)")
+    ap.add_argument("--camera-size", default="640x360", metavar="WxH",
+                    help="with --camera tracker: the synthetic camera's image size (default 640x360: rendering larger "
+                         "frames at 25 Hz starves the sim on a 2-core machine)")
     ap.add_argument("--out", metavar="DIR", help="output folder (default: runs/<timestamp>/)")
     ap.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
     ap.add_argument("--realtime", action="store_true", help="run the sim in real time (h = 0.5 s a step)")
@@ -198,10 +206,16 @@ def main(argv=None) -> int:
                                  out / "logs")
             children.append(router)
             procs.wait_port(router, port, 10.0)
-        sim_flags = ([] if args.realtime else ["--lockstep"]) + ["--engine", args.engine]
-        sim_flags += (["--fish-model", args.fish_model] if args.fish_model else []) + (["--camera-off"] if args.camera_off else [])
+        tracker = args.camera == "tracker"
+        sim_flags = ([] if args.realtime or tracker else ["--lockstep"]) + ["--engine", args.engine]
+        sim_flags += (["--fish-model", args.fish_model] if args.fish_model else [])
+        sim_flags += ["--truth"] if tracker else (["--camera-off"] if args.camera_off else [])
         children.append(procs.start("sim", "koi.services.sim", common + sim_flags + extra, out / "logs"))
-        children.append(procs.start("guidance", "koi.services.guidance", common, out / "logs"))
+        if tracker:
+            children.append(procs.start("tracker", "koi.services.tracker",
+                                        common + ["--source", f"synthetic:{args.camera_size}"], out / "logs"))
+        children.append(procs.start("guidance", "koi.services.guidance", common + (["--step-clock"] if tracker else []),
+                                    out / "logs"))
         if args.policy == "los":
             policy_flags = ["--policy", "los"]
         else:
@@ -212,7 +226,7 @@ def main(argv=None) -> int:
         keys = Keys("koi")
         watch = AliveWatch(session, keys.all_tokens)
         try:
-            wait_alive(watch, children, 20.0)
+            wait_alive(watch, children, 20.0, SERVICES + (("tracker",) if tracker else ()))
             if args.record:
                 recorder = procs.start("record", "koi.services.record", common + ["--out", str(out / "session.mcap")],
                                        out / "logs")
@@ -267,4 +281,42 @@ def main(argv=None) -> int:
     print()
     print(text)
     print(f"\n{n_steps} steps in {loop_s:.2f} s over Zenoh; outputs in {out}/")
+    if args.camera == "tracker" and not args.no_compare:
+        return compare_with_truth(argv if argv is not None else sys.argv[1:], out, records)
+    return 0
+
+
+def compare_with_truth(argv: list[str], out: Path, records: list[dict]) -> int:
+    """The same episodes again with the sim's truth as the pose (`--realtime --camera-off`, no
+    tracker), as its own koi up in out/truth/, and Table 2 of both side by side."""
+    import subprocess
+
+    skip = {"--camera", "--camera-size", "--out", "--port"}
+    rest, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        name = a.split("=")[0]
+        if name in skip:
+            i += 1 if "=" in a else 2
+            continue
+        if name not in ("--no-compare", "--camera-off", "--realtime"):
+            rest.append(a)
+        i += 1
+    cmd = [sys.executable, "-m", "koi.services.cli", "up", *rest, "--realtime", "--camera-off", "--no-compare",
+           "--out", str(out / "truth")]
+    print("\nthe same episodes on the sim's truth (no camera): koi up " + " ".join(cmd[4:]), flush=True)
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        print(f"koi up: error: the comparison run failed:\n{r.stderr.strip()}", file=sys.stderr)
+        return 1
+    ref = json.loads((out / "truth" / "metrics.json").read_text())["episodes"]
+    lines = ["Table 2, tracker (synthetic camera) beside the truth: e_bar / e_max / k_o"]
+    a, b = summary(records)["by_degree"], summary(ref)["by_degree"]
+    for deg in a:
+        x, y = a[deg], b.get(deg)
+        right = f"{y['e_bar']:.3f} / {y['e_max']:.3f} / {y['k_o']:.1f}" if y else "-"
+        lines.append(f"  degree {deg:>2}: tracker {x['e_bar']:.3f} / {x['e_max']:.3f} / {x['k_o']:.1f}   truth {right}")
+    text = "\n".join(lines)
+    (out / "table.txt").write_text((out / "table.txt").read_text() + "\n" + text + "\n")
+    print(text)
     return 0

@@ -180,3 +180,26 @@ def test_the_synthetic_camera_renders_the_sims_truth_and_the_tracker_publishes_t
     err = [math.hypot(p.x - t.x, p.y - t.y) for p, t in matched]
     assert np.median(err) < 0.008, err
     assert max(abs(math.remainder(p.yaw - t.yaw, 2 * math.pi)) for p, t in matched[5:]) < math.radians(5)
+
+
+def test_sim_truth_camera_tracker_guidance_policy_loop_runs_an_episode(bus):
+    """The lab without hardware through the camera: physics fish -> truth -> synthetic camera ->
+    tracker -> guidance (step clock) -> policy (LOS) -> sim; a line is followed to its end."""
+    from koi.services.up.driver import Driver
+
+    bus.start("sim", "koi.services.sim", ["--engine", "physics", "--truth"])
+    bus.start("tracker", "koi.services.tracker", ["--source", "synthetic:640x360"])
+    bus.start("guidance", "koi.services.guidance", ["--step-clock"])
+    bus.start("policy", "koi.services.policy")
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "tracker", "guidance", "policy"})
+    poses = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "pose"), lambda smp: poses.append(decode("pose", smp.payload.to_bytes())))
+    driver = Driver(s, KEYS, "fish1")
+    driver.send_path("line", [[0.4, 1.0], [1.8, 1.0]])
+    log = driver.run_episode(1, (0.45, 1.05, 0.0), progress_timeout=10.0)
+    sub.undeclare()
+    driver.close()
+    assert log.done is not None and log.done.reason == "end_of_path", log.done
+    assert poses and {p.source for p in poses} == {"tracker"} and all(p.k is None for p in poses)
+    assert max(p.x for p in poses) > 1.6

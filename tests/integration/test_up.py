@@ -202,3 +202,24 @@ def test_bad_files_fail_with_one_line(tmp_path, koi):
     zero.write_text('{"control_points": [[1.0, 1.0], [1.0, 1.0]]}')
     p = koi("up", "--sim", "--path", str(zero), "--out", str(tmp_path / "z"))
     assert p.returncode == 2 and "guidance would refuse" in p.stderr and "too short" in p.stderr
+
+
+def test_up_through_the_synthetic_camera_and_the_tracker(tmp_path, koi):
+    """koi up --camera tracker: sim (truth) -> synthetic camera -> tracker -> guidance (step
+    clock) -> policy -> sim, in real time; the episodes reach their ends, the recorded poses are
+    all the tracker's, no action is lost at the step boundaries."""
+    import json
+
+    out = tmp_path / "cam"
+    p = koi("up", "--sim", "--engine", "physics", "--camera", "tracker", "--no-compare", "--episodes", "2",
+            "--curve", "line", "--seed", "1", "--out", str(out), "--no-plots", "--record", timeout=180)
+    assert p.returncode == 0, p.stderr
+    eps = json.loads((out / "metrics.json").read_text())["episodes"]
+    assert len(eps) == 2 and all(ep["reached_end"] and ep["e_bar"] < 0.2 for ep in eps)
+    from koi.services.record.mcapfile import Recording
+
+    rec = Recording(str(out / "session.mcap"))
+    assert {m.decode().source for m in rec.messages(["**/pose"])} == {"tracker"}
+    assert {m.decode().source for m in rec.messages(["**/truth"])} == {"sim"}
+    sim = json.loads((out / "run.json").read_text())["services"]["sim"]
+    assert sim["counters"].get("ignored.action", 0) == 0, sim["counters"]

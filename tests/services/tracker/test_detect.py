@@ -69,3 +69,13 @@ def test_the_track_bridges_a_gap_loses_the_fish_after_the_bridge_and_picks_it_up
     assert out[35][2] is not None and track.acquired == 2
     # measured frames: the filter adds no lag at constant speed (error under 3 mm)
     assert max(abs(p.x - x) for t, x, p in out[40:]) < 0.003
+
+
+def test_a_fish_carried_to_a_new_start_starts_a_new_track_instead_of_being_smeared():
+    from koi.services.tracker.detect import Detection
+
+    track = Track()
+    for i in range(10):
+        track.update(0.04 * i, Detection(1.0 + 0.01 * i, 1.0, 0.0, 1.0, (0, 0), None))
+    p = track.update(0.44, Detection(0.3, 0.5, 1.0, 1.0, (0, 0), None))
+    assert (p.x, p.y, p.yaw) == (0.3, 0.5, 1.0) and p.vx == 0.0 and track.acquired == 2 and track.lost == 1
