@@ -64,7 +64,6 @@ RESEND_S = 0.5
 """Lockstep: seconds without an action before the step's pose is sent again."""
 EARLY_S = 0.1
 """Real time: an action of the next step this close (s) before the step starts is kept for it."""
-"""Lockstep: seconds without an action before the step's pose is sent again."""
 
 
 class SimService:
