@@ -55,6 +55,33 @@ def load_calibration(path: str, tool: str) -> Calibration:
         raise SystemExit(2) from None
 
 
+class PoseOut:
+    """What both services do with a frame's result, on the node's loop: log the track's
+    acquisitions and losses, copy its counters into the node's, publish the pose (source
+    `tracker`, stamped with the frame's capture time), and keep the frame rate."""
+
+    def __init__(self, node: Node, tracker: FrameTracker):
+        self.node, self.tracker = node, tracker
+        self.seq = 0
+        self.fps = 0.0
+        self._times: list[float] = []
+
+    def frame_seen(self, t: float) -> None:
+        self._times = (self._times + [t])[-50:]
+        if len(self._times) > 1:
+            self.fps = (len(self._times) - 1) / max(1e-9, self._times[-1] - self._times[0])
+
+    def emit(self, pose, t: float, events) -> None:
+        for e in events:
+            (self.node.log.info if e == "acquired" else self.node.log.warning)("track %s", e)
+        for k, v in self.tracker.counters.items():
+            self.node.counters[k] = v
+        if pose is not None:
+            self.node.publish("pose", Pose(self.node.fish, self.seq, t, pose.x, pose.y, pose.yaw, "tracker",
+                                           quality=round(pose.quality, 4)))
+            self.seq += 1
+
+
 class SyntheticService:
     """`--source synthetic:[WxH]`: each truth frame of the sim (`<prefix>/<fish>/truth`, with the
     joint angles) is rendered by the synthetic camera and tracked like a camera's frame; frames
@@ -67,13 +94,11 @@ class SyntheticService:
         self.node = node
         self.renderer = Renderer(cal, seed=seed)
         self.tracker = FrameTracker(cal, bridge_s)
-        self.seq = 0
-        self.fps = 0.0
-        self._times: list[float] = []
+        self.out = PoseOut(node, self.tracker)
         node.subscribe("truth", self.on_truth)
 
     def state(self) -> dict:
-        return {"source": "synthetic", "kind": "synthetic", "state": "up", "fps": round(self.fps, 2)}
+        return {"source": "synthetic", "kind": "synthetic", "state": "up", "fps": round(self.out.fps, 2)}
 
     def on_truth(self, msg, _key) -> None:
         if time.time() - msg.stamp > 0.2:
@@ -81,18 +106,9 @@ class SyntheticService:
             return
         frame = self.renderer.render(msg.x, msg.y, msg.yaw, msg.joints, t=msg.t or 0.0)
         pose = self.tracker.step(frame, msg.stamp)
-        self._times = (self._times + [msg.stamp])[-50:]
-        if len(self._times) > 1:
-            self.fps = (len(self._times) - 1) / max(1e-9, self._times[-1] - self._times[0])
-        for e in self.tracker.events:
-            (self.node.log.info if e == "acquired" else self.node.log.warning)("track %s", e)
+        self.out.frame_seen(msg.stamp)
+        self.out.emit(pose, msg.stamp, list(self.tracker.events))
         self.tracker.events.clear()
-        for k, v in self.tracker.counters.items():
-            self.node.counters[k] = v
-        if pose is not None:
-            self.node.publish("pose", Pose(self.node.fish, self.seq, msg.stamp, pose.x, pose.y, pose.yaw, "tracker",
-                                           quality=round(pose.quality, 4)))
-            self.seq += 1
 
 
 def synthetic_size(spec: str) -> tuple[int, int] | None:
@@ -115,10 +131,8 @@ class TrackerService:
     def __init__(self, node: Node, source: Source, cal: Calibration, bridge_s: float, loop: bool):
         self.node, self.source, self.loop = node, source, loop
         self.tracker = FrameTracker(cal, bridge_s)
-        self.seq = 0
+        self.out = PoseOut(node, self.tracker)
         self.state_name = "up"
-        self.fps = 0.0
-        self._times: list[float] = []
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._capture, name="capture", daemon=True)
         node.at_close(self._close)
@@ -127,7 +141,8 @@ class TrackerService:
         self.thread.start()
 
     def state(self) -> dict:
-        return {"source": self.source.spec, "kind": self.source.kind, "state": self.state_name, "fps": round(self.fps, 2)}
+        return {"source": self.source.spec, "kind": self.source.kind, "state": self.state_name,
+                "fps": round(self.out.fps, 2)}
 
     def _close(self) -> None:
         self._stop.set()
@@ -162,26 +177,16 @@ class TrackerService:
                     self.state_name, wait = "up", BACKOFF[0]
                 continue
             pose = self.tracker.step(frame, t)
-            self._times.append(t)
-            if len(self._times) > 50:
-                self._times.pop(0)
-                self.fps = (len(self._times) - 1) / max(1e-9, self._times[-1] - self._times[0])
-            self.node.call_soon(self._publish, pose, t, list(self.tracker.events))
+            events = list(self.tracker.events)
             self.tracker.events.clear()
+            self.node.call_soon(self._emit, pose, t, events)
 
     def _count(self, name: str) -> None:
         self.node.counters[name] += 1
 
-    def _publish(self, pose, t: float, events) -> None:
-        for e in events:
-            (self.node.log.info if e == "acquired" else self.node.log.warning)("track %s", e)
-        for k, v in self.tracker.counters.items():
-            self.node.counters[k] = v
-        if pose is None:
-            return
-        self.node.publish("pose", Pose(self.node.fish, self.seq, t, pose.x, pose.y, pose.yaw, "tracker",
-                                       quality=round(pose.quality, 4)))
-        self.seq += 1
+    def _emit(self, pose, t: float, events) -> None:
+        self.out.frame_seen(t)
+        self.out.emit(pose, t, events)
 
 
 def main(argv=None) -> int:
