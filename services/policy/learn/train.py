@@ -359,6 +359,14 @@ def main(argv=None) -> int:
 
             push(a, out / "policy.pt", a.name)
     ranks.close()
+    if ranks.world > 1:
+        # a torchrun worker leaves here, outputs written and the group destroyed: skip the
+        # interpreter's teardown, where gloo's C++ threads can still abort the process ("terminate
+        # called without an active exception", SIGABRT; pytorch/pytorch#190489 and #179291), as a
+        # CI run saw once on rank 1 after a complete run
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
     return status
 
 
