@@ -98,8 +98,6 @@ class Renderer:
         self.rng = np.random.default_rng(seed)
         w, h = cal.image_size
         self.size = (w, h)
-        self.H_img = np.linalg.inv(cal.homography)  # tank m -> px
-        self.H_img /= self.H_img[2, 2]
         self._background()
         self._ripple_setup()
         self._glare_setup()
@@ -146,9 +144,8 @@ class Renderer:
 
     # --- per frame --------------------------------------------------------------------------------
     def to_px(self, xy) -> np.ndarray:
-        xy = np.asarray(xy, dtype=np.float64)
-        p = xy @ self.H_img[:, :2].T + self.H_img[:, 2]
-        return p[..., :2] / p[..., 2:3]
+        """Tank metres [..., 2] -> pixels (the calibration's homography, no lens distortion drawn)."""
+        return self.cal.to_image(xy)
 
     def ripples(self, t: float) -> np.ndarray:
         """The caustic pattern at time t (s) inside the tank, full size, grey levels (uint8)."""

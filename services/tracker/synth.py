@@ -39,19 +39,19 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def steer(x, y, yaw, t, rng_phase) -> float:
-    """u (rad) toward a point ahead on an ellipse round the tank's centre."""
+def steer(x, y, yaw, t, rng_phase, X) -> float:
+    """u (rad), one of the inputs X, toward a point ahead on an ellipse round the tank's centre."""
     a = math.atan2((y - 1.0) / 0.6, (x - 1.5) / 1.1) + 0.6
     tx, ty = 1.5 + 1.1 * math.cos(a), 1.0 + 0.6 * math.sin(a)
     want = math.atan2(ty - y, tx - x) + 0.35 * math.sin(0.4 * t + rng_phase)
     err = math.remainder(want - yaw, 2 * math.pi)
-    X = np.array([-0.26, -0.18, -0.09, 0.0, 0.18, 0.26, 0.35])
-    return float(X[np.argmin(np.abs(X - np.clip(0.6 * err, -0.26, 0.35)))])
+    return float(X[np.argmin(np.abs(X - np.clip(0.6 * err, X.min(), X.max())))])
 
 
 def main(argv=None) -> int:
     from koi.services.sim.fishmodel import FishModel, Walls
     from koi.services.sim.physics import PhysicsFish
+    from koi.services.sim.surrogate import SurrogateModel
 
     ap = parser()
     a = ap.parse_args(argv)
@@ -77,6 +77,7 @@ def main(argv=None) -> int:
     fish = PhysicsFish(1, FishModel.default().with_effects(walls=Walls()))
     fish.reset(0.5, 0.5 + rng.uniform(0, 0.3), 0.3)
     phase = rng.uniform(0, 2 * math.pi)
+    X = np.asarray(SurrogateModel.default().X)  # Table 1's inputs, rad
     dt = fish.model.dt
     per_frame = round(1 / FPS / dt)
     per_step = round(fish.model.cpg.h / dt)
@@ -88,7 +89,7 @@ def main(argv=None) -> int:
                 if i:
                     fish.end_step(np.array([u]))
                 x, y, yaw = (float(v[0]) for v in fish.pose())
-                u = steer(x, y, yaw, i * dt, phase)
+                u = steer(x, y, yaw, i * dt, phase, X)
             fish.substep(np.array([u]))
             if (i + 1) % per_frame == 0:
                 k = (i + 1) // per_frame - 1

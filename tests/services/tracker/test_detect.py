@@ -5,7 +5,8 @@ import math
 import numpy as np
 
 from koi.services.tracker.detect import Detector
-from koi.services.tracker.render import Look, Renderer, default_calibration, point_at, spine
+from koi.services.tracker.render import (HEAD_MARKER_FROM_NOSE, TAIL_MARKER_FROM_NOSE, Look, Renderer,
+                                         default_calibration, point_at, spine)
 from koi.services.tracker.track import Track
 
 # a look the detector was not tuned on: other seed, stronger glare and noise, more tilt
@@ -24,7 +25,7 @@ def errors(cal, look, seed, n=60, bend=0.3):
         pos.append(math.hypot(d.x - x, d.y - y))
         yaw.append(abs(math.remainder(d.yaw - a, 2 * math.pi)))
         pts, ss, _ = spine(x, y, a, joints, cal.cog_behind_head_marker_m)
-        h, t = point_at(pts, ss, 0.025), point_at(pts, ss, 0.305)
+        h, t = point_at(pts, ss, HEAD_MARKER_FROM_NOSE), point_at(pts, ss, TAIL_MARKER_FROM_NOSE)
         line.append(abs(math.remainder(math.atan2(*(h - t)[::-1]) - a, 2 * math.pi)))
     return np.array(pos), np.degrees(yaw), np.degrees(line)
 
