@@ -7,13 +7,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from koi.services.angles import wrap_angle
-from koi.services.sim.surrogate import SurrogateModel, arc_pose, step_increments
+from koi.services.sim.effects import StepState, advance
+from koi.services.sim.surrogate import SurrogateModel
 
 
 @dataclass
 class SurrogateFish:
-    """A fish stepped by the surrogate. Pose (x, y) in m, yaw in rad (wrapped), k the step index
-    of the current pose within run `run`, t simulated seconds since the reset."""
+    """A fish stepped by the surrogate and its effects (the model's `effects` block). Pose (x, y) in
+    m, yaw in rad (wrapped), k the step index of the current pose within run `run`, t simulated
+    seconds since the reset. `t_session` (s) is the session clock the battery fade reads: it
+    advances h per step and keeps running across resets (the real-time sim sets it from its clock);
+    m_prev and turn_prev (rad) are the previous step's action (-1: none yet) and turn."""
 
     model: SurrogateModel
     x: float = 0.0
@@ -21,6 +25,9 @@ class SurrogateFish:
     yaw: float = 0.0
     k: int = 0
     run: int = -1
+    t_session: float = 0.0
+    m_prev: int = -1
+    turn_prev: float = 0.0
 
     @property
     def t(self) -> float:
@@ -29,19 +36,25 @@ class SurrogateFish:
     def reset(self, run: int, x: float, y: float, yaw: float) -> None:
         """Place the fish at rest at (x, y, yaw) and start run `run` at k = 0."""
         self.run, self.x, self.y, self.yaw, self.k = run, float(x), float(y), float(wrap_angle(np.float64(yaw))), 0
+        self.m_prev, self.turn_prev = -1, 0.0
 
-    def increments(self, m: int) -> tuple[float, float]:
-        """Arc length (m) and heading change (rad) of the current step under action m."""
-        s, dyaw = step_increments(np.array([self.k]), np.array([m]), self.model.D, self.model.A, self.model.ramp_base)
-        return float(s[0]), float(dyaw[0])
+    def _advance(self, m: int, tau: float):
+        mod = self.model
+        st = StepState(np.array([self.k]), np.array([self.m_prev]), np.array([self.turn_prev]),
+                       np.array([self.t_session]))
+        x, y, yaw, turn = advance(np.array([self.x]), np.array([self.y]), np.array([self.yaw]), np.array([m]), st,
+                                  mod.D, mod.A, mod.ramp_base, mod.h, mod.effects, tau)
+        return float(x[0]), float(y[0]), float(yaw[0]), float(turn[0])
 
     def pose_along(self, m: int, tau: float) -> tuple[float, float, float]:
         """The pose a fraction tau in [0, 1] through the current step under action m."""
-        s, dyaw = self.increments(m)
-        x, y, yaw = arc_pose(np.float64(self.x), np.float64(self.y), np.float64(self.yaw), s, dyaw, tau)
-        return float(x), float(y), float(wrap_angle(yaw))
+        x, y, yaw, _ = self._advance(m, tau)
+        return x, y, float(wrap_angle(yaw))
 
     def step(self, m: int) -> None:
         """Apply action m to step k: the fish moves to pose k+1."""
-        self.x, self.y, self.yaw = self.pose_along(m, 1.0)
+        x, y, yaw, turn = self._advance(m, 1.0)
+        self.x, self.y, self.yaw = x, y, float(wrap_angle(yaw))
+        self.m_prev, self.turn_prev = int(m), turn
+        self.t_session += self.model.h
         self.k += 1

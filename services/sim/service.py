@@ -6,6 +6,8 @@ Engines (`--engine`): `surrogate` (Table 1 or `--model FILE`, poses are the simu
 source "sim") and `physics` (the physics fish of `--fish-model FILE`, seen through the camera
 model: noise, latency, dropped frames, source "camera-sim"; `--camera-*` set it, `--camera-off`
 publishes the truth with source "sim"). The physics fish's inputs are the surrogate table's X^m.
+A surrogate model with an `effects` block (schema 2, e.g. `koi mismatch`'s corrected.json) has
+them applied to every step (`koi.services.sim.effects`); info config `effects` lists them.
 
 Lockstep (`--lockstep`): a reset places the fish at rest and publishes pose 0 of the run; action k
 of the current run moves the fish to pose k+1, published at once (with the camera's noise but
@@ -89,6 +91,7 @@ class SimService:
         self.t0: float | None = None  # real-time: Unix time of the reset
         self.next_frame = 0
         self.pending: deque = deque()  # real-time: (due Unix time, Pose) waiting out the latency
+        self.started = time.time()  # the session clock's zero (effects: battery_fade)
         node.subscribe("reset", self.on_reset)
         if radio:
             node.subscribe("applied", self.on_applied)
@@ -153,6 +156,8 @@ class SimService:
         self.node.log.info("reset: run %d at (%.3f, %.3f, %.3f)", msg.run, msg.x, msg.y, msg.yaw)
         if not self.lockstep:
             self.t0, self.next_frame = time.time(), 1
+            if hasattr(self.fish, "t_session"):  # the surrogate's battery fade reads the session clock
+                self.fish.t_session = time.time() - self.started
         self.publish_pose(self.fish.x, self.fish.y, self.fish.yaw, 0.0, None if self.radio else 0)
 
     def on_action(self, msg, _key) -> None:
@@ -295,6 +300,8 @@ def main(argv=None) -> int:
               "engine": args.engine,
               "model": args.model or "embedded",
               "model_source": model.source, "fish": args.fish, "prefix": args.prefix}
+    if args.engine == "surrogate":
+        config["effects"] = model.effects.names()  # the model file's effects block, applied to every step
     if fish_model is not None:
         config.update(fish_model=args.fish_model or "embedded", fish_model_name=fish_model.name,
                       effects=fish_model.effects.on(), camera=spec.__dict__ if spec else None)

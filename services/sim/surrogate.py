@@ -26,7 +26,9 @@ from array_api_compat import array_namespace
 from koi.services.jsonfile import read_json
 
 N_ACTIONS = 7
-MODEL_SCHEMA = 1
+MODEL_SCHEMA = 2
+SCHEMAS = (1, 2)
+"""Schema 1: the table alone; schema 2 adds the optional top-level `effects` object (`effects.py`)."""
 
 
 class ModelError(ValueError):
@@ -50,6 +52,7 @@ class SurrogateModel:
     ramp_base: float = 1.15
     source: str = ""
     extra: dict = field(default_factory=dict)
+    effects: "Effects" = field(default_factory=lambda: _effects().Effects())
 
     @classmethod
     def default(cls) -> "SurrogateModel":
@@ -69,8 +72,15 @@ class SurrogateModel:
 
         if not isinstance(body, dict):
             fail("expected a JSON object")
-        if body.get("schema") != MODEL_SCHEMA:
-            fail(f"schema must be {MODEL_SCHEMA}, got {body.get('schema')!r}")
+        if body.get("schema") not in SCHEMAS or isinstance(body.get("schema"), bool):
+            fail(f"schema must be 1 or 2, got {body.get('schema')!r}")
+        if "effects" in body and body["schema"] < 2:
+            fail("an effects block needs schema 2")
+        mod = _effects()
+        try:
+            effects = mod.Effects.from_dict(body.get("effects"), "effects")
+        except mod.EffectsError as e:
+            fail(str(e))
         for key in ("h", "V_max", "ramp_base"):
             v = body.get(key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -102,12 +112,12 @@ class SurrogateModel:
                 fail(f"actions[{i}].D must be >= 0 (the fish does not swim backwards)")
             X[m], D[m], A[m] = a["X"], a["D"], a["A"]
         return cls(X, D, A, float(body["h"]), float(body["V_max"]), float(body["ramp_base"]),
-                   str(body.get("source", "")), {k: v for k, v in body.items() if k not in _KNOWN})
+                   str(body.get("source", "")), {k: v for k, v in body.items() if k not in _KNOWN}, effects)
 
     def to_dict(self) -> dict:
         """The surrogate.json form of this table."""
-        return {
-            "schema": MODEL_SCHEMA,
+        body = {
+            "schema": MODEL_SCHEMA if self.effects else 1,
             "source": self.source,
             "h": self.h,
             "V_max": self.V_max,
@@ -118,9 +128,28 @@ class SurrogateModel:
             ],
             **self.extra,
         }
+        if self.effects:
+            body["effects"] = self.effects.to_dict()
+        return body
+
+    def with_effects(self, effects) -> "SurrogateModel":
+        """This table with another effects block (an `Effects` or its dict form)."""
+        import dataclasses
+
+        mod = _effects()
+        if not isinstance(effects, mod.Effects):
+            effects = mod.Effects.from_dict(effects)
+        return dataclasses.replace(self, effects=effects)
 
 
-_KNOWN = {"schema", "source", "h", "V_max", "ramp_base", "actions"}
+_KNOWN = {"schema", "source", "h", "V_max", "ramp_base", "actions", "effects"}
+
+
+def _effects():
+    """koi.services.sim.effects, imported late (it builds on this module's step)."""
+    from koi.services.sim import effects
+
+    return effects
 
 
 

@@ -1,7 +1,7 @@
 """The batched surrogate environment: N fish stepped together as torch tensors (CPU or CUDA).
 
-It runs the very code the services run: `koi.services.sim.surrogate.step_increments`/`arc_pose`
-for the motion and `koi.services.guidance.task.observe` for s_k, the reward and termination. Only
+It runs the very code the services run: `koi.services.sim.effects.advance` (the surrogate's step
+with the model's effects block, if any) for the motion and `koi.services.guidance.task.observe` for s_k, the reward and termination. Only
 the bookkeeping of many fish (starts, auto-reset, episode statistics) lives here.
 
 Task (NOTES.md, section 3.6): by default a straight line in open water (no walls, 30 m long; 100
@@ -15,6 +15,10 @@ Observation s_k = [t_a, v, d, alpha, beta] (raw units; the policy network scales
 robustness: Gaussian observation noise (`obs_noise`, standard deviations in the observation's
 units, applied to what the policy sees, not to the reward) and per-fish randomised surrogate
 tables (`randomize_D`: relative spread of D, `randomize_A`: spread of A in rad, both uniform).
+
+Effects (a schema-2 model's `effects`, e.g. `koi mismatch`'s corrected.json) act on every step as
+they do in `koi sim`; each fish keeps its previous action and turn, and a session clock for the
+battery fade that starts each run at a time drawn uniformly over the fade's [0, t1] (s).
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
 from koi.services.guidance.geometry import R_E
 from koi.services.guidance.task import TIME_LIMIT
 from koi.services.angles import wrap_angle
-from koi.services.sim.surrogate import SurrogateModel, arc_pose, step_increments
+from koi.services.sim.effects import StepState, advance
+from koi.services.sim.surrogate import SurrogateModel
 
 CURVES = ("line", "bezier", "bezier6", "bezier8", "bezier10")
 LINE = np.array([[0.0, 0.0], [30.0, 0.0]])
@@ -97,6 +102,12 @@ class FishEnv:
         self.x, self.y, self.yaw = z(), z(), z()
         self.x_prev, self.y_prev = z(), z()
         self.k = z(torch.int64)
+        self.m_prev = z(torch.int64) - 1
+        self.turn_prev = z()
+        self.t_session = z()
+        self.effects = m.effects
+        bat = m.effects.on.get("battery_fade")
+        self.session_span = float(bat["t1"]) if bat else 0.0
         self.i_prev = z(torch.int64)
         self.rows = z(torch.int64)
         self.ep_return = z()
@@ -150,6 +161,9 @@ class FishEnv:
         self.x[ids], self.y[ids], self.yaw[ids] = x, y, yaw
         self.x_prev[ids], self.y_prev[ids] = x, y
         self.k[ids] = 0
+        self.m_prev[ids] = -1
+        self.turn_prev[ids] = 0.0
+        self.t_session[ids] = self._uniform(n, 0.0, self.session_span)
         self.ep_return[ids] = 0.0
         if self.randomized:
             cfg = self.cfg
@@ -168,15 +182,16 @@ class FishEnv:
         return self.obs_raw
 
     # --- step -----------------------------------------------------------------------------------
-    def _advance_eager(self, x0, y0, yaw0, k0, i_prev, rows, m, D, A):
-        """One step of every fish, pure: the surrogate's motion, then the task's observation."""
-        s, dyaw = step_increments(k0, m, D, A, self.ramp_base)
-        x, y, yaw = arc_pose(x0, y0, yaw0, s, dyaw, 1.0)
+    def _advance_eager(self, x0, y0, yaw0, k0, i_prev, rows, m, D, A, m_prev, turn_prev, t_session):
+        """One step of every fish, pure: the surrogate's motion (with the effects), then the task's
+        observation."""
+        x, y, yaw, turn = advance(x0, y0, yaw0, m, StepState(k0, m_prev, turn_prev, t_session), D, A, self.ramp_base,
+                                  self.h, self.effects)
         yaw = wrap_angle(yaw)
         k = k0 + 1
         o = task.observe(self.table, x, y, yaw, k, x0, y0, i_prev, self.h, self.cfg.k_max, self.end_counts,
                          first=False, rows=rows)
-        return x, y, yaw, k, o.proj.i, o.vector(), o.reward, o.done
+        return x, y, yaw, k, o.proj.i, o.vector(), o.reward, o.done, turn
 
     def step(self, m):
         """Apply action indices m [N] (0..6). Returns (obs [N, 5], reward [N], done [N] bool, info)
@@ -186,8 +201,10 @@ class FishEnv:
 observation and pose this step reached, before any reset. Fish whose run ended are reset; obs is
 then their new obs 0."""
         m = m.to(device=self.device, dtype=torch.int64)
-        x, y, yaw, k, i, vec, reward, code = self._advance(self.x, self.y, self.yaw, self.k, self.i_prev, self.rows,
-                                                           m, self.D, self.A)
+        x, y, yaw, k, i, vec, reward, code, turn = self._advance(
+            self.x, self.y, self.yaw, self.k, self.i_prev, self.rows, m, self.D, self.A, self.m_prev, self.turn_prev,
+            self.t_session)
+        self.m_prev, self.turn_prev, self.t_session = m.clone(), turn, self.t_session + self.h
         self.x_prev, self.y_prev = self.x, self.y
         self.x, self.y, self.yaw, self.k = x, y, yaw, k
         self.i_prev = i

@@ -1,0 +1,264 @@
+"""Effects the surrogate table leaves out, as a pure step (the vocabulary `koi mismatch` names).
+
+A surrogate model file (schema 2) may carry a top-level `effects` object keyed by these names;
+each value holds the effect's parameters (SI units, tank frame, heading counter-clockwise +):
+
+| name | parameters | what it does to one step of h seconds |
+| --- | --- | --- |
+| `current` | `vx`, `vy` (m/s) | a uniform water current drifts the fish |
+| `pump_current` | `peak_speed` (m/s), `direction` (rad), `region` [xmin, xmax, ymin, ymax] (m), `falloff_m`, `shape` ("jet" or "cell") | a jet: flow of `peak_speed` towards `direction` inside `region`, fading over `falloff_m` outside it; a cell: the tank's circulation cell (stream function sin(pi x/Lx) sin(pi y/Ly)) whose strongest flow, `peak_speed`, is in `region` going towards `direction` |
+| `actuation_delay` | `lag_s` (s, < h) | a command acts `lag_s` late: the step's first `lag_s` moves under the previous command |
+| `yaw_inertia` | `carry` (0..1) | the step turns (1 - carry) of its own turn plus carry of the previous step's turn |
+| `turn_speed_loss` | `loss_per_rad` (1/rad) | the step's arc shrinks by the factor 1 - loss_per_rad |turn| |
+| `speed_dependent_turning` | `gain` | the turn scales with (v/V_max)^gain: a fish still speeding up turns less |
+| `wall_effect` | `band_m` (m), `slowdown` (0..1), `push_speed` (m/s) | within `band_m` of a wall the arc shrinks by up to `slowdown` (at the wall, linearly to 0 at the band's edge) and the fish is pushed away from it at up to `push_speed` |
+| `battery_fade` | `fraction_lost` (0..1), `t0`, `t1` (s of session) | arc and turn fall linearly by `fraction_lost` from session time t0 to t1, then stay |
+| `actuator_bias` | `rad_per_step` (rad per step) | every step turns this much more |
+| `table_misfit` | `speed_factor`, `actions` [{`m`, `turn_factor`}] | every arc is scaled by speed_factor, action m's turn by its turn_factor |
+
+`advance` applies them to a batch in any array namespace (numpy for the sim, `koi mismatch` and
+analysis; torch for the batched trainer): one implementation of the corrected step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from array_api_compat import array_namespace
+
+from koi.services.guidance.curves import TANK
+from koi.services.sim.surrogate import arc_pose, step_increments
+
+VOCABULARY = ("current", "pump_current", "actuation_delay", "yaw_inertia", "turn_speed_loss",
+              "speed_dependent_turning", "wall_effect", "battery_fade", "actuator_bias", "table_misfit")
+"""The names of the effects, exactly as model files and mismatch.json spell them."""
+
+PARAMS = {
+    "current": {"vx": 0.0, "vy": 0.0},
+    "pump_current": {"peak_speed": 0.0, "direction": 0.0, "region": [0.0, TANK[0], 0.0, TANK[1]], "falloff_m": 0.1,
+                     "shape": "jet"},
+    "actuation_delay": {"lag_s": 0.0},
+    "yaw_inertia": {"carry": 0.0},
+    "turn_speed_loss": {"loss_per_rad": 0.0},
+    "speed_dependent_turning": {"gain": 0.0},
+    "wall_effect": {"band_m": 0.2, "slowdown": 0.0, "push_speed": 0.0},
+    "battery_fade": {"fraction_lost": 0.0, "t0": 0.0, "t1": 600.0},
+    "actuator_bias": {"rad_per_step": 0.0},
+    "table_misfit": {"speed_factor": 1.0, "actions": []},
+}
+"""Each effect's parameters and the value that leaves the step unchanged."""
+
+
+class EffectsError(ValueError):
+    """An effects block that cannot be used; the text names the effect and the problem."""
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class Effects:
+    """The effects that are on: {name: {param: value}} with every parameter filled in."""
+
+    on: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, body, where: str = "effects") -> "Effects":
+        """Parse and check an `effects` object; raises EffectsError naming the problem."""
+        if body is None:
+            return cls()
+        if not isinstance(body, dict):
+            raise EffectsError(f"{where} must be an object keyed by effect name")
+        out = {}
+        for name, params in body.items():
+            if name not in PARAMS:
+                raise EffectsError(f"{where}: unknown effect {name!r} (known: {', '.join(VOCABULARY)})")
+            if not isinstance(params, dict):
+                raise EffectsError(f"{where}.{name} must be an object of parameters")
+            unknown = sorted(set(params) - set(PARAMS[name]))
+            if unknown:
+                raise EffectsError(f"{where}.{name}: unknown parameter(s) {', '.join(unknown)} "
+                                   f"(known: {', '.join(PARAMS[name])})")
+            full = {**PARAMS[name], **params}
+            for key, v in full.items():
+                default = PARAMS[name][key]
+                if key == "region":
+                    if not (isinstance(v, list) and len(v) == 4 and all(_number(c) for c in v) and v[0] < v[1] and v[2] < v[3]):
+                        raise EffectsError(f"{where}.{name}.region must be [xmin, xmax, ymin, ymax] with min < max")
+                    full[key] = [float(c) for c in v]
+                elif key == "shape":
+                    if v not in ("jet", "cell"):
+                        raise EffectsError(f"{where}.{name}.shape must be 'jet' or 'cell', got {v!r}")
+                elif key == "actions":
+                    if not isinstance(v, list) or not all(
+                            isinstance(a, dict) and set(a) == {"m", "turn_factor"} and isinstance(a["m"], int)
+                            and not isinstance(a["m"], bool) and 0 <= a["m"] < 7 and _number(a["turn_factor"]) for a in v):
+                        raise EffectsError(f"{where}.{name}.actions must be a list of {{\"m\": 0..6, \"turn_factor\": number}}")
+                    full[key] = [{"m": a["m"], "turn_factor": float(a["turn_factor"])} for a in v]
+                elif isinstance(default, float):
+                    if not _number(v):
+                        raise EffectsError(f"{where}.{name}.{key} must be a finite number, got {v!r}")
+                    full[key] = float(v)
+            out[name] = full
+        e = cls(out)
+        problems = e.check()
+        if problems:
+            raise EffectsError(f"{where}: " + "; ".join(problems))
+        return e
+
+    def check(self, h: float = 0.5) -> list[str]:
+        p = []
+        g = self.on.get
+        if "actuation_delay" in self.on and not 0 <= g("actuation_delay")["lag_s"] < h:
+            p.append(f"actuation_delay.lag_s must be in [0, {h}) s")
+        if "yaw_inertia" in self.on and not 0 <= g("yaw_inertia")["carry"] < 1:
+            p.append("yaw_inertia.carry must be in [0, 1)")
+        if "battery_fade" in self.on:
+            b = g("battery_fade")
+            if not 0 <= b["fraction_lost"] < 1 or b["t1"] <= b["t0"]:
+                p.append("battery_fade: fraction_lost must be in [0, 1) and t1 > t0")
+        if "wall_effect" in self.on:
+            w = g("wall_effect")
+            if w["band_m"] <= 0 or not 0 <= w["slowdown"] <= 1:
+                p.append("wall_effect: band_m must be > 0 and slowdown in [0, 1]")
+        if "pump_current" in self.on and g("pump_current")["falloff_m"] <= 0:
+            p.append("pump_current.falloff_m must be > 0")
+        if "table_misfit" in self.on and g("table_misfit")["speed_factor"] <= 0:
+            p.append("table_misfit.speed_factor must be > 0")
+        return p
+
+    def to_dict(self) -> dict:
+        return {name: dict(params) for name, params in self.on.items()}
+
+    def names(self) -> list[str]:
+        return [n for n in VOCABULARY if n in self.on]
+
+    def __bool__(self) -> bool:
+        return bool(self.on)
+
+
+def pump_velocity(x, y, p: dict, tank=TANK):
+    """The pump current's velocity (m/s, tank frame) at positions x, y (m)."""
+    xp = array_namespace(x)
+    speed, direction = p["peak_speed"], p["direction"]
+    x0, x1, y0, y1 = p["region"]
+    if p["shape"] == "cell":
+        Lx, Ly = tank
+        cx, cy = (x0 + x1) / 2 - Lx / 2, (y0 + y1) / 2 - Ly / 2
+        sense = 1.0 if cx * math.sin(direction) - cy * math.cos(direction) >= 0 else -1.0
+        u = sense * speed * xp.sin(math.pi * x / Lx) * xp.cos(math.pi * y / Ly)
+        v = -sense * speed * (Ly / Lx) * xp.cos(math.pi * x / Lx) * xp.sin(math.pi * y / Ly)
+        return u, v
+    dx = xp.maximum(xp.maximum(x0 - x, x - x1), 0.0 * x)
+    dy = xp.maximum(xp.maximum(y0 - y, y - y1), 0.0 * y)
+    w = xp.exp(-(dx * dx + dy * dy) / (2 * p["falloff_m"] ** 2))
+    return speed * math.cos(direction) * w, speed * math.sin(direction) * w
+
+
+def wall_weight(x, y, band: float, tank=TANK):
+    """How near the nearest wall is, 1 at the wall falling linearly to 0 at `band` (m) from it, and
+    the unit normal (nx, ny) pointing away from that wall into the water."""
+    xp = array_namespace(x)
+    d = xp.stack([x, tank[0] - x, y, tank[1] - y], axis=-1)
+    i = xp.argmin(d, axis=-1)
+    dmin = xp.min(d, axis=-1)
+    w = xp.clip(1.0 - dmin / band, 0.0, 1.0)
+    nx = xp.where(i == 0, 1.0, xp.where(i == 1, -1.0, 0.0)) + 0.0 * x
+    ny = xp.where(i == 2, 1.0, xp.where(i == 3, -1.0, 0.0)) + 0.0 * y
+    return w, nx, ny
+
+
+def _drift_velocity(x, y, eff: Effects):
+    """Velocity of the water (currents) plus the wall's push at (x, y), m/s."""
+    xp = array_namespace(x)
+    vx, vy = 0.0 * x, 0.0 * y
+    if "current" in eff.on:
+        c = eff.on["current"]
+        vx, vy = vx + c["vx"], vy + c["vy"]
+    if "pump_current" in eff.on:
+        u, v = pump_velocity(x, y, eff.on["pump_current"])
+        vx, vy = vx + u, vy + v
+    if "wall_effect" in eff.on and eff.on["wall_effect"]["push_speed"] != 0:
+        we = eff.on["wall_effect"]
+        w, nx, ny = wall_weight(x, y, we["band_m"])
+        vx, vy = vx + we["push_speed"] * w * nx, vy + we["push_speed"] * w * ny
+    del xp
+    return vx, vy
+
+
+def increments(k, m, D, A, ramp_base: float, eff: Effects, x, y, t_session, turn_prev):
+    """Arc length (m) and turn (rad) of step k under action m with the effects that act on the step's
+    own motion (all but the delay and the drift), for a fish at (x, y) at session time t_session (s)
+    whose previous step turned turn_prev (rad). m < 0 means no command: no motion."""
+    xp = array_namespace(k, D)
+    m_safe = xp.where(m < 0, 0 * m + 3, m)
+    s, a = step_increments(k, m_safe, D, A, ramp_base)
+    on = eff.on
+    if "table_misfit" in on:
+        tm = on["table_misfit"]
+        s = s * tm["speed_factor"]
+        for entry in tm["actions"]:
+            a = xp.where(m_safe == entry["m"], a * entry["turn_factor"], a)
+    if "speed_dependent_turning" in on:
+        r = 1.0 - ramp_base ** (-(xp.astype(k, s.dtype) + 1.0))
+        a = a * r ** on["speed_dependent_turning"]["gain"]
+    if "battery_fade" in on:
+        b = on["battery_fade"]
+        g = 1.0 - b["fraction_lost"] * xp.clip((t_session - b["t0"]) / (b["t1"] - b["t0"]), 0.0, 1.0)
+        s, a = s * g, a * g
+    if "actuator_bias" in on:
+        a = a + on["actuator_bias"]["rad_per_step"]
+    if "yaw_inertia" in on:
+        c = on["yaw_inertia"]["carry"]
+        a = (1.0 - c) * a + c * turn_prev
+    if "turn_speed_loss" in on:
+        s = s * xp.clip(1.0 - on["turn_speed_loss"]["loss_per_rad"] * xp.abs(a), 0.0, None)
+    if "wall_effect" in on and on["wall_effect"]["slowdown"] != 0:
+        we = on["wall_effect"]
+        w, _, _ = wall_weight(x, y, we["band_m"])
+        s = s * (1.0 - we["slowdown"] * w)
+    none = m < 0
+    return xp.where(none, 0.0 * s, s), xp.where(none, 0.0 * a, a)
+
+
+@dataclass
+class StepState:
+    """What a step needs besides the pose: k (step index in the run), m_prev (the previous step's
+    action, -1 before the first), turn_prev (rad, the previous step's turn), t_session (s)."""
+
+    k: object
+    m_prev: object
+    turn_prev: object
+    t_session: object
+
+
+def advance(x, y, yaw, m, st: StepState, D, A, ramp_base: float, h: float, eff: Effects, tau=1.0):
+    """The pose a fraction tau (scalar or array, 0..1) through step st.k under action m, from the
+    step's start pose (x, y, yaw), and the step's whole turn (rad, for the next step's turn_prev).
+
+    Without effects it is exactly the surrogate's step (eq. 6-7). Arrays of any common batch shape."""
+    xp = array_namespace(x)
+    args = (st.k, m, D, A, ramp_base, eff, x, y, st.t_session, st.turn_prev)
+    s, a = increments(*args)
+    if not eff:
+        return (*arc_pose(x, y, yaw, s, a, tau), a)
+    lag = eff.on.get("actuation_delay", {}).get("lag_s", 0.0) / h
+    if lag > 0:
+        s0, a0 = increments(st.k, st.m_prev, D, A, ramp_base, eff, x, y, st.t_session, st.turn_prev)
+        f0 = xp.clip(tau + 0.0 * x, 0.0, lag)
+        x1, y1, yaw1 = arc_pose(x, y, yaw, s0, a0, f0)
+        f1 = xp.clip(tau - lag + 0.0 * x, 0.0, None)
+        xe, ye, yawe = arc_pose(x1, y1, yaw1, s, a, f1)
+        turn = lag * a0 + (1 - lag) * a
+    else:
+        xe, ye, yawe = arc_pose(x, y, yaw, s, a, tau)
+        turn = a
+    if any(n in eff.on for n in ("current", "pump_current", "wall_effect")):
+        # the water's drift, trapezoidal along the step's path
+        u0, v0 = _drift_velocity(x, y, eff)
+        u1, v1 = _drift_velocity(xe, ye, eff)
+        dt = tau * h
+        xe, ye = xe + 0.5 * (u0 + u1) * dt, ye + 0.5 * (v0 + v1) * dt
+    return xe, ye, yawe, turn
