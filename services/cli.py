@@ -17,6 +17,7 @@ COMMANDS = {
     "tracker": ("koi.services.tracker.service", "the overhead camera to the fish's pose (calibrate, track, render)"),
     "radio": ("koi.services.radio.service", "the radio gateway to the fish (koi radio emulate: the firmware in software)"),
     "experiment": ("koi.services.sim.experiment", "the paper's experiment: fit a surrogate table to a fish or a recording"),
+    "mismatch": ("koi.services.mismatch.main", "sim-to-real: what the simulator leaves out of recordings, modelled and checked"),
     "record": ("koi.services.record.recorder", "record the bus to MCAP"),
     "recover": ("koi.services.record.recover", "rewrite a crashed recording with a full summary and index"),
     "replay": ("koi.services.record.replay", "publish a recording back onto the bus"),

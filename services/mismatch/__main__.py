@@ -1,0 +1,5 @@
+import sys
+
+from koi.services.mismatch.main import main
+
+sys.exit(main())

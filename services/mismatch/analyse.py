@@ -1,0 +1,413 @@
+"""The analysis behind `koi mismatch`: choose, on held-out runs, which effects the recordings show.
+
+Method:
+1. Split the runs (never samples) into three folds by their place in time order (j mod 3): each
+   fold's runs are held out from a fit on the other two. Fold 2 (every third run, at least 2) is
+   `fit`'s held-out set. With fewer than 4 runs there is no held-out set: the choice is made
+   in-sample with a BIC penalty and `fit` is null with the reason.
+2. Null model: the simulator as given plus the nuisance terms of `model.py` (a lag of up to one
+   frame, the beat's heading template), fitted on the training runs.
+3. Forward selection: every candidate effect not yet in the model is fitted on each fold's
+   training runs together with the chosen ones; its evidence is the reduction of the robust loss on
+   the held-out steps of all folds (every run is held out once), as a z statistic clustered by run
+   (steps of one run are not independent). The strongest
+   candidate that passes the explicit null (z >= Z_MIN, a share of the held-out loss >= SHARE_MIN,
+   and a size a lab would care about, `MIN_SIZE`) joins; repeat until none passes. Confusable
+   effects compete in the same round, so the one whose shape fits (within the step or across steps,
+   in the tank frame or the body frame, a trend over time or a constant) wins and the other
+   explains nothing after it. No effect passing is the answer "nothing significant is missing".
+4. The chosen effects are refitted on all runs for corrected.json; `fit` reports the training fit
+   on the held-out runs against the simulator as given (one step, and open-loop rollouts).
+5. What is left in the residuals (by tank region, action, time, previous step) is described by
+   shape in `unexplained` when it is large and significant.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import norm
+
+from koi.services.mismatch.data import TAUS, RunData, Steps, steps_of
+from koi.services.mismatch.model import NUISANCE, SIGMA_POS, SIGMA_YAW, Candidate, Fitter, candidates
+from koi.services.angles import wrap_angle
+from koi.services.guidance.curves import TANK
+from koi.services.sim.effects import Effects, StepState, advance
+from koi.services.sim.surrogate import SurrogateModel
+
+import os
+
+DEBUG = bool(os.environ.get("KOI_MISMATCH_DEBUG"))
+Z_MIN = 4.0
+SHARE_MIN = 0.03
+MIN_SIZE = {
+    "current": 0.005,  # m/s
+    "pump_current": 0.01,  # m/s
+    "actuation_delay": 0.06,  # s (beyond one frame of lag)
+    "yaw_inertia": 0.1,
+    "turn_speed_loss": 0.15,  # per rad
+    "speed_dependent_turning": 0.3,
+    "wall_effect": 0.1,  # slowdown, or push in m/s * 10
+    "battery_fade": 0.05,
+    "actuator_bias": 0.006,  # rad per step
+    "table_misfit": 0.04,  # |speed_factor - 1|, or a turn changed by 0.02 rad per step
+}
+TURN_MISFIT_RAD = 0.02
+"""A table action is named in table_misfit when its turn changes by at least this (rad per step)."""
+ROLLOUT_STEPS = {"rollout_5s": 10, "rollout_10s": 20}
+
+
+@dataclass
+class Chosen:
+    cand: Candidate
+    z: float
+    p: float
+    share: float  # of the null's held-out loss, at the round it joined
+    size: float
+
+
+def size_of(c: Candidate, block: dict, table: SurrogateModel) -> float:
+    """How big an effect is, in the units MIN_SIZE uses."""
+    p = block[c.name]
+    n = c.name
+    if n == "current":
+        return math.hypot(p["vx"], p["vy"])
+    if n == "pump_current":
+        return p["peak_speed"]
+    if n == "actuation_delay":
+        return p["lag_s"]
+    if n == "yaw_inertia":
+        return p["carry"]
+    if n == "turn_speed_loss":
+        return p["loss_per_rad"]
+    if n == "speed_dependent_turning":
+        return p["gain"]
+    if n == "wall_effect":
+        return max(p["slowdown"], 10 * abs(p["push_speed"]))
+    if n == "battery_fade":
+        return p["fraction_lost"]
+    if n == "actuator_bias":
+        return abs(p["rad_per_step"])
+    if n == "table_misfit":
+        turn = max((abs(a["turn_factor"] - 1) * float(np.abs(table.A[a["m"]]).mean()) for a in p["actions"]), default=0.0)
+        return max(abs(p["speed_factor"] - 1), turn / TURN_MISFIT_RAD * MIN_SIZE["table_misfit"])
+    return 0.0
+
+
+def prune(block: dict, table: SurrogateModel) -> dict:
+    """Drop parts of an effect too small to name (table actions whose turn hardly changes)."""
+    out = {k: dict(v) for k, v in block.items()}
+    tm = out.get("table_misfit")
+    if tm is not None:
+        tm["actions"] = [a for a in tm["actions"]
+                         if abs(a["turn_factor"] - 1) * float(np.abs(table.A[a["m"]]).mean()) >= TURN_MISFIT_RAD]
+    return out
+
+
+def clustered_z(d: np.ndarray, groups: np.ndarray) -> float:
+    """z of mean(d) > 0 with a cluster-robust standard error (clusters = runs)."""
+    n = len(d)
+    if n < 2:
+        return 0.0
+    mean = d.mean()
+    sums = np.bincount(groups, weights=d - mean)
+    se = math.sqrt(float((sums ** 2).sum())) / n
+    return float(mean / se) if se > 0 else (math.inf if mean > 0 else 0.0)
+
+
+class Analysis:
+    """The runs, their steps and the folds: fold j holds out the runs whose place in time order is
+    j mod 3; fold 2's held-out runs are `fit`'s held-out set."""
+
+    def __init__(self, runs: list[RunData], table: SurrogateModel):
+        self.runs = runs
+        self.table = table.with_effects({})
+        self.steps = steps_of(runs, table.h)
+        order = sorted(range(len(runs)), key=lambda i: (runs[i].session, runs[i].t[0]))
+        self.n_runs = len(runs)
+        self.fold_of = np.zeros(len(runs), dtype=np.int64)
+        for j, i in enumerate(order):
+            self.fold_of[i] = j % 3
+        self.cv = self.n_runs >= 4
+        self.held = (self.fold_of == 2) if self.cv else np.zeros(len(runs), dtype=bool)
+        self.t_end = float(self.steps.t0.max() + table.h)
+        fold = self.fold_of[self.steps.run]
+        if self.cv:
+            self.folds = [(Fitter(self.table, self.steps.take(fold != j), self.t_end), self.steps.take(fold == j))
+                          for j in range(3)]
+        else:
+            self.folds = [(Fitter(self.table, self.steps, self.t_end), self.steps)]
+        self.fit_train, self.test = self.folds[-1] if self.cv else (self.folds[0][0], None)
+        self.train = self.fit_train.steps
+
+    # --- selection ------------------------------------------------------------------------------
+    def _cv(self, model: list, starts):
+        """Fit `model` on every fold's training runs; the held-out per-step losses (all folds
+        together, in fold order), the run of each, and each fold's (theta, template, full model)."""
+        losses, groups, fits = [], [], []
+        for (f, test), x0 in zip(self.folds, starts):
+            th, tm, fl = f.fit(model, x0)
+            losses.append(f.step_loss(f.effects_of(fl, th), tm, test))
+            groups.append(test.run)
+            fits.append((th, tm, fl))
+        return np.concatenate(losses), np.concatenate(groups), fits
+
+    def select(self, max_effects: int = 4) -> dict:
+        base_loss, groups, fits = self._cv([], [None] * len(self.folds))
+        self.null = fits[-1]
+        self.null_loss = base_loss
+        chosen: list[Chosen] = []
+        model: list[Candidate] = []
+        cur_loss, cur_fits = base_loss, fits
+        n_target = len(base_loss)
+        self.log = []
+        for rnd in range(max_effects):
+            best = None
+            for cand in candidates():
+                if any(c.name == cand.name for c in model):
+                    continue
+                starts = [np.concatenate([th, cand.x0]) for th, _, _ in cur_fits]
+                loss, _, fits = self._cv(model + [cand], starts)
+                d = cur_loss - loss
+                if self.cv:
+                    z = clustered_z(d, groups)
+                else:  # in-sample: a BIC-penalised likelihood ratio, expressed as a z
+                    gain = 2 * d.sum() - len(cand.params) * math.log(max(n_target, 2))
+                    z = math.copysign(math.sqrt(abs(gain)), gain)
+                share = float(d.sum() / max(base_loss.sum(), 1e-12))
+                th, _, fl = fits[-1]
+                block = fl[-1].block(th[-len(cand.params):], self.fit_train.ctx)
+                size = size_of(cand, prune(block, self.table), self.table)
+                if DEBUG:
+                    print(f"  {cand.name}/{cand.variant}: z {z:.1f} share {share:.3f} size {size:.3f}")
+                passes = z >= Z_MIN and share >= SHARE_MIN and size >= MIN_SIZE[cand.name]
+                self.log.append({"round": rnd + 1, "name": cand.name, "variant": cand.variant or None, "z": round(z, 3),
+                                 "share": round(share, 4), "size": round(size, 4), "passes": bool(passes),
+                                 "chosen": False})
+                if passes and (best is None or loss.sum() < best["loss"].sum()):
+                    best = {"cand": cand, "fits": fits, "loss": loss, "z": z, "share": share, "size": size}
+            if best is None:
+                break
+            for e in self.log:
+                if e["round"] == rnd + 1 and e["name"] == best["cand"].name and e["variant"] == (best["cand"].variant or None):
+                    e["chosen"] = True
+            model.append(best["cand"])
+            cur_fits, cur_loss = best["fits"], best["loss"]
+            chosen.append(Chosen(best["cand"], best["z"], float(norm.sf(best["z"])), best["share"], best["size"]))
+        self.model, self.chosen = model, chosen
+        self.theta_train = cur_fits[-1][0]
+        return {"chosen": chosen}
+
+    # --- corrected model ------------------------------------------------------------------------
+    def corrected_effects(self) -> dict:
+        """The chosen effects refitted on all runs (nuisance terms dropped), pruned."""
+        if not self.model:
+            self.effects_all, self.effects_train = {}, {}
+            return {}
+        f_all = Fitter(self.table, self.steps, self.t_end)
+        th, _, full = f_all.fit(self.model, self.theta_train)
+        eff = {k: v for k, v in f_all.effects_of(full, th).items()}
+        self.effects_all = prune(_strip_nuisance(eff, self.model), self.table)
+        eff_tr = self.fit_train.effects_of(_full(self.model), self.theta_train)
+        self.effects_train = prune(_strip_nuisance(eff_tr, self.model), self.table)
+        return self.effects_all
+
+    def shares(self) -> dict[str, float]:
+        """Each chosen effect's share of the null's held-out squared residual that it explains
+        (the final model with and without it)."""
+        target = self.test if self.test is not None else self.steps
+        base = _ss(self.table, self.null_effects(), target)
+        full = _ss(self.table, self.effects_train, target)
+        out = {}
+        for c in self.model:
+            without = {k: v for k, v in self.effects_train.items() if k != c.name}
+            out[c.name] = float(max(0.0, (_ss(self.table, without, target) - full) / max(base, 1e-12)))
+        return out
+
+    def null_effects(self) -> dict:
+        theta, _, full = self.null
+        return {}  # the simulator as given (the nuisance lag is no correction)
+
+    # --- fit before / after ---------------------------------------------------------------------
+    def fit_report(self) -> dict | None:
+        if self.test is None:
+            return None
+        s = self.test
+        out = {"held_out_runs": int(self.held.sum()), "one_step": {}}
+        for label, eff in (("before", {}), ("after", self.effects_train)):
+            x, y, yaw, _ = _predict_end(self.table, eff, s)
+            ok = s.ok[:, -1]
+            pos = np.hypot(s.X[ok, -1] - x[ok], s.Y[ok, -1] - y[ok])
+            hd = np.abs(wrap_angle(s.YAW[ok, -1] - yaw[ok]))
+            out["one_step"][label] = _stats(pos, hd)
+        held_runs = [i for i in range(self.n_runs) if self.held[i]]
+        for name, K in ROLLOUT_STEPS.items():
+            res = {}
+            for label, eff in (("before", {}), ("after", self.effects_train)):
+                pos, hd = [], []
+                for ri in held_runs:
+                    r = rollout(self.table, eff, self.steps, ri, K)
+                    if r is not None:
+                        pos.append(r[0])
+                        hd.append(r[1])
+                res[label] = _stats(np.array(pos), np.array(hd)) if pos else None
+            res["runs"] = len(pos)
+            out[name] = res
+        return out
+
+
+def _full(model):
+    from koi.services.mismatch.model import _merge_lag
+
+    return _merge_lag([NUISANCE] + list(model))
+
+
+def _strip_nuisance(eff: dict, model: list) -> dict:
+    names = {c.name for c in model}
+    return {k: v for k, v in eff.items() if k in names}
+
+
+def _predict_end(table, eff: dict, s: Steps):
+    st = StepState(s.k, s.m_prev, s.turn_prev, s.t0)
+    return advance(s.x0, s.y0, s.yaw0, s.m, st, table.D, table.A, table.ramp_base, table.h,
+                   Effects.from_dict(eff) if eff else Effects(), s.dt / table.h)
+
+
+def _ss(table, eff: dict, s: Steps) -> float:
+    x, y, yaw, _ = _predict_end(table, eff, s)
+    ok = s.ok[:, -1]
+    e = ((s.X[ok, -1] - x[ok]) / SIGMA_POS) ** 2 + ((s.Y[ok, -1] - y[ok]) / SIGMA_POS) ** 2 \
+        + (wrap_angle(s.YAW[ok, -1] - yaw[ok]) / SIGMA_YAW) ** 2
+    return float(e.sum())
+
+
+def _stats(pos, hd) -> dict:
+    return {"position_m": {"median": float(np.median(pos)), "p95": float(np.percentile(pos, 95))},
+            "heading_rad": {"median": float(np.median(hd)), "p95": float(np.percentile(hd, 95))}}
+
+
+def rollout(table, eff: dict, steps: Steps, run: int, K: int, with_path: bool = False):
+    """Open loop from run `run`'s first measured step under its recorded actions for K steps: the
+    position (m) and heading (rad) error at step K, or None if the run has no K consecutive steps
+    from its start. with_path: also the predicted and measured boundary poses [K+1, 3] each."""
+    idx = np.flatnonzero(steps.run == run)
+    if len(idx) < K:
+        return None
+    idx = idx[np.argsort(steps.k[idx])]
+    k = steps.k[idx]
+    if not np.all(np.diff(k[:K]) == 1) or not steps.ok[idx[K - 1], -1]:
+        return None
+    e = Effects.from_dict(eff) if eff else Effects()
+    i0 = idx[0]
+    x, y, yaw = np.array([steps.x0[i0]]), np.array([steps.y0[i0]]), np.array([steps.yaw0[i0]])
+    m_prev, turn_prev = np.array([steps.m_prev[i0]]), np.array([0.0])
+    pred = [(x[0], y[0], yaw[0])]
+    meas = [(steps.x0[i0], steps.y0[i0], steps.yaw0[i0])]
+    for j in range(K):
+        i = idx[j]
+        st = StepState(np.array([steps.k[i]]), m_prev, turn_prev, np.array([steps.t0[i]]))
+        x, y, yaw, turn = advance(x, y, yaw, np.array([steps.m[i]]), st, table.D, table.A, table.ramp_base, table.h, e,
+                                  steps.dt[i] / table.h)
+        m_prev, turn_prev = np.array([steps.m[i]]), turn
+        pred.append((x[0], y[0], yaw[0]))
+        meas.append((steps.X[i, -1], steps.Y[i, -1], steps.YAW[i, -1]))
+    i = idx[K - 1]
+    pos = float(math.hypot(steps.X[i, -1] - x[0], steps.Y[i, -1] - y[0]))
+    hd = float(abs(wrap_angle(np.float64(steps.YAW[i, -1] - yaw[0]))))
+    if with_path:
+        return pos, hd, np.array(pred), np.array(meas)
+    return pos, hd
+
+
+def residual_table(table, eff: dict, s: Steps) -> dict:
+    """End-of-step residuals of a model on steps: world-frame position (m) and heading (rad)."""
+    x, y, yaw, _ = _predict_end(table, eff, s)
+    ok = s.ok[:, -1]
+    return {"ok": ok, "ex": s.X[:, -1] - x, "ey": s.Y[:, -1] - y, "eyaw": wrap_angle(s.YAW[:, -1] - yaw),
+            "t": s.t0, "x": s.x0, "y": s.y0, "m": s.m, "m_prev": s.m_prev, "run": s.run}
+
+
+def unexplained(table, eff: dict, s: Steps, z_min: float = 5.0) -> list[dict]:
+    """Structure left in the final model's residuals, described by its shape."""
+    r = residual_table(table, eff, s)
+    ok = r["ok"]
+    if ok.sum() < 30:
+        return []
+    ex, ey, eyaw = r["ex"][ok], r["ey"][ok], r["eyaw"][ok]
+    total = float(((ex / SIGMA_POS) ** 2 + (ey / SIGMA_POS) ** 2 + (eyaw / SIGMA_YAW) ** 2).sum())
+    out = []
+
+    def share_of(pred_x, pred_y, pred_yaw):
+        ss = ((ex - pred_x) / SIGMA_POS) ** 2 + ((ey - pred_y) / SIGMA_POS) ** 2 + ((eyaw - pred_yaw) / SIGMA_YAW) ** 2
+        return float(max(0.0, 1 - ss.sum() / max(total, 1e-12)))
+
+    # by tank region: a mean drift per 0.5 m cell
+    gx = np.clip((r["x"][ok] / 0.5).astype(int), 0, int(TANK[0] / 0.5) - 1)
+    gy = np.clip((r["y"][ok] / 0.5).astype(int), 0, int(TANK[1] / 0.5) - 1)
+    cell = gx * 10 + gy
+    px, py = np.zeros_like(ex), np.zeros_like(ey)
+    flagged = []
+    for c in np.unique(cell):
+        sel = cell == c
+        if sel.sum() < 15:
+            continue
+        mx, my = ex[sel].mean(), ey[sel].mean()
+        se = math.sqrt((ex[sel].var() + ey[sel].var()) / sel.sum())
+        if math.hypot(mx, my) / max(se, 1e-9) >= z_min and math.hypot(mx, my) >= 0.005:
+            px[sel], py[sel] = mx, my
+            flagged.append((int(c // 10), int(c % 10), mx, my))
+    if flagged:
+        xs = [f[0] * 0.5 for f in flagged]
+        ys = [f[1] * 0.5 for f in flagged]
+        biggest = max(flagged, key=lambda f: math.hypot(f[2], f[3]))
+        out.append({"shape": f"a position drift of up to {100 * math.hypot(biggest[2], biggest[3]):.1f} cm per step towards "
+                             f"{math.degrees(math.atan2(biggest[3], biggest[2])):.0f} deg over part of the tank, "
+                             "fitting no effect's field",
+                    "where": {"region": [min(xs), max(xs) + 0.5, min(ys), max(ys) + 0.5]},
+                    "explained_share": share_of(px, py, 0.0)})
+    # by action: a heading residual that depends on the action
+    m = r["m"][ok]
+    pyaw = np.zeros_like(eyaw)
+    acts = []
+    for a in range(7):
+        sel = m == a
+        if sel.sum() < 15:
+            continue
+        mu, se = eyaw[sel].mean(), eyaw[sel].std() / math.sqrt(sel.sum())
+        if abs(mu) / max(se, 1e-9) >= z_min and abs(mu) >= 0.02:
+            pyaw[sel] = mu
+            acts.append(a)
+    if acts:
+        out.append({"shape": "the heading change per step differs from the table's for some actions",
+                    "where": {"actions": acts}, "explained_share": share_of(0.0, 0.0, pyaw)})
+    # by the previous step: heading residual against the previous action's turn
+    mp = r["m_prev"][ok]
+    have = mp >= 0
+    if have.sum() >= 30:
+        a_prev = table.A[mp[have], 0]
+        c = np.corrcoef(a_prev, eyaw[have])[0, 1] if np.std(a_prev) > 0 and np.std(eyaw[have]) > 0 else 0.0
+        z = abs(c) * math.sqrt(have.sum())
+        if z >= z_min and abs(c) >= 0.2:
+            slope = np.polyfit(a_prev, eyaw[have], 1)[0]
+            pred = np.zeros_like(eyaw)
+            pred[have] = slope * (a_prev - a_prev.mean())
+            out.append({"shape": f"the previous step's command carries into this step's heading ({slope:+.2f} rad per rad)",
+                        "where": {"lag_s": float(table.h)}, "explained_share": share_of(0.0, 0.0, pred)})
+    # over time: a trend in the along-track residual
+    t = r["t"][ok]
+    yaw0 = s.yaw0[ok]
+    along = ex * np.cos(yaw0) + ey * np.sin(yaw0)
+    if np.std(t) > 0:
+        c = np.corrcoef(t, along)[0, 1]
+        if abs(c) * math.sqrt(len(t)) >= z_min and abs(c) >= 0.2:
+            slope, icpt = np.polyfit(t, along, 1)
+            pred = slope * t + icpt
+            out.append({"shape": f"the distance per step drifts over the session ({100 * slope * 60:+.2f} cm per step per minute)",
+                        "where": {"time": [float(t.min()), float(t.max())]},
+                        "explained_share": share_of(pred * np.cos(yaw0), pred * np.sin(yaw0), 0.0)})
+    return [u for u in out if u["explained_share"] >= 0.02]
+
+
+TAUS_REPORT = TAUS
