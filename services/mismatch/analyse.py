@@ -31,7 +31,7 @@ import numpy as np
 from scipy.stats import norm
 
 from koi.services.mismatch.data import TAUS, RunData, Steps, steps_of
-from koi.services.mismatch.model import NUISANCE, SIGMA_POS, SIGMA_YAW, Candidate, Fitter, candidates
+from koi.services.mismatch.model import NUISANCE, SIGMA_POS, SIGMA_YAW, Candidate, Fitter, candidates, rotate
 from koi.services.angles import wrap_angle
 from koi.services.guidance.curves import TANK
 from koi.services.sim.effects import Effects, StepState, advance
@@ -54,6 +54,10 @@ MIN_SIZE = {
     "actuator_bias": 0.006,  # rad per step
     "table_misfit": 0.04,  # |speed_factor - 1|, or a turn changed by 0.02 rad per step
 }
+BLOCK_STEPS = 1
+"""Held-out steps are clustered in blocks of this many consecutive steps of a run (2 s) for the z:
+neighbouring steps share a measured pose and the closed loop's state; blocks farther apart are
+nearly independent, and an effect seen in a few runs only (near a wall) still counts its blocks."""
 TURN_MISFIT_RAD = 0.02
 """A table action is named in table_misfit when its turn changes by at least this (rad per step)."""
 ROLLOUT_STEPS = {"rollout_5s": 10, "rollout_10s": 20}
@@ -121,10 +125,16 @@ class Analysis:
     """The runs, their steps and the folds: fold j holds out the runs whose place in time order is
     j mod 3; fold 2's held-out runs are `fit`'s held-out set."""
 
-    def __init__(self, runs: list[RunData], table: SurrogateModel):
+    def __init__(self, runs: list[RunData], table: SurrogateModel, reference=None):
+        """reference: a FishModel to replay every run on (`reference.py`) as the simulator, instead
+        of the table's entries."""
         self.runs = runs
         self.table = table.with_effects({})
         self.steps = steps_of(runs, table.h)
+        if reference is not None:
+            from koi.services.mismatch.reference import reference_steps
+
+            self.steps = reference_steps(self.steps, self.table, reference)
         order = sorted(range(len(runs)), key=lambda i: (runs[i].session, runs[i].t[0]))
         self.n_runs = len(runs)
         self.fold_of = np.zeros(len(runs), dtype=np.int64)
@@ -154,8 +164,13 @@ class Analysis:
             fits.append((th, tm, fl))
         return np.concatenate(losses), np.concatenate(groups), fits
 
+    def _blocks(self) -> np.ndarray:
+        """The cluster of every held-out step (in `_cv`'s order): BLOCK_STEPS consecutive steps of a run."""
+        return np.concatenate([t.run * 10000 + t.k // BLOCK_STEPS for _, t in self.folds])
+
     def select(self, max_effects: int = 4) -> dict:
-        base_loss, groups, fits = self._cv([], [None] * len(self.folds))
+        base_loss, _, fits = self._cv([], [None] * len(self.folds))
+        groups = np.unique(self._blocks(), return_inverse=True)[1]
         self.null = fits[-1]
         self.null_loss = base_loss
         chosen: list[Chosen] = []
@@ -164,7 +179,7 @@ class Analysis:
         n_target = len(base_loss)
         self.log = []
         for rnd in range(max_effects):
-            best = None
+            passing = []
             for cand in candidates():
                 if any(c.name == cand.name for c in model):
                     continue
@@ -186,8 +201,9 @@ class Analysis:
                 self.log.append({"round": rnd + 1, "name": cand.name, "variant": cand.variant or None, "z": round(z, 3),
                                  "share": round(share, 4), "size": round(size, 4), "passes": bool(passes),
                                  "chosen": False})
-                if passes and (best is None or loss.sum() < best["loss"].sum()):
-                    best = {"cand": cand, "fits": fits, "loss": loss, "z": z, "share": share, "size": size}
+                if passes:
+                    passing.append({"cand": cand, "fits": fits, "loss": loss, "z": z, "share": share, "size": size})
+            best = self._parsimonious(passing, groups)
             if best is None:
                 break
             for e in self.log:
@@ -199,6 +215,19 @@ class Analysis:
         self.model, self.chosen = model, chosen
         self.theta_train = cur_fits[-1][0]
         return {"chosen": chosen}
+
+    def _parsimonious(self, passing: list, groups) -> dict | None:
+        """The candidate to add: the one with the lowest held-out loss, unless one with fewer
+        parameters is not significantly worse (its loss minus the best's, z < Z_MIN): then the
+        simplest such one (several table entries must not stand in for one physical effect)."""
+        if not passing:
+            return None
+        best = min(passing, key=lambda r: r["loss"].sum())
+        simpler = [r for r in passing if len(r["cand"].params) < len(best["cand"].params)]
+        ok = [r for r in simpler if (clustered_z(r["loss"] - best["loss"], groups) if self.cv else 0.0) < Z_MIN]
+        if ok:
+            return min(ok, key=lambda r: (len(r["cand"].params), r["loss"].sum()))
+        return best
 
     # --- corrected model ------------------------------------------------------------------------
     def corrected_effects(self) -> dict:
@@ -271,7 +300,14 @@ def _strip_nuisance(eff: dict, model: list) -> dict:
 
 def _predict_end(table, eff: dict, s: Steps):
     st = StepState(s.k, s.m_prev, s.turn_prev, s.t0)
-    return advance(s.x0, s.y0, s.yaw0, s.m, st, table.D, table.A, table.ramp_base, table.h,
+    x, y, yaw, turn = _advance_end(table, eff, s, st)
+    x, y = rotate(x, y, s.x0, s.y0, s.rot)
+    return x, y, yaw, turn
+
+
+def _advance_end(table, eff, s, st):
+    return advance(s.x0, s.y0, s.yaw0, s.m, st, table.D if s.D is None else s.D, table.A if s.A is None else s.A,
+                   table.ramp_base, table.h,
                    Effects.from_dict(eff) if eff else Effects(), s.dt / table.h)
 
 
@@ -308,8 +344,11 @@ def rollout(table, eff: dict, steps: Steps, run: int, K: int, with_path: bool = 
     for j in range(K):
         i = idx[j]
         st = StepState(np.array([steps.k[i]]), m_prev, turn_prev, np.array([steps.t0[i]]))
-        x, y, yaw, turn = advance(x, y, yaw, np.array([steps.m[i]]), st, table.D, table.A, table.ramp_base, table.h, e,
-                                  steps.dt[i] / table.h)
+        D = table.D if steps.D is None else steps.D[i:i + 1]
+        A = table.A if steps.A is None else steps.A[i:i + 1]
+        x1, y1, yaw, turn = advance(x, y, yaw, np.array([steps.m[i]]), st, D, A, table.ramp_base, table.h, e,
+                                    steps.dt[i] / table.h)
+        x, y = rotate(x1, y1, x, y, None if steps.rot is None else steps.rot[i:i + 1])
         m_prev, turn_prev = np.array([steps.m[i]]), turn
         pred.append((x[0], y[0], yaw[0]))
         meas.append((steps.X[i, -1], steps.Y[i, -1], steps.YAW[i, -1]))

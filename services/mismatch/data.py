@@ -72,6 +72,9 @@ class Steps:
     YAW: np.ndarray  # unwrapped continuously from yaw0
     ok: np.ndarray  # [N, S] bool: enough frames around the sample
     runs: list = field(default_factory=list)
+    D: np.ndarray | None = None  # per-step tables [N, 7, 2] (a reference simulator), or None: the table's
+    A: np.ndarray | None = None
+    rot: np.ndarray | None = None  # [N] rad: the reference's chord direction off the arc's (head yaw with the beat)
 
     def __len__(self) -> int:
         return len(self.k)
@@ -80,7 +83,8 @@ class Steps:
         idx = np.flatnonzero(mask)
         kw = {f: getattr(self, f)[idx] for f in ("run", "k", "m", "m_prev", "turn_prev", "t0", "dt", "x0", "y0", "yaw0",
                                                  "X", "Y", "YAW", "ok")}
-        return Steps(**kw, runs=self.runs)
+        return Steps(**kw, runs=self.runs, D=None if self.D is None else self.D[idx],
+                     A=None if self.A is None else self.A[idx], rot=None if self.rot is None else self.rot[idx])
 
 
 def fit_pose(track: Track, tq: np.ndarray, window: float = WINDOW_S):
@@ -230,3 +234,26 @@ def steps_of(runs: list[RunData], h: float) -> Steps:
     out["m"] = out["m"].astype(np.int64)
     out["m_prev"] = out["m_prev"].astype(np.int64)
     return Steps(**out, runs=runs)
+
+
+def with_reference(steps: Steps, table, s_ref: np.ndarray, a_ref: np.ndarray, rot: np.ndarray | None = None) -> Steps:
+    """Steps whose simulator is a reference run (the physics fish under the same actions) rather
+    than the table: per-step tables D, A [N, 7, 2] equal to `table`'s but with the entries this step
+    (m, t_a) and its previous command (m_prev, t_a) use set to the reference's arc length (divided by
+    the ramp, which the step multiplies back) and turn. s_ref, a_ref: [N, 2] for (this step, the
+    previous one), m and rad; rot [N]: how far (rad) the reference's chord points off the arc's.
+    Returns new Steps (the input is left as it is)."""
+    n = len(steps)
+    D = np.broadcast_to(table.D, (n, 7, 2)).copy()
+    A = np.broadcast_to(table.A, (n, 7, 2)).copy()
+    ta = steps.k % 2
+    ramp = 1.0 - table.ramp_base ** (-(steps.k.astype(np.float64) + 1.0))
+    rows = np.arange(n)
+    prev = steps.m_prev >= 0
+    D[rows[prev], steps.m_prev[prev], ta[prev]] = s_ref[prev, 1] / ramp[prev]
+    A[rows[prev], steps.m_prev[prev], ta[prev]] = a_ref[prev, 1]
+    D[rows, steps.m, ta] = s_ref[:, 0] / ramp
+    A[rows, steps.m, ta] = a_ref[:, 0]
+    out = steps.take(np.ones(n, dtype=bool))
+    out.D, out.A, out.rot = D, A, rot
+    return out

@@ -39,7 +39,7 @@ from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.surrogate import ModelError, SurrogateModel
 
 SCHEMA = 1
-STATISTIC = "held-out reduction of the robust step loss, z clustered by run (3 folds by run)"
+STATISTIC = "held-out reduction of the robust step loss, z clustered in 2 s blocks of a run (3 folds by run)"
 
 
 def _deg(rad: float) -> float:
@@ -106,17 +106,24 @@ def params_of(name: str, p: dict) -> dict:
     return {k: p[k] for k in keep}
 
 
+def clean_fish(fish_model: FishModel) -> FishModel:
+    """The fish model with its effects off (what the recordings are compared with)."""
+    from koi.services.sim.fishmodel import Effects as FishEffects
+
+    return fish_model.with_effects(**{f: getattr(FishEffects(), f) for f in ("current", "delay", "battery", "joint_bias",
+                                                                              "added_drag", "walls")})
+
+
 def comparison_table(args, fish_model: FishModel | None, table: SurrogateModel) -> SurrogateModel:
     """The table to compare with: --model / Table 1, or the table koi experiment fits to the
-    effect-free physics fish."""
+    effect-free physics fish (with --engine physics the runs are also replayed on that fish, whose
+    step-by-step motion then stands in for the table's entries: `reference.py`)."""
     if args.engine != "physics":
         return table
     from koi.services.sim.experiment import physics_runs, protocol
     from koi.services.sim.fit import fit
-    from koi.services.sim.fishmodel import Effects as FishEffects
 
-    clean = fish_model.with_effects(**{f: getattr(FishEffects(), f) for f in ("current", "delay", "battery", "joint_bias",
-                                                                              "added_drag", "walls")})
+    clean = clean_fish(fish_model)
     runs = protocol(lambda acts: physics_runs(clean, table.X, acts), 0)
     return fit(runs, table.h, table, f"fitted by koi experiment to the effect-free physics fish ({clean.name})").model
 
@@ -155,7 +162,8 @@ def run(args) -> dict:
             raise MismatchInputError(f"{f}: no such file")
     runs, inputs, warnings = load(args.files, fish=args.fish, prefix=args.prefix)
     ref = comparison_table(args, fish_model, table)
-    an = Analysis(runs, ref)
+    clean = clean_fish(fish_model) if fish_model is not None else None
+    an = Analysis(runs, ref, reference=clean)
     an.select(max_effects=args.max_effects)
     found = an.corrected_effects()
     shares = an.shares() if an.model else {}

@@ -75,6 +75,8 @@ class Candidate:
         if n == "actuator_bias":
             return {n: {"rad_per_step": th[0]}}
         if n == "table_misfit":
+            if self.variant == "speed":
+                return {n: {"speed_factor": th[0], "actions": []}}
             return {n: {"speed_factor": th[0], "actions": [{"m": m, "turn_factor": th[1 + m]} for m in range(7)]}}
         raise ValueError(n)
 
@@ -99,7 +101,8 @@ def candidates() -> list[Candidate]:
         c.append(Candidate("wall_effect", band, ["slowdown", "push_speed"], [0.0, -0.1], [1.0, 0.1], [0.1, 0.0]))
     c.append(Candidate("battery_fade", "", ["fraction_lost"], [0.0], [0.9], [0.05]))
     c.append(Candidate("actuator_bias", "", ["rad_per_step"], [-0.3], [0.3], [0.0]))
-    c.append(Candidate("table_misfit", "", ["speed_factor"] + [f"turn_factor_{m}" for m in range(7)],
+    c.append(Candidate("table_misfit", "speed", ["speed_factor"], [0.3], [2.0], [1.0]))
+    c.append(Candidate("table_misfit", "turns", ["speed_factor"] + [f"turn_factor_{m}" for m in range(7)],
                        [0.3] + [-1.0] * 7, [2.0] + [3.0] * 7, [1.0] * 8))
     return c
 
@@ -114,9 +117,6 @@ class Fitter:
         self.table = table.with_effects({})
         self.steps = steps
         self.ctx = {"t_end": t_end}
-        s = steps
-        self.tau = (TAUS[None, :] * s.dt[:, None]) / table.h
-        self.st = StepState(s.k[:, None], s.m_prev[:, None], s.turn_prev[:, None], s.t0[:, None])
 
     def effects_of(self, model: list, theta) -> dict:
         """The effects block of a model (candidates with their stacked parameters)."""
@@ -127,17 +127,21 @@ class Fitter:
         return out
 
     def predict(self, effects: dict, steps: Steps | None = None, tau=None):
+        """Simulated poses [N, S] at the samples of each step, from its measured start."""
         s = steps or self.steps
         t = self.table
         eff = Effects.from_dict(effects) if effects else Effects()
-        if steps is None:
-            st, tau_ = self.st, self.tau if tau is None else tau
-        else:
-            st = StepState(s.k[:, None], s.m_prev[:, None], s.turn_prev[:, None], s.t0[:, None])
-            tau_ = (TAUS[None, :] * s.dt[:, None]) / t.h if tau is None else tau
-        x, y, yaw, _ = advance(s.x0[:, None], s.y0[:, None], s.yaw0[:, None], s.m[:, None], st, t.D, t.A, t.ramp_base,
-                               t.h, eff, tau_)
-        return x, y, yaw
+        tau_ = (TAUS[None, :] * s.dt[:, None]) / t.h if tau is None else tau
+        S = tau_.shape[1]
+        rep = lambda v: np.repeat(v, S)  # noqa: E731
+        st = StepState(rep(s.k), rep(s.m_prev), rep(s.turn_prev), rep(s.t0))
+        D = t.D if s.D is None else np.repeat(s.D, S, axis=0)
+        A = t.A if s.A is None else np.repeat(s.A, S, axis=0)
+        x, y, yaw, _ = advance(rep(s.x0), rep(s.y0), rep(s.yaw0), rep(s.m), st, D, A, t.ramp_base, t.h, eff,
+                               tau_.ravel())
+        shape = tau_.shape
+        x, y = rotate(x, y, rep(s.x0), rep(s.y0), None if s.rot is None else rep(s.rot))
+        return x.reshape(shape), y.reshape(shape), yaw.reshape(shape)
 
     def raw_residuals(self, effects: dict, steps: Steps | None = None):
         """[N, S, 3] residuals (measured - predicted) in sigma units: along-track x, y and heading;
@@ -198,6 +202,16 @@ class Fitter:
         rho = 2.0 * (np.sqrt(1.0 + z) - 1.0) * F_SCALE ** 2
         rho = np.where(steps.ok[..., None], rho, 0.0)
         return rho.sum(axis=(1, 2))
+
+
+def rotate(x, y, x0, y0, rot):
+    """Positions (x, y) turned by rot (rad) about the step's start (x0, y0): the reference's chord
+    direction (None: unchanged)."""
+    if rot is None:
+        return x, y
+    c, s = np.cos(rot), np.sin(rot)
+    dx, dy = x - x0, y - y0
+    return x0 + c * dx - s * dy, y0 + s * dx + c * dy
 
 
 def _merge_lag(full: list) -> list:

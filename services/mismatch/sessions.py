@@ -26,7 +26,7 @@ import numpy as np
 from koi.proto import Action, Keys, Obs, Pose, Reset, encode
 from koi.proto.messages import Path as PathMsg
 from koi.services.angles import wrap_angle
-from koi.services.guidance.curves import episode_curve
+from koi.services.guidance.curves import CurveSpec, episode_curve
 from koi.services.guidance.follower import Follower
 from koi.services.policy.los import LOSPolicy
 from koi.services.record.mcapfile import SESSION_METADATA, McapSink
@@ -53,6 +53,7 @@ class SessionSpec:
     loop_latency: float = 0.02  # action stamp after the step tick
     gap_s: tuple = (4.0, 8.0)  # between runs (fish carried to the next start)
     curve: str = "paper"
+    margin: float = 0.3  # curves keep this far from the walls, m (CurveSpec.margin)
     k_max: int = 60
     seed: int = 0
     fish: str = "fish1"
@@ -103,7 +104,7 @@ def generate(spec: SessionSpec, out: Path) -> dict:
         put("pose", p, t_exp)
 
     for run in range(spec.runs):
-        P, start = episode_curve(spec.curve, spec.seed * 1000 + 17, run)
+        P, start = episode_curve(spec.curve, spec.seed * 1000 + 17, run, CurveSpec(margin=spec.margin))
         t_reset = t
         put("path", PathMsg(fish=spec.fish, id=f"run{run}", control_points=[list(map(float, c)) for c in P]), t_reset)
         put("reset", Reset(fish=spec.fish, run=run, x=start[0], y=start[1], yaw=start[2]), t_reset)
