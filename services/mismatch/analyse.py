@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import norm
 
-from koi.services.mismatch.data import TAUS, RunData, Steps, steps_of
+from koi.services.mismatch.data import RunData, Steps, steps_of
 from koi.services.mismatch.model import NUISANCE, SIGMA_POS, SIGMA_YAW, Candidate, Fitter, candidates, rotate
 from koi.services.angles import wrap_angle
 from koi.services.guidance.curves import TANK
@@ -247,17 +247,13 @@ class Analysis:
         """Each chosen effect's share of the null's held-out squared residual that it explains
         (the final model with and without it)."""
         target = self.test if self.test is not None else self.steps
-        base = _ss(self.table, self.null_effects(), target)
+        base = _ss(self.table, {}, target)  # the simulator as given
         full = _ss(self.table, self.effects_train, target)
         out = {}
         for c in self.model:
             without = {k: v for k, v in self.effects_train.items() if k != c.name}
             out[c.name] = float(max(0.0, (_ss(self.table, without, target) - full) / max(base, 1e-12)))
         return out
-
-    def null_effects(self) -> dict:
-        theta, _, full = self.null
-        return {}  # the simulator as given (the nuisance lag is no correction)
 
     # --- fit before / after ---------------------------------------------------------------------
     def fit_report(self) -> dict | None:
@@ -448,5 +444,3 @@ def unexplained(table, eff: dict, s: Steps, z_min: float = 5.0) -> list[dict]:
                         "explained_share": share_of(pred * np.cos(yaw0), pred * np.sin(yaw0), 0.0)})
     return [u for u in out if u["explained_share"] >= 0.02]
 
-
-TAUS_REPORT = TAUS

@@ -85,7 +85,7 @@ def generate(spec: SessionSpec, out: Path) -> dict:
     n_steps = 0
 
     def camera_frame(t_exp, x, y, yaw, beat_phase):
-        nonlocal reported, frame
+        nonlocal reported
         if spec.engine == "surrogate" and spec.wobble_rad:
             yaw = yaw + spec.wobble_rad * math.sin(math.pi * beat_phase)
         if rng.random() < cam.drop:

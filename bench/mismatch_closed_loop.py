@@ -1,0 +1,92 @@
+"""The closed loop of `koi mismatch`: does a policy trained on the corrected model swim better on
+the fish that has the effect than one trained on the uncorrected table?
+
+For each seed: a 20-run session (LOS, the lab's layout) is generated on the surrogate with a
+concealed effect (default: an actuator bias of 0.05 rad per step and a current of 2.5 cm/s);
+`koi mismatch` turns it into corrected.json; two A2C policies are trained for the same wall time
+on Bezier curves, one with `--model` Table 1 (uncorrected) and one with `--model corrected.json`;
+both are evaluated by `koi eval` (Table 2: curves of degree 6, 10, 8, 5 starts each) on the truth
+(Table 1 with the effect on). Prints Table 2 side by side per seed and the mean e_bar ratio.
+
+    python bench/mismatch_closed_loop.py --seeds 0 1 2 --train-seconds 240 --out runs/mismatch-closed-loop
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+TRUTH = {"actuator_bias": {"rad_per_step": 0.05}, "current": {"vx": 0.0, "vy": 0.025}}
+
+
+def koi(*args, **kw) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "koi.services.cli", *map(str, args)], capture_output=True, text=True,
+                          env=env, check=True, **kw)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--train-seconds", type=float, default=240.0)
+    ap.add_argument("--truth", default=json.dumps(TRUTH), help="the concealed effects block (JSON)")
+    ap.add_argument("--out", default="runs/mismatch-closed-loop")
+    a = ap.parse_args(argv)
+    from koi.services.mismatch.sessions import SessionSpec, generate
+    from koi.services.sim.surrogate import SurrogateModel
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = SurrogateModel.default()
+    truth = table.with_effects(json.loads(a.truth))
+    truth_file = out / "truth.json"
+    truth_file.write_text(json.dumps(truth.to_dict(), indent=1))
+    rows = []
+    for seed in a.seeds:
+        d = out / f"seed{seed}"
+        d.mkdir(exist_ok=True)
+        generate(SessionSpec(runs=20, seed=1000 + seed, model=truth), d / "session.mcap")
+        koi("mismatch", d / "session.mcap", "--out", d / "mismatch", "--no-report")
+        found = json.loads((d / "mismatch" / "mismatch.json").read_text())
+        corrected = found["corrected_model"]
+        procs = {}
+        for label, model in (("uncorrected", None), ("corrected", corrected)):
+            args = [sys.executable, "-m", "koi.services.cli", "train", "--curve", "bezier", "--seed", str(seed),
+                    "--max-seconds", str(a.train_seconds), "--threshold", "1", "--no-progress", "--out", str(d / label)]
+            if model:
+                args += ["--model", model]
+            procs[label] = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+        for label, p in procs.items():
+            if p.wait() != 0:
+                raise SystemExit(f"koi train ({label}) failed: {p.stderr.read().decode()[-2000:]}")
+        res = {}
+        for label in ("uncorrected", "corrected"):
+            r = koi("eval", d / label / "policy.pt", "--model", truth_file, "--seed", 100 + seed, "--json",
+                    "--out", d / f"eval-{label}")
+            res[label] = json.loads(r.stdout)["summary"]
+        rows.append({"seed": seed, "found": [e["name"] for e in found["effects"]], **res})
+        print(json.dumps(rows[-1]), flush=True)
+    (out / "closed_loop.json").write_text(json.dumps(rows, indent=1))
+    print("| seed | effects found | uncorrected policy e_bar / e_max / k_o | corrected policy | LOS |")
+    print("| --- | --- | --- | --- | --- |")
+    for r in rows:
+        u, c = r["uncorrected"], r["corrected"]
+        pol = [k for k in u if k != "los"][0]
+        los = u.get("los", {})
+        print(f"| {r['seed']} | {', '.join(r['found'])} | {u[pol]['e_bar']:.3f} / {u[pol]['e_max']:.3f} / {u[pol]['k_o']:.1f} | "
+              f"{c[pol]['e_bar']:.3f} / {c[pol]['e_max']:.3f} / {c[pol]['k_o']:.1f} | "
+              f"{los.get('e_bar', float('nan')):.3f} |")
+    ratio = [r["corrected"][k]["e_bar"] / r["uncorrected"][k]["e_bar"] for r in rows for k in r["corrected"] if k != "los"]
+    print(f"e_bar corrected / uncorrected: mean {np.mean(ratio):.2f} (per seed {', '.join(f'{x:.2f}' for x in ratio)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""koi mismatch --engine physics: runs replayed on the physics fish, corrected.json a fish model."""
+
+import json
+import pytest
+
+from koi.services.mismatch.main import main
+from koi.services.mismatch.physics_map import to_physics
+from koi.services.mismatch.sessions import SessionSpec, generate
+from koi.services.sim.fishmodel import Current, FishModel
+from koi.services.sim.surrogate import SurrogateModel
+
+FISH = FishModel.default()
+X = SurrogateModel.default().X
+
+
+def test_vocabulary_maps_to_the_fish_models_knobs():
+    found = {"current": {"vx": 0.02, "vy": -0.01}, "actuation_delay": {"lag_s": 0.12},
+             "battery_fade": {"fraction_lost": 0.2, "t0": 0.0, "t1": 300.0}, "wall_effect": {"band_m": 0.3, "slowdown": 0.3,
+                                                                                             "push_speed": 0.0},
+             "yaw_inertia": {"carry": 0.3}}
+    fm, missing = to_physics(FISH, X, found, 0.5)
+    e = fm.effects
+    assert e.current.kind == "uniform" and e.current.velocity == (0.02, -0.01)
+    assert e.delay == 0.12 and e.battery.amplitude_drop == 0.2 and e.battery.over_s == 300.0 and e.walls is not None
+    assert missing == ["yaw_inertia"]
+    # a pump along the bottom wall going +x is the counter-clockwise cell
+    fm, _ = to_physics(FISH, X, {"pump_current": {"peak_speed": 0.04, "direction": 0.0, "region": [0, 3, 0, 0.5],
+                                                 "falloff_m": 0.15, "shape": "cell"}}, 0.5)
+    assert fm.effects.current.kind == "pump" and fm.effects.current.sense == 1.0
+
+
+def test_speed_factor_becomes_added_drag_that_slows_the_fish_by_it():
+    from koi.services.mismatch.physics_map import _straight
+
+    fm, _ = to_physics(FISH, X, {"table_misfit": {"speed_factor": 0.85, "actions": []}}, 0.5)
+    assert fm.effects.added_drag > 0
+    assert _straight(fm, X)[0] / _straight(FISH, X)[0] == pytest.approx(0.85, abs=0.03)
+
+
+def test_physics_session_with_a_current(tmp_path):
+    f = tmp_path / "p.mcap"
+    generate(SessionSpec(runs=8, seed=2, engine="physics",
+                         fish_model=FISH.with_effects(current=Current(kind="uniform", velocity=(0.0, 0.04)))), f)
+    out = tmp_path / "out"
+    assert main([str(f), "--engine", "physics", "--out", str(out), "--no-report"]) == 0
+    doc = json.loads((out / "mismatch.json").read_text())
+    assert doc["simulator"]["engine"] == "physics" and "effect-free physics fish" in doc["simulator"]["table_source"]
+    names = [e["name"] for e in doc["effects"]]
+    assert "current" in names
+    fm = FishModel.load(doc["corrected_model"])  # a fish-model file, loadable by koi sim --fish-model
+    assert fm.effects.current is not None and fm.effects.current.velocity[1] > 0.01
+    assert doc["fit"]["one_step"]["after"]["position_m"]["median"] < doc["fit"]["one_step"]["before"]["position_m"]["median"]
