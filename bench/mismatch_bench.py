@@ -157,6 +157,16 @@ def _angle(a, b) -> float:
 
 
 def one(job) -> dict:
+    try:
+        return _one(job)
+    except Exception as exc:  # one broken session must not lose the others: it is counted as a miss
+        engine, effect, scale, seed = job
+        return {"engine": engine, "effect": effect, "name": PHYSICS_NAME.get(effect, effect) if engine == "physics"
+                else effect, "scale": scale, "seed": seed, "rc": None, "error": repr(exc)[:500], "found": [],
+                "named": False, "located": None}
+
+
+def _one(job) -> dict:
     engine, effect, scale, seed = job
     from koi.services.mismatch.main import main as mismatch_main
     from koi.services.mismatch.sessions import SessionSpec, generate
@@ -218,7 +228,7 @@ def wilson(k: int, n: int) -> tuple[float, float]:
     p = k / n
     c = (p + z * z / (2 * n)) / (1 + z * z / n)
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return c - h, c + h
+    return max(0.0, c - h), min(1.0, c + h)
 
 
 def boot_median(v, rng) -> tuple[float, float, float]:
@@ -253,6 +263,9 @@ def summarise(results: list[dict]) -> str:
             loc = f"{sum(ls)}/{len(ls)}" if ls else "n/a"
             wrong = sorted({x for r in rs for x in r["found"] if x != r["name"]})
             others = ", ".join(wrong) or "none"
+        errors = sum(1 for r in rs if r.get("error"))
+        if errors:
+            others += f" ({errors} failed to run)"
         ob = [r["one_step"]["before"] * 1000 for r in rs if "one_step" in r]
         oa = [r["one_step"]["after"] * 1000 for r in rs if "one_step" in r]
         rb = [r["rollout_5s"]["before"] * 1000 for r in rs if "rollout_5s" in r]
@@ -275,7 +288,11 @@ def main(argv=None) -> int:
     ap.add_argument("--effects", default=None, help="comma-separated subset of effects (default: all, and none)")
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     ap.add_argument("--out", default="runs/mismatch-bench")
+    ap.add_argument("--summarise", nargs="+", metavar="results.json", help="only print the table of earlier runs")
     a = ap.parse_args(argv)
+    if a.summarise:
+        print(summarise([r for f in a.summarise for r in json.loads(Path(f).read_text())]))
+        return 0
     jobs = []
     chosen = set(a.effects.split(",")) if a.effects else None
     for engine in a.engines.split(","):

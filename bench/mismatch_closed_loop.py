@@ -31,13 +31,34 @@ def koi(*args, **kw) -> subprocess.CompletedProcess:
                           env=env, check=True, **kw)
 
 
+def learned(summary: dict) -> dict:
+    """The learned policy's row of a koi eval summary (the one that is not LOS)."""
+    return next(v for k, v in summary.items() if k != "los")
+
+
+def side_by_side(rows: list[dict]) -> str:
+    lines = ["| seed | effects found | uncorrected policy e_bar / e_max / k_o (m, m, steps) | corrected policy | LOS |",
+             "| --- | --- | --- | --- | --- |"]
+    for r in rows:
+        u, c = learned(r["uncorrected"]), learned(r["corrected"])
+        lines.append(f"| {r['seed']} | {', '.join(r['found'])} | {u['e_bar']:.3f} / {u['e_max']:.3f} / {u['k_o']:.1f} | "
+                     f"{c['e_bar']:.3f} / {c['e_max']:.3f} / {c['k_o']:.1f} | {r['uncorrected']['los']['e_bar']:.3f} |")
+    ratio = [learned(r["corrected"])["e_bar"] / learned(r["uncorrected"])["e_bar"] for r in rows]
+    lines.append(f"\ne_bar corrected / uncorrected: mean {np.mean(ratio):.2f} (per seed {', '.join(f'{x:.2f}' for x in ratio)})")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--train-seconds", type=float, default=240.0)
     ap.add_argument("--truth", default=json.dumps(TRUTH), help="the concealed effects block (JSON)")
     ap.add_argument("--out", default="runs/mismatch-closed-loop")
+    ap.add_argument("--table", metavar="closed_loop.json", help="only print the table of an earlier run")
     a = ap.parse_args(argv)
+    if a.table:
+        print(side_by_side(json.loads(Path(a.table).read_text())))
+        return 0
     from koi.services.mismatch.sessions import SessionSpec, generate
     from koi.services.sim.surrogate import SurrogateModel
 
@@ -74,17 +95,7 @@ def main(argv=None) -> int:
         rows.append({"seed": seed, "found": [e["name"] for e in found["effects"]], **res})
         print(json.dumps(rows[-1]), flush=True)
     (out / "closed_loop.json").write_text(json.dumps(rows, indent=1))
-    print("| seed | effects found | uncorrected policy e_bar / e_max / k_o | corrected policy | LOS |")
-    print("| --- | --- | --- | --- | --- |")
-    for r in rows:
-        u, c = r["uncorrected"], r["corrected"]
-        pol = [k for k in u if k != "los"][0]
-        los = u.get("los", {})
-        print(f"| {r['seed']} | {', '.join(r['found'])} | {u[pol]['e_bar']:.3f} / {u[pol]['e_max']:.3f} / {u[pol]['k_o']:.1f} | "
-              f"{c[pol]['e_bar']:.3f} / {c[pol]['e_max']:.3f} / {c[pol]['k_o']:.1f} | "
-              f"{los.get('e_bar', float('nan')):.3f} |")
-    ratio = [r["corrected"][k]["e_bar"] / r["uncorrected"][k]["e_bar"] for r in rows for k in r["corrected"] if k != "los"]
-    print(f"e_bar corrected / uncorrected: mean {np.mean(ratio):.2f} (per seed {', '.join(f'{x:.2f}' for x in ratio)})")
+    print(side_by_side(rows))
     return 0
 
 

@@ -117,15 +117,33 @@ def clean_fish(fish_model: FishModel) -> FishModel:
 def comparison_table(args, fish_model: FishModel | None, table: SurrogateModel) -> SurrogateModel:
     """The table to compare with: --model / Table 1, or the table koi experiment fits to the
     effect-free physics fish (with --engine physics the runs are also replayed on that fish, whose
-    step-by-step motion then stands in for the table's entries: `reference.py`)."""
+    step-by-step motion then stands in for the table's entries: `reference.py`). The fitted table
+    is cached under $XDG_CACHE_HOME/koi/mismatch/ (~/.cache), keyed by the fish model and table."""
     if args.engine != "physics":
         return table
     from koi.services.sim.experiment import physics_runs, protocol
     from koi.services.sim.fit import fit
 
+    import hashlib
+    import os
+
     clean = clean_fish(fish_model)
+    key = hashlib.sha256(json.dumps([clean.to_dict(), table.to_dict()], sort_keys=True).encode()).hexdigest()[:16]
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "koi" / "mismatch" / f"table-{key}.json"
+    try:
+        return SurrogateModel.load(cache)
+    except (ModelError, OSError):
+        pass
     runs = protocol(lambda acts: physics_runs(clean, table.X, acts), 0)
-    return fit(runs, table.h, table, f"fitted by koi experiment to the effect-free physics fish ({clean.name})").model
+    fitted = fit(runs, table.h, table, f"fitted by koi experiment to the effect-free physics fish ({clean.name})").model
+    try:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(fitted.to_dict()))
+        tmp.replace(cache)
+    except OSError:
+        pass  # no cache: fitted again next time
+    return fitted
 
 
 def parser() -> argparse.ArgumentParser:

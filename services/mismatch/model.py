@@ -28,6 +28,8 @@ from koi.services.sim.surrogate import SurrogateModel
 SIGMA_POS = 0.01  # m
 SIGMA_YAW = 0.03  # rad
 F_SCALE = 2.0  # soft_l1 scale, in sigmas
+TR_SOLVER = "lsmr"  # the trust-region subproblem by LSMR: no SVD of the tall Jacobian each iteration
+# (with 1-2 parameters scipy needs "exact": its LSMR path solves a 2-d subspace that a 1-d problem lacks)
 NUISANCE_LAG_S = 0.04  # one frame at 25 Hz
 WALLS = ("bottom", "top", "left", "right")
 JET_WIDTH_M = 0.5
@@ -190,7 +192,8 @@ class Fitter:
             return res[ok].ravel()
 
         sol = least_squares(fun, start, bounds=(lo, hi), loss="soft_l1", f_scale=F_SCALE, max_nfev=60 * len(start),
-                            x_scale="jac")
+                            x_scale="jac",
+                            tr_solver=TR_SOLVER if len(start) > 2 else "exact")
         eff = self.effects_of(_merge_lag(full), sol.x)
         tmpl = self.template(self.raw_residuals(eff), self.steps)
         return sol.x, tmpl, _merge_lag(full)

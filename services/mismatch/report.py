@@ -49,14 +49,18 @@ def write_report(path, doc: dict, an, table) -> None:
     imgs.append(("Residuals over time (one step from its measured start)", _png(fig)))
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    ok_b = before["ok"]
+    p95 = float(np.percentile(np.hypot(before["ex"][ok_b], before["ey"][ok_b]), 95)) if ok_b.any() else 0.01
+    gain = max(1.0, round(0.25 / max(p95, 1e-4)))  # the larger residuals drawn about 0.25 m long
     for ax_, r, label in ((axes[0], before, "before"), (axes[1], after, "after")):
         ok = r["ok"]
         ax_.add_patch(plt.Rectangle((0, 0), *TANK, fill=False, lw=1.5, color="0.3"))
-        ax_.quiver(r["x"][ok], r["y"][ok], r["ex"][ok], r["ey"][ok], angles="xy", scale_units="xy", scale=0.02, width=0.003)
+        ax_.quiver(r["x"][ok], r["y"][ok], r["ex"][ok], r["ey"][ok], angles="xy", scale_units="xy", scale=1.0 / gain,
+                   width=0.003)
         ax_.set_aspect("equal")
         ax_.set_xlim(-0.1, TANK[0] + 0.1)
         ax_.set_ylim(-0.1, TANK[1] + 0.1)
-        ax_.set_title(f"{label}: position residual per step (arrow x50)")
+        ax_.set_title(f"{label}: position residual per step (arrows x{gain:.0f})")
     imgs.append(("Residuals over the tank", _png(fig)))
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
