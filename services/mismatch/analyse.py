@@ -16,6 +16,7 @@ Method:
    effects compete in the same round, so the one whose shape fits (within the step or across steps,
    in the tank frame or the body frame, a trend over time or a constant) wins and the other
    explains nothing after it. No effect passing is the answer "nothing significant is missing".
+   A candidate with z < SCREEN_Z in one round is not fitted again in the next (speed).
 4. The chosen effects are refitted on all runs for corrected.json; `fit` reports the training fit
    on the held-out runs against the simulator as given (one step, and open-loop rollouts).
 5. What is left in the residuals (by tank region, action, time, previous step) is described by
@@ -54,6 +55,9 @@ MIN_SIZE = {
     "actuator_bias": 0.006,  # rad per step
     "table_misfit": 0.04,  # |speed_factor - 1|, or a turn changed by 0.02 rad per step
 }
+SCREEN_Z = 1.0
+"""A candidate whose z was below this in one round is not fitted again in the next (speed: an
+effect that explained nothing beside the chosen ones does not start to after one more joins)."""
 BLOCK_STEPS = 1
 """Held-out steps are clustered in blocks of this many consecutive steps of a run (2 s) for the z:
 neighbouring steps share a measured pose and the closed loop's state; blocks farther apart are
@@ -178,11 +182,16 @@ class Analysis:
         cur_loss, cur_fits = base_loss, fits
         n_target = len(base_loss)
         self.log = []
+        key = lambda c: (c.name, c.variant)  # noqa: E731
+        last: dict = {}
         for rnd in range(max_effects):
             passing = []
+            seen: dict = {}
             for cand in candidates():
                 if any(c.name == cand.name for c in model):
                     continue
+                if rnd > 0 and key(cand) in last and last[key(cand)] < SCREEN_Z:
+                    continue  # explained nothing in the last round: not tried again
                 starts = [np.concatenate([th, cand.x0]) for th, _, _ in cur_fits]
                 loss, _, fits = self._cv(model + [cand], starts)
                 d = cur_loss - loss
@@ -198,12 +207,14 @@ class Analysis:
                 if DEBUG:
                     print(f"  {cand.name}/{cand.variant}: z {z:.1f} share {share:.3f} size {size:.3f}")
                 passes = z >= Z_MIN and share >= SHARE_MIN and size >= MIN_SIZE[cand.name]
+                seen[key(cand)] = z
                 self.log.append({"round": rnd + 1, "name": cand.name, "variant": cand.variant or None, "z": round(z, 3),
                                  "share": round(share, 4), "size": round(size, 4), "passes": bool(passes),
                                  "chosen": False})
                 if passes:
                     passing.append({"cand": cand, "fits": fits, "loss": loss, "z": z, "share": share, "size": size})
             best = self._parsimonious(passing, groups)
+            last = seen
             if best is None:
                 break
             for e in self.log:

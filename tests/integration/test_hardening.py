@@ -85,6 +85,18 @@ def _threads(pid: int) -> int:
         return int(next(line for line in f if line.startswith("Threads:")).split()[1])
 
 
+def _settled_threads(pid: int) -> int:
+    """The process's thread count once it has not changed for 0.5 s (a loaded machine starts a
+    service's runtime threads late; at most 5 s)."""
+    n, since, deadline = _threads(pid), time.monotonic(), time.monotonic() + 5
+    while time.monotonic() < deadline and time.monotonic() - since < 0.5:
+        time.sleep(0.05)
+        m = _threads(pid)
+        if m != n:
+            n, since = m, time.monotonic()
+    return n
+
+
 def test_a_flood_of_bad_policy_updates_costs_one_worker(bus):
     child = bus.start("policy", "koi.services.policy")
     s = bus.client()

@@ -1,146 +1,138 @@
-"""The surrogate's effects block: one step with each effect, the loader, numpy == torch, and the
-sim's fish and the batched trainer running them."""
+"""Each physical effect of the physics fish changes the motion in the expected direction, and the
+walls keep the fish in the tank."""
 
-import json
-import math
+import dataclasses
 
 import numpy as np
-import pytest
-import torch
 
-from koi.services.sim.effects import VOCABULARY, Effects, EffectsError, StepState, advance
-from koi.services.sim.fish import SurrogateFish
-from koi.services.sim.surrogate import ModelError, SurrogateModel, arc_pose, step_increments
+from koi.services.sim.fishmodel import Battery, Current, FishModel, Walls
+from koi.services.sim.physics import PhysicsFish, pump_field
 
-T = SurrogateModel.default()
+BASE = FishModel.default()
 
 
-def one_step(effects, m=5, k=10, m_prev=3, turn_prev=0.0, t=0.0, x=1.5, y=1.0, yaw=0.3, tau=1.0):
-    st = StepState(np.array([k]), np.array([m_prev]), np.array([turn_prev]), np.array([t]))
-    out = advance(np.array([x]), np.array([y]), np.array([yaw]), np.array([m]), st, T.D, T.A, T.ramp_base, T.h,
-                  Effects.from_dict(effects), tau)
-    return [float(v[0]) for v in out]
+def swim(model, u, steps, x=1.5, y=1.0, yaw=0.0, n=1):
+    fish = PhysicsFish(n, model)
+    fish.reset(x, y, yaw)
+    P = [np.stack(fish.pose(), -1)]
+    for _ in range(steps):
+        fish.step(np.broadcast_to(np.asarray(u, dtype=np.float64), (n,)))
+        P.append(np.stack(fish.pose(), -1))
+    return np.array(P), fish
 
 
-def plain(m=5, k=10, x=1.5, y=1.0, yaw=0.3, tau=1.0):
-    s, a = step_increments(np.array([k]), np.array([m]), T.D, T.A, T.ramp_base)
-    return [float(v[0]) for v in arc_pose(np.array([x]), np.array([y]), np.array([yaw]), s, a, tau)] + [float(a[0])]
+def test_a_uniform_current_carries_the_fish_along():
+    c = np.array([0.0, 0.05])  # 5 cm/s across the fish's heading
+    inputs = [0.18, 0.0, -0.26, 0.35] * 5
+    f0 = PhysicsFish(1, BASE)
+    f0.reset(1.5, 1.0, 0.0)
+    f1 = PhysicsFish(1, BASE.with_effects(current=Current(kind="uniform", velocity=tuple(c))))
+    f1.reset(1.5, 1.0, 0.0)
+    f1.qd[:, :2] = c  # at rest in the moving water
+    for u in inputs:
+        f0.step(np.array([u]))
+        f1.step(np.array([u]))
+    # Galilean invariance: in a uniform current the fish swims as in still water, carried along
+    t = len(inputs) * 0.5
+    np.testing.assert_allclose(f1.centre_of_mass()[0], f0.centre_of_mass()[0] + c * t, atol=1e-9)
+    np.testing.assert_allclose(f1.q[0, 2], f0.q[0, 2], atol=1e-9)
+    # started at rest on the ground instead, not swimming (the CPG's amplitude target 0), the
+    # water carries it along the current (0.5 m in 10 s at most)
+    f2 = PhysicsFish(1, BASE.with_effects(current=Current(kind="uniform", velocity=tuple(c))))
+    f2.reset(1.5, 1.0, 0.0)
+    f2.amplitude[:] = 0.0
+    for _ in range(20):
+        f2.step(np.array([0.0]))
+    drift = f2.centre_of_mass()[0] - np.array([1.5, 1.0])
+    assert 0.1 < drift[1] < 0.5, drift
 
 
-def test_no_effects_is_the_table_step():
-    assert one_step({}) == pytest.approx(plain())
+def test_the_pump_field_has_no_flow_through_the_walls_and_the_fish_drifts_with_it():
+    xy = np.array([[0.0, 1.0], [3.0, 0.5], [1.5, 0.0], [1.0, 2.0]])
+    v = pump_field(xy, 0.1, 1.0, (3.0, 2.0))
+    assert abs(v[0, 0]) < 1e-12 and abs(v[1, 0]) < 1e-12 and abs(v[2, 1]) < 1e-12 and abs(v[3, 1]) < 1e-12
+    assert pump_field(np.array([1.5, 0.0]), 0.1, 1.0, (3.0, 2.0))[0] > 0.099  # counter-clockwise: +x at the bottom
+    # a fish with its CPG off, put near the bottom wall, is carried toward +x
+    model = dataclasses.replace(BASE.with_effects(current=Current(kind="pump", speed=0.1)),
+                                cpg=dataclasses.replace(BASE.cpg, R=(0.0, 0.0, 0.0)))
+    P, _ = swim(model, 0.0, 10, x=1.5, y=0.3)
+    assert P[-1, 0, 0] - P[0, 0, 0] > 0.2
 
 
-def test_current_drifts_by_velocity_times_h():
-    x, y, yaw, _ = one_step({"current": {"vx": 0.02, "vy": -0.01}})
-    px, py, pyaw, _ = plain()
-    assert (x - px, y - py, yaw - pyaw) == pytest.approx((0.01, -0.005, 0.0))
+def test_a_command_delay_shifts_the_actuation_by_the_delay():
+    """The CPG's offsets (what eq. 2 drives) follow u(k) exactly d seconds late, and the turn
+    that results comes later."""
+    d = 0.2
+
+    def offsets_and_yaw(model):
+        fish = PhysicsFish(1, model)
+        xs, yaws = [], []
+        for _ in range(100):  # two steps
+            fish.substep(np.array([0.35]))
+            xs.append(fish.cpg.x[0, 0])
+            yaws.append(fish.q[0, 2])
+            if abs(fish.tau[0] - 0.5) < 1e-9:
+                fish.end_step(np.array([0.35]))
+        return np.array(xs), np.array(yaws)
+
+    x0, yaw0 = offsets_and_yaw(BASE)
+    x1, yaw1 = offsets_and_yaw(BASE.with_effects(delay=d))
+    shift = round(d / BASE.dt)
+    assert np.all(x1[:shift - 1] == 0.0)
+    np.testing.assert_allclose(x1[shift:], x0[:-shift], atol=1e-12)
+    assert yaw1[shift] < 0.5 * yaw0[shift]  # turned less by the time the command takes effect
 
 
-def test_bias_inertia_and_misfit_change_the_turn():
-    a = plain()[3]
-    assert one_step({"actuator_bias": {"rad_per_step": 0.03}})[3] == pytest.approx(a + 0.03)
-    assert one_step({"yaw_inertia": {"carry": 0.4}}, turn_prev=0.2)[3] == pytest.approx(0.6 * a + 0.4 * 0.2)
-    out = one_step({"table_misfit": {"speed_factor": 1.0, "actions": [{"m": 5, "turn_factor": 0.5}]}})
-    assert out[3] == pytest.approx(0.5 * a)
+def test_battery_fade_makes_the_fish_slower():
+    fresh, _ = swim(BASE, 0.0, 40, x=0.0)
+    faded, fish = swim(BASE.with_effects(battery=Battery(amplitude_drop=0.5, frequency_drop=0.3, over_s=10.0)), 0.0, 40, x=0.0)
+    v = lambda P: np.hypot(*(P[-1, 0, :2] - P[-7, 0, :2])) / 3.0  # noqa: E731
+    assert v(faded) < 0.8 * v(fresh)
+    assert fish.t_session[0] > 19.9
 
 
-def test_delay_moves_under_the_previous_command_first():
-    lag = 0.1
-    eff = {"actuation_delay": {"lag_s": lag}}
-    # within the lag the fish still follows m_prev
-    early = one_step(eff, m=6, m_prev=0, tau=lag / T.h / 2)
-    ref = plain(m=0, tau=lag / T.h / 2)
-    assert early[:3] == pytest.approx(ref[:3])
-    turn = one_step(eff, m=6, m_prev=0)[3]
-    A = T.A[:, 10 % 2]
-    assert turn == pytest.approx(lag / T.h * A[0] + (1 - lag / T.h) * A[6])
+def test_a_joint_bias_turns_the_fish_to_its_side():
+    straight, _ = swim(BASE, 0.0, 12)
+    left, _ = swim(BASE.with_effects(joint_bias=(0.03, 0.03, 0.03)), 0.0, 12)
+    assert left[-1, 0, 2] > straight[-1, 0, 2] + 0.1
 
 
-def test_battery_fades_linearly_then_stays():
-    s0 = math.dist(plain()[:2], (1.5, 1.0))
-    eff = {"battery_fade": {"fraction_lost": 0.2, "t0": 0.0, "t1": 100.0}}
-    for t, g in ((0.0, 1.0), (50.0, 0.9), (100.0, 0.8), (500.0, 0.8)):
-        x, y, _, turn = one_step(eff, t=t)
-        assert math.dist((x, y), (1.5, 1.0)) == pytest.approx(g * s0, rel=2e-3)  # a chord: the turn shrinks too
-        assert turn == pytest.approx(g * plain()[3])
+def test_added_drag_slows_the_fish():
+    plain, _ = swim(BASE, 0.0, 30, x=0.0)
+    dragged, _ = swim(BASE.with_effects(added_drag=0.005), 0.0, 30, x=0.0)
+    assert dragged[-1, 0, 0] - dragged[0, 0, 0] < 0.8 * (plain[-1, 0, 0] - plain[0, 0, 0])
 
 
-def test_turn_speed_loss_and_speed_dependent_turning():
-    s0 = math.dist(plain()[:2], (1.5, 1.0))
-    a = plain()[3]
-    x, y, _, _ = one_step({"turn_speed_loss": {"loss_per_rad": 0.5}})
-    assert math.dist((x, y), (1.5, 1.0)) == pytest.approx(s0 * (1 - 0.5 * abs(a)), rel=1e-3)
-    ramp = 1 - T.ramp_base ** -(2 + 1)
-    assert one_step({"speed_dependent_turning": {"gain": 2.0}}, k=2)[3] == pytest.approx(plain(k=2)[3] * ramp ** 2)
+def test_the_walls_stop_the_fish_without_a_clamp_and_without_them_it_leaves():
+    walls = Walls()
+    free, _ = swim(BASE, 0.0, 30, x=2.2, y=1.0)
+    assert free[-1, 0, 0] > 3.0  # open water: it swims through where the wall would be
+    fish = PhysicsFish(1, BASE.with_effects(walls=walls))
+    fish.reset(2.2, 1.0, 0.0)
+    x, vx, force = [], [], []
+    for _ in range(30):
+        for _ in range(round(fish.model.cpg.h / fish.model.dt)):
+            fish.substep(np.array([0.0]))
+            x.append(fish.centre_of_mass()[0, 0])
+            force.append(fish.wall_force()[0])
+        fish.end_step(np.array([0.0]))
+    x, force = np.array(x), np.array(force)
+    vx = np.diff(x) / fish.model.dt
+    assert x.max() < 3.0 - walls.half_width
+    assert fish.points()[..., 0].max() < 3.0  # no part of the body is through the wall
+    # pushed back by a contact force (pointing away from the wall at x = 3), not clamped: the
+    # velocity toward the wall turns around over several substeps, no single jump
+    hit = int(np.argmax(np.abs(force[:, 0]) > 0))
+    assert hit > 0 and force[:, 0].min() < -1.0 and force[:, 0].max() <= 0.0
+    before, after = vx[hit - 5], vx[hit:].min()
+    assert before > 0.15 and after < 0.0
+    assert np.abs(np.diff(vx[hit - 5:])).max() < 0.5 * (before - after)
+    assert x[-1] > 2.6  # at rest against the wall or turned away along it
 
 
-def test_wall_effect_only_near_walls():
-    eff = {"wall_effect": {"band_m": 0.3, "slowdown": 0.5, "push_speed": 0.02}}
-    assert one_step(eff, x=1.5, y=1.0)[:3] == pytest.approx(plain(x=1.5, y=1.0)[:3])
-    x, y, _, _ = one_step(eff, x=1.5, y=0.05, yaw=0.0, m=3)
-    px, py, _, _ = plain(x=1.5, y=0.05, yaw=0.0, m=3)
-    assert x - 1.5 < px - 1.5  # slowed
-    assert y > py  # pushed away from the wall at y = 0
-
-
-def test_pump_jet_flows_only_in_its_region():
-    eff = {"pump_current": {"peak_speed": 0.04, "direction": 0.0, "region": [0.0, 3.0, 0.0, 0.5], "falloff_m": 0.05}}
-    inside = one_step(eff, y=0.2)
-    outside = one_step(eff, y=1.5)
-    assert inside[0] - plain(y=0.2)[0] == pytest.approx(0.02, abs=1e-6)
-    assert outside[0] - plain(y=1.5)[0] == pytest.approx(0.0, abs=1e-9)
-
-
-def test_numpy_and_torch_agree():
-    eff = Effects.from_dict({"current": {"vx": 0.01}, "actuation_delay": {"lag_s": 0.08}, "yaw_inertia": {"carry": 0.2},
-                             "wall_effect": {"slowdown": 0.3}, "battery_fade": {"fraction_lost": 0.1},
-                             "pump_current": {"peak_speed": 0.03, "shape": "cell", "region": [0, 3, 0, 0.5]}})
-    rng = np.random.default_rng(0)
-    n = 50
-    args = dict(x=rng.uniform(0, 3, n), y=rng.uniform(0, 2, n), yaw=rng.uniform(-3, 3, n), m=rng.integers(0, 7, n),
-                k=rng.integers(0, 30, n), mp=rng.integers(-1, 7, n), tp=rng.normal(0, 0.2, n), t=rng.uniform(0, 600, n))
-    out_np = advance(args["x"], args["y"], args["yaw"], args["m"], StepState(args["k"], args["mp"], args["tp"], args["t"]),
-                     T.D, T.A, T.ramp_base, T.h, eff, 0.7)
-    tt = {k: torch.as_tensor(v) for k, v in args.items()}
-    out_t = advance(tt["x"], tt["y"], tt["yaw"], tt["m"], StepState(tt["k"], tt["mp"], tt["tp"], tt["t"]),
-                    torch.as_tensor(T.D), torch.as_tensor(T.A), T.ramp_base, T.h, eff, 0.7)
-    for a, b in zip(out_np, out_t):
-        np.testing.assert_allclose(a, b.numpy(), atol=1e-12)
-
-
-def test_loader_schema_2_round_trip_and_rejections(tmp_path):
-    body = T.with_effects({"current": {"vx": 0.01}}).to_dict()
-    assert body["schema"] == 2 and body["effects"]["current"] == {"vx": 0.01, "vy": 0.0}
-    p = tmp_path / "m.json"
-    p.write_text(json.dumps(body))
-    assert SurrogateModel.load(p).effects.names() == ["current"]
-    assert T.to_dict()["schema"] == 1  # a table without effects stays schema 1
-    for bad, msg in (({"currents": {}}, "unknown effect 'currents'"), ({"current": {"speed": 1}}, "unknown parameter"),
-                     ({"actuation_delay": {"lag_s": 0.6}}, "lag_s must be in"),
-                     ({"current": {"vx": "fast"}}, "must be a finite number")):
-        p.write_text(json.dumps(dict(body, effects=bad)))
-        with pytest.raises(ModelError, match=msg):
-            SurrogateModel.load(p)
-    p.write_text(json.dumps(dict(body, schema=1)))
-    with pytest.raises(ModelError, match="needs schema 2"):
-        SurrogateModel.load(p)
-    with pytest.raises(EffectsError):
-        Effects.from_dict({"table_misfit": {"actions": [{"m": 9, "turn_factor": 1}]}})
-    assert set(VOCABULARY) == {"current", "pump_current", "actuation_delay", "yaw_inertia", "turn_speed_loss",
-                               "speed_dependent_turning", "wall_effect", "battery_fade", "actuator_bias", "table_misfit"}
-
-
-def test_fish_and_batched_trainer_run_the_same_effects():
-    from koi.services.policy.learn.env import EnvConfig, FishEnv
-
-    model = T.with_effects({"current": {"vx": 0.02, "vy": 0.01}, "yaw_inertia": {"carry": 0.3},
-                            "actuation_delay": {"lag_s": 0.1}})
-    env = FishEnv(EnvConfig(n_envs=1, model=model, dtype="float64", k_max=1000))
-    start = (float(env.x[0]), float(env.y[0]), float(env.yaw[0]))
-    fish = SurrogateFish(model)
-    fish.reset(0, *start)
-    for m in [3, 5, 6, 6, 1, 0, 3, 4]:
-        env.step(torch.tensor([m]))
-        fish.step(m)
-        assert (float(env.x[0]), float(env.y[0])) == pytest.approx((fish.x, fish.y), abs=1e-9)
+def test_the_wall_raises_the_thrust_of_a_fish_swimming_along_it():
+    """From rest along the wall (0.1 m off it, before the fish drifts into it): farther with the
+    near-wall gain on than off."""
+    off, _ = swim(BASE.with_effects(walls=Walls(thrust_gain=0.0)), 0.0, 4, x=0.5, y=0.1)
+    on, _ = swim(BASE.with_effects(walls=Walls(thrust_gain=0.3)), 0.0, 4, x=0.5, y=0.1)
+    assert on[-1, 0, 0] - on[0, 0, 0] > 1.03 * (off[-1, 0, 0] - off[0, 0, 0])
