@@ -31,6 +31,7 @@ import os
 import sys
 import tempfile
 import time
+import zlib
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -174,7 +175,7 @@ def _one(job) -> dict:
     from koi.services.sim.fishmodel import FishModel
     from koi.services.sim.surrogate import SurrogateModel
 
-    rng = np.random.default_rng([seed, 5, hash(effect) % 1000, int(scale * 10)])
+    rng = np.random.default_rng([seed, 5, zlib.crc32(effect.encode()), int(scale * 10)])  # crc32: str hash() varies per process
     table = SurrogateModel.default()
     margin = WALL_MARGIN if effect in ("wall_effect", "pump_current", "walls") else 0.3
     if engine == "surrogate":

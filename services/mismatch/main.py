@@ -39,7 +39,7 @@ from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.surrogate import ModelError, SurrogateModel
 
 SCHEMA = 1
-STATISTIC = "held-out reduction of the robust step loss, z clustered in 2 s blocks of a run (3 folds by run)"
+STATISTIC = "held-out reduction of the robust step loss, z over held-out steps (3 folds by run)"
 
 
 def _deg(rad: float) -> float:
