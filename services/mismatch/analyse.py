@@ -80,7 +80,6 @@ class Chosen:
     z: float
     p: float
     share: float  # of the null's held-out loss, at the round it joined
-    size: float
 
 
 def size_of(c: Candidate, block: dict, table: SurrogateModel) -> float:
@@ -106,7 +105,7 @@ def size_of(c: Candidate, block: dict, table: SurrogateModel) -> float:
     if n == "actuator_bias":
         return abs(p["rad_per_step"])
     if n == "table_misfit":
-        turn = max((abs(a["turn_factor"] - 1) * float(np.abs(table.A[a["m"]]).mean()) for a in p["actions"]), default=0.0)
+        turn = max((turn_change(a, table) for a in p["actions"]), default=0.0)
         return max(abs(p["speed_factor"] - 1), turn / TURN_MISFIT_RAD * MIN_SIZE["table_misfit"])
     return 0.0
 
@@ -116,9 +115,13 @@ def prune(block: dict, table: SurrogateModel) -> dict:
     out = {k: dict(v) for k, v in block.items()}
     tm = out.get("table_misfit")
     if tm is not None:
-        tm["actions"] = [a for a in tm["actions"]
-                         if abs(a["turn_factor"] - 1) * float(np.abs(table.A[a["m"]]).mean()) >= TURN_MISFIT_RAD]
+        tm["actions"] = [a for a in tm["actions"] if turn_change(a, table) >= TURN_MISFIT_RAD]
     return out
+
+
+def turn_change(action: dict, table: SurrogateModel) -> float:
+    """How much a table_misfit turn factor changes its action's turn, rad per step (mean over t_a)."""
+    return abs(action["turn_factor"] - 1) * float(np.abs(table.A[action["m"]]).mean())
 
 
 def clustered_z(d: np.ndarray, groups: np.ndarray) -> float:
@@ -161,29 +164,25 @@ class Analysis:
         else:
             self.folds = [(Fitter(self.table, self.steps, self.t_end), self.steps)]
         self.fit_train, self.test = self.folds[-1] if self.cv else (self.folds[0][0], None)
-        self.train = self.fit_train.steps
 
     # --- selection ------------------------------------------------------------------------------
     def _cv(self, model: list, starts):
         """Fit `model` on every fold's training runs; the held-out per-step losses (all folds
-        together, in fold order), the run of each, and each fold's (theta, template, full model)."""
-        losses, groups, fits = [], [], []
+        together, in fold order) and each fold's (theta, template, full model)."""
+        losses, fits = [], []
         for (f, test), x0 in zip(self.folds, starts):
             th, tm, fl = f.fit(model, x0)
             losses.append(f.step_loss(f.effects_of(fl, th), tm, test))
-            groups.append(test.run)
             fits.append((th, tm, fl))
-        return np.concatenate(losses), np.concatenate(groups), fits
+        return np.concatenate(losses), fits
 
     def _blocks(self) -> np.ndarray:
         """The cluster of every held-out step (in `_cv`'s order): BLOCK_STEPS consecutive steps of a run."""
         return np.concatenate([t.run * 10000 + t.k // BLOCK_STEPS for _, t in self.folds])
 
     def select(self, max_effects: int = 4) -> dict:
-        base_loss, _, fits = self._cv([], [None] * len(self.folds))
+        base_loss, fits = self._cv([], [None] * len(self.folds))
         groups = np.unique(self._blocks(), return_inverse=True)[1]
-        self.null = fits[-1]
-        self.null_loss = base_loss
         chosen: list[Chosen] = []
         model: list[Candidate] = []
         cur_loss, cur_fits = base_loss, fits
@@ -200,7 +199,7 @@ class Analysis:
                 if rnd > 0 and key(cand) in last and last[key(cand)] < SCREEN_Z:
                     continue  # explained nothing in the last round: not tried again
                 starts = [np.concatenate([th, cand.x0]) for th, _, _ in cur_fits]
-                loss, _, fits = self._cv(model + [cand], starts)
+                loss, fits = self._cv(model + [cand], starts)
                 d = cur_loss - loss
                 if self.cv:
                     z = clustered_z(d, groups)
@@ -220,7 +219,7 @@ class Analysis:
                                  "share": round(share, 4), "size": round(size, 4), "passes": bool(passes),
                                  "chosen": False})
                 if passes:
-                    passing.append({"cand": cand, "fits": fits, "loss": loss, "z": z, "share": share, "size": size})
+                    passing.append({"cand": cand, "fits": fits, "loss": loss, "z": z, "share": share})
             best = self._parsimonious(passing, groups)
             last = seen
             if best is None:
@@ -230,7 +229,7 @@ class Analysis:
                     e["chosen"] = True
             model.append(best["cand"])
             cur_fits, cur_loss = best["fits"], best["loss"]
-            chosen.append(Chosen(best["cand"], best["z"], float(norm.sf(best["z"])), best["share"], best["size"]))
+            chosen.append(Chosen(best["cand"], best["z"], float(norm.sf(best["z"])), best["share"]))
         self.model, self.chosen = model, chosen
         self.theta_train = cur_fits[-1][0]
         return {"chosen": chosen}
@@ -256,8 +255,7 @@ class Analysis:
             return {}
         f_all = Fitter(self.table, self.steps, self.t_end)
         th, _, full = f_all.fit(self.model, self.theta_train)
-        eff = {k: v for k, v in f_all.effects_of(full, th).items()}
-        self.effects_all = prune(_strip_nuisance(eff, self.model), self.table)
+        self.effects_all = prune(_strip_nuisance(f_all.effects_of(full, th), self.model), self.table)
         eff_tr = self.fit_train.effects_of(_full(self.model), self.theta_train)
         self.effects_train = prune(_strip_nuisance(eff_tr, self.model), self.table)
         return self.effects_all
@@ -314,16 +312,13 @@ def _strip_nuisance(eff: dict, model: list) -> dict:
 
 
 def _predict_end(table, eff: dict, s: Steps):
+    """The simulated pose at each step's end (and its turn), from its measured start."""
     st = StepState(s.k, s.m_prev, s.turn_prev, s.t0)
-    x, y, yaw, turn = _advance_end(table, eff, s, st)
+    x, y, yaw, turn = advance(s.x0, s.y0, s.yaw0, s.m, st, table.D if s.D is None else s.D,
+                              table.A if s.A is None else s.A, table.ramp_base, table.h,
+                              Effects.from_dict(eff) if eff else Effects(), s.dt / table.h)
     x, y = rotate(x, y, s.x0, s.y0, s.rot)
     return x, y, yaw, turn
-
-
-def _advance_end(table, eff, s, st):
-    return advance(s.x0, s.y0, s.yaw0, s.m, st, table.D if s.D is None else s.D, table.A if s.A is None else s.A,
-                   table.ramp_base, table.h,
-                   Effects.from_dict(eff) if eff else Effects(), s.dt / table.h)
 
 
 def _ss(table, eff: dict, s: Steps) -> float:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from koi.services.record.mcapfile import Recording
+from koi.services.record.mcapfile import Recording, RecordingError
 
 TAUS = np.array([0.25, 0.5, 0.75, 1.0])
 """Fractions of a step at which the measured pose is compared with the simulator's."""
@@ -126,8 +126,6 @@ def load(paths, fish: str | None = None, prefix: str | None = None) -> tuple[lis
     """Runs of every file (and fish), the inputs' descriptions and warnings. Raises
     MismatchInputError for a file that is no recording or holds nothing to analyse. Messages are
     typed by the file's Koi metadata or else by their key, under any prefix (or only `prefix`)."""
-    from koi.services.record.mcapfile import RecordingError
-
     runs: list[RunData] = []
     inputs, warnings = [], []
     for si, p in enumerate(paths):

@@ -128,12 +128,12 @@ class Fitter:
             i += len(c.params)
         return out
 
-    def predict(self, effects: dict, steps: Steps | None = None, tau=None):
+    def predict(self, effects: dict, steps: Steps | None = None):
         """Simulated poses [N, S] at the samples of each step, from its measured start."""
         s = steps or self.steps
         t = self.table
         eff = Effects.from_dict(effects) if effects else Effects()
-        tau_ = (TAUS[None, :] * s.dt[:, None]) / t.h if tau is None else tau
+        tau_ = (TAUS[None, :] * s.dt[:, None]) / t.h
         S = tau_.shape[1]
         rep = lambda v: np.repeat(v, S)  # noqa: E731
         st = StepState(rep(s.k), rep(s.m_prev), rep(s.turn_prev), rep(s.t0))
