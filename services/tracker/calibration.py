@@ -3,15 +3,19 @@
     {"schema": 1, "image_size": [w, h], "corners_px": [[u, v] x 4], "homography": [[...] x 3],
      "distortion": null | {"K": [[...] x 3], "dist": [...]},
      "markers": {"head": {"hsv_lo": [h, s, v], "hsv_hi": [h, s, v]}, "tail": {...}},
-     "cog_behind_head_marker_m": 0.12}
+     "cog_behind_head_marker_m": 0.12, "head_marker_behind_nose_m": 0.025}
 
-`corners_px` are the image points of the tank's inner corners in the order tank (0, 0), (3, 0),
-(3, 2), (0, 2); `homography` takes undistorted pixels (u right, v down) to tank metres (x along
+`corners_px` are the image points of the tank's inner corners (the camera's own pixels) in the
+order tank (0, 0), (3, 0), (3, 2), (0, 2); `distortion` is OpenCV's camera matrix and distortion
+coefficients (`cv2.undistortPoints` with P = K gives the undistorted pixels); `homography` takes
+undistorted pixels (u right, v down) to tank metres (x along
 the long side, y up: the image's v runs down, the tank's y up, and the homography carries the
 flip). HSV ranges are OpenCV's (H 0-179, S and V 0-255); a range whose `hsv_lo` H is above its
 `hsv_hi` H wraps through 0 (red). The fish's position is the point `cog_behind_head_marker_m`
 behind the head marker on the head's axis: the robot's centre of gravity, in its rigid head
-where the battery and electronics are.
+where the battery and electronics are. `head_marker_behind_nose_m` (optional, default 0.025)
+places the head marker behind the nose: marker-less mode finds the nose and puts the centre of
+gravity their sum behind it.
 """
 
 from __future__ import annotations
@@ -68,7 +72,13 @@ class Calibration:
     distortion: dict | None = None  # {"K": [3, 3], "dist": [k1, k2, p1, p2, (k3)]}
     markers: dict = field(default_factory=lambda: json.loads(json.dumps(DEFAULT_MARKERS)))
     cog_behind_head_marker_m: float = 0.12
+    head_marker_behind_nose_m: float = 0.025
     source: str = ""
+
+    @property
+    def cog_behind_nose_m(self) -> float:
+        """The centre of gravity's distance behind the nose on the head's axis, m (marker-less mode)."""
+        return self.head_marker_behind_nose_m + self.cog_behind_head_marker_m
 
     # --- geometry ---------------------------------------------------------------------------------
     def undistort(self, px) -> np.ndarray:
@@ -80,7 +90,8 @@ class Calibration:
 
         K = np.asarray(self.distortion["K"], dtype=np.float64)
         d = np.asarray(self.distortion["dist"], dtype=np.float64)
-        out = cv2.undistortPoints(px.reshape(-1, 1, 2), K, d, P=K)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+        out = cv2.undistortPoints(px.reshape(-1, 1, 2), K, d, R=np.eye(3), P=K, criteria=crit)
         return out.reshape(px.shape)
 
     def to_tank(self, px) -> np.ndarray:
@@ -90,6 +101,25 @@ class Calibration:
     def to_image(self, xy) -> np.ndarray:
         """Tank metres [..., 2] -> (undistorted) pixels [..., 2]."""
         return apply_homography(np.linalg.inv(self.homography), xy)
+
+    def distort(self, px) -> np.ndarray:
+        """Undistorted pixel points [..., 2] to the camera's own pixels (the lens distortion put
+        back; unchanged without one): the inverse of `undistort`."""
+        px = np.asarray(px, dtype=np.float64)
+        if self.distortion is None:
+            return px
+        import cv2
+
+        K = np.asarray(self.distortion["K"], dtype=np.float64)
+        d = np.asarray(self.distortion["dist"], dtype=np.float64)
+        norm = (px.reshape(-1, 2) - K[:2, 2]) / np.diag(K)[:2]
+        pts3 = np.concatenate([norm, np.ones((len(norm), 1))], 1)
+        out, _ = cv2.projectPoints(pts3, np.zeros(3), np.zeros(3), K, d)
+        return out.reshape(px.shape)
+
+    def to_pixels(self, xy) -> np.ndarray:
+        """Tank metres [..., 2] -> the camera's pixels [..., 2] (lens distortion included)."""
+        return self.distort(self.to_image(xy))
 
     def metres_per_pixel(self, xy=(TANK[0] / 2, TANK[1] / 2)) -> float:
         """The scale (m per pixel) near the tank point xy."""
@@ -102,15 +132,20 @@ class Calibration:
 
     # --- file -------------------------------------------------------------------------------------
     @classmethod
-    def from_corners(cls, corners_px, image_size, **kw) -> "Calibration":
+    def from_corners(cls, corners_px, image_size, distortion: dict | None = None, **kw) -> "Calibration":
+        """From the corners' image points (the camera's own pixels: with a lens distortion the
+        homography is solved from their undistorted places)."""
         corners = np.asarray(corners_px, dtype=np.float64).reshape(4, 2)
-        return cls(image_size=(int(image_size[0]), int(image_size[1])), corners_px=corners,
-                   homography=homography_from_corners(corners), **kw)
+        cal = cls(image_size=(int(image_size[0]), int(image_size[1])), corners_px=corners, homography=np.eye(3),
+                  distortion=distortion, **kw)
+        cal.homography = homography_from_corners(cal.undistort(corners))
+        return cal
 
     def to_dict(self) -> dict:
         return {"schema": SCHEMA, "image_size": list(self.image_size), "corners_px": self.corners_px.tolist(),
                 "homography": self.homography.tolist(), "distortion": self.distortion, "markers": self.markers,
-                "cog_behind_head_marker_m": self.cog_behind_head_marker_m}
+                "cog_behind_head_marker_m": self.cog_behind_head_marker_m,
+                "head_marker_behind_nose_m": self.head_marker_behind_nose_m}
 
     def save(self, path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
@@ -145,7 +180,8 @@ class Calibration:
             fail("expected a JSON object")
         if d.get("schema") != SCHEMA:
             fail(f"schema must be {SCHEMA}, got {d.get('schema')!r}")
-        known = {"schema", "image_size", "corners_px", "homography", "distortion", "markers", "cog_behind_head_marker_m"}
+        known = {"schema", "image_size", "corners_px", "homography", "distortion", "markers", "cog_behind_head_marker_m",
+                 "head_marker_behind_nose_m"}
         unknown = sorted(set(d) - known)
         if unknown:
             fail(f"unknown key(s) {', '.join(unknown)}")
@@ -161,7 +197,7 @@ class Calibration:
             if abs(np.linalg.det(H)) < 1e-15:
                 fail("homography is singular")
         else:
-            H = homography_from_corners(corners)
+            H = None
         dist = d.get("distortion")
         if dist is not None:
             if not isinstance(dist, dict) or set(dist) != {"K", "dist"}:
@@ -169,6 +205,7 @@ class Calibration:
             numbers(dist["K"], (3, 3), "distortion.K")
             if np.ndim(dist["dist"]) != 1 or len(dist["dist"]) not in (4, 5, 8):
                 fail("distortion.dist must have 4, 5 or 8 coefficients")
+            numbers(dist["dist"], (len(dist["dist"]),), "distortion.dist")
         markers = d.get("markers", DEFAULT_MARKERS)
         if not isinstance(markers, dict) or set(markers) != {"head", "tail"}:
             fail("markers must be {\"head\": {...}, \"tail\": {...}}")
@@ -179,11 +216,15 @@ class Calibration:
                 a = numbers(m[k], (3,), f"markers.{name}.{k}")
                 if not (0 <= a[0] <= 179 and 0 <= a[1] <= 255 and 0 <= a[2] <= 255):
                     fail(f"markers.{name}.{k} must be OpenCV HSV: H 0-179, S and V 0-255")
-        cog = d.get("cog_behind_head_marker_m", 0.12)
-        if not isinstance(cog, (int, float)) or isinstance(cog, bool) or not math.isfinite(cog) or not 0 <= cog < 0.5:
-            fail("cog_behind_head_marker_m must be a number of metres in [0, 0.5)")
-        cal = cls(image_size=(int(size[0]), int(size[1])), corners_px=corners, homography=H / H[2, 2], distortion=dist,
-                  markers=markers, cog_behind_head_marker_m=float(cog), source=where)
+        lengths = {}
+        for k, default in (("cog_behind_head_marker_m", 0.12), ("head_marker_behind_nose_m", 0.025)):
+            v = d.get(k, default)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0 <= v < 0.5:
+                fail(f"{k} must be a number of metres in [0, 0.5)")
+            lengths[k] = float(v)
+        cal = cls(image_size=(int(size[0]), int(size[1])), corners_px=corners, homography=np.eye(3), distortion=dist,
+                  markers=markers, **lengths, source=where)
+        cal.homography = homography_from_corners(cal.undistort(corners)) if H is None else H / H[2, 2]
         err = cal.corner_error_m()
         if err > 0.05:
             fail(f"the homography puts the corners {err:.3f} m from the tank's corners: corners_px and homography disagree")

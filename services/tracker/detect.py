@@ -98,7 +98,7 @@ class Detector:
         cal = self.cal
         half = WINDOW_M / self.m_per_px
         if predicted_xy is not None:
-            centre = cal.to_image(np.asarray(predicted_xy, dtype=np.float64))
+            centre = cal.to_pixels(np.asarray(predicted_xy, dtype=np.float64))
         else:
             centre = self.find(frame)
             if centre is None:

@@ -1,6 +1,7 @@
 """`koi tracker track VIDEO --calibration cal.json --out poses.jsonl [--fps N]`: a recorded video
 to poses, offline, with the live service's detector and filter (`FrameTracker`) and nothing but
-the calibration file.
+the calibration file (`--detector markerless`: and the empty tank, `--background`, else the median of
+15 frames spread over the video).
 
 One JSON line per decoded frame: `frame` (0-based), `t` (frame / fps, s; fps from `--fps` or the
 container), `x`, `y` (m), `yaw` (rad, filtered), `quality` in [0, 1] (below 1 when bridged); all
@@ -30,17 +31,45 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--fps", type=float, default=None, help="frames per second (default: the container's)")
     ap.add_argument("--bridge-s", type=float, default=0.5, metavar="S", help="longest bridge of missed frames, s")
     ap.add_argument("--no-progress", action="store_true")
+    from koi.services.tracker.service import add_detector_flags
+
+    add_detector_flags(ap)
     return ap
 
 
+def learn_background(path: str, total: int, samples: int = 15):
+    """Marker-less mode without --background: the median of `samples` frames spread evenly over
+    the whole video (a first pass), so a fish that swims about is not in it; None when the video's
+    length is unknown (the tracker then learns from the first frames as the live service does)."""
+    import numpy as np
+
+    from koi.services.tracker.background import Background
+
+    if total < samples:
+        return None
+    cap = cv2.VideoCapture(path)
+    want = set(np.linspace(0, total - 1, samples).round().astype(int).tolist())
+    frames, i = [], 0
+    while len(frames) < len(want):
+        ok, f = cap.read()
+        if not ok:
+            break
+        if i in want:
+            frames.append(f)
+        i += 1
+    cap.release()
+    return Background.from_frames(frames) if len(frames) >= samples // 2 else None
+
+
 def main(argv=None) -> int:
-    from koi.services.tracker.service import load_calibration
+    from koi.services.tracker.service import load_background, load_calibration
 
     ap = parser()
     a = ap.parse_args(argv)
     if a.fps is not None and not a.fps > 0:
         ap.error("--fps must be positive")
     cal = load_calibration(a.calibration, "tracker track")
+    background = load_background(a.background, cal, "tracker track")
     cap = cv2.VideoCapture(a.video)
     if not cap.isOpened():
         print(f"koi tracker track: error: cannot open the video {a.video!r}", file=sys.stderr)
@@ -50,7 +79,9 @@ def main(argv=None) -> int:
         print(f"koi tracker track: error: {a.video!r} gives no frame rate: pass --fps", file=sys.stderr)
         return 2
     total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
-    tracker = FrameTracker(cal, a.bridge_s)
+    if a.detector == "markerless" and background is None:
+        background = learn_background(a.video, total)
+    tracker = FrameTracker(cal, a.bridge_s, a.detector, background)
     t0 = time.perf_counter()
     n = 0
     try:

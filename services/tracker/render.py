@@ -1,7 +1,7 @@
 """The synthetic camera: the tank seen from above, with a fish whose body bends with its joints.
 
 Draws, through a calibration's homography (so a tilted camera is a calibration whose corners
-are not a rectangle), the tank floor with uneven lighting and vignetting, the walls around it,
+are not a rectangle) and its lens distortion if it has one, the tank floor with uneven lighting and vignetting, the walls around it,
 moving caustic ripples, window glare, the robot (a rigid head, two servo links and the
 peduncle with its caudal fin, bent by the joint angles as the physics fish is: link i points
 along yaw - phi_1 - ... - phi_i), its red head marker and yellow tail marker, then sensor noise
@@ -34,6 +34,12 @@ BODY_BGR = (58, 62, 70)
 MARKER_BGR = {"head": (30, 30, 215), "tail": (30, 210, 235)}
 
 
+ARUCO_LAYOUT = {"dictionary": "DICT_4X4_50", "size_m": 0.12,
+                "markers": {"0": [0.3, 0.3], "1": [2.7, 0.3], "2": [2.7, 1.7], "3": [0.3, 1.7], "4": [1.5, 0.35],
+                            "5": [1.5, 1.65], "6": [0.9, 1.0], "7": [2.1, 1.0]}}
+"""ArUco markers on the floor for `koi tracker calibrate --aruco` (centres in tank m)."""
+
+
 @dataclass(frozen=True)
 class Look:
     """How hard the image is. Magnitudes in 8-bit grey levels unless said."""
@@ -47,10 +53,20 @@ class Look:
     blur: float = 0.8  # Gaussian blur sigma, px (0: none)
 
 
-def default_calibration(size=(1280, 720), tilt: float = 0.02) -> Calibration:
+def lens(size, k1: float) -> dict | None:
+    """A simple lens: focal length the image's width (px), principal point at the image's centre,
+    radial distortion k1 (negative: barrel); None for k1 = 0."""
+    if k1 == 0:
+        return None
+    w, h = size
+    return {"K": [[float(w), 0.0, (w - 1) / 2], [0.0, float(w), (h - 1) / 2], [0.0, 0.0, 1.0]],
+            "dist": [float(k1), 0.0, 0.0, 0.0, 0.0]}
+
+
+def default_calibration(size=(1280, 720), tilt: float = 0.02, k1: float = 0.0) -> Calibration:
     """A camera over the 3 x 2 m tank filling most of an image of `size` (w, h), tank (0, 0) at
     the bottom-left, the far side a little narrower by `tilt` (a camera not quite square to the
-    water)."""
+    water), radial lens distortion k1 (`lens`)."""
     w, h = size
     mx, my = 0.06 * w, 0.06 * h
     sx = (w - 2 * mx) / TANK_CORNERS[1, 0]
@@ -58,8 +74,14 @@ def default_calibration(size=(1280, 720), tilt: float = 0.02) -> Calibration:
     s = min(sx, sy)
     ox, oy = (w - s * 3.0) / 2, (h - s * 2.0) / 2
     k = tilt * s * 3.0
-    corners = [[ox, h - oy], [ox + 3.0 * s, h - oy], [ox + 3.0 * s - k, oy], [ox + k, oy]]
-    return Calibration.from_corners(corners, size)
+    corners = np.array([[ox, h - oy], [ox + 3.0 * s, h - oy], [ox + 3.0 * s - k, oy], [ox + k, oy]])
+    cal = Calibration.from_corners(corners, size)
+    dist = lens(size, k1)
+    if dist is None:
+        return cal
+    # the same tank seen through the lens: the corners move to their distorted places
+    cal.distortion = dist
+    return Calibration.from_corners(cal.distort(corners), size, distortion=dist)
 
 
 def spine(x, y, yaw, joints, cog_behind_marker: float):
@@ -92,8 +114,11 @@ def point_at(pts, ss, s):
 class Renderer:
     """Frames of one tank and camera; `render` draws one (BGR uint8, the calibration's size)."""
 
-    def __init__(self, cal: Calibration, seed: int = 0, look: Look = Look()):
+    def __init__(self, cal: Calibration, seed: int = 0, look: Look = Look(), markers: bool = True,
+                 aruco: dict | None = None):
         self.cal = cal
+        self.aruco = aruco  # {"dictionary": name, "size_m": side, "markers": {id: [x, y]}} drawn on the floor
+        self.markers = markers  # draw the head and tail markers (False: a robot for marker-less mode)
         self.look = look
         self.rng = np.random.default_rng(seed)
         w, h = cal.image_size
@@ -101,6 +126,7 @@ class Renderer:
         self._background()
         self._ripple_setup()
         self._glare_setup()
+        self._lens_setup()
 
     # --- static parts -----------------------------------------------------------------------------
     def _background(self) -> None:
@@ -118,9 +144,35 @@ class Renderer:
         inside = np.zeros((h, w), np.uint8)
         cv2.fillPoly(inside, [np.round(self.to_px(TANK_CORNERS)).astype(np.int32)], 1, cv2.LINE_AA)
         img = np.where(inside[..., None] > 0, img, gain[..., None] * wall)
+        if self.aruco:
+            img = self._draw_aruco(img, gain)
         self.inside = inside
         self.base_u8 = np.clip(img, 0, 255).astype(np.uint8)
         self.noise_buf = np.zeros((h, w, 3), np.int16)
+
+    def _draw_aruco(self, img, gain):
+        """The layout's ArUco markers printed on the floor (black on white, a white margin round
+        each), lit like the floor."""
+        w, h = self.size
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.aruco["dictionary"]))
+        side = float(self.aruco["size_m"])
+        for i, (x, y) in self.aruco["markers"].items():
+            px = 120
+            tag = cv2.aruco.generateImageMarker(d, int(i), px)
+            margin = px // 6
+            tag = cv2.copyMakeBorder(tag, margin, margin, margin, margin, cv2.BORDER_CONSTANT, value=255)
+            full = side * (px + 2 * margin) / px
+            # the printed square's corners in the image: tag pixel (0, 0) is its top-left (tank +y up)
+            xy = np.array([[x - full / 2, y + full / 2], [x + full / 2, y + full / 2], [x + full / 2, y - full / 2],
+                           [x - full / 2, y - full / 2]])
+            n = tag.shape[0]
+            src = np.float32([[0, 0], [n, 0], [n, n], [0, n]])
+            M = cv2.getPerspectiveTransform(src, self.to_px(xy).astype(np.float32))
+            ink = cv2.warpPerspective(tag.astype(np.float32) / 255.0, M, (w, h), flags=cv2.INTER_LINEAR, borderValue=-1)
+            paper = ink >= 0
+            shade = (20 + 215 * np.clip(ink, 0, 1)) * gain
+            img = np.where(paper[..., None], shade[..., None] * np.array([1.0, 1.0, 1.0], np.float32), img)
+        return img
 
     def _ripple_setup(self) -> None:
         w, h = self.size
@@ -142,9 +194,21 @@ class Renderer:
         self.glare_u8 = cv2.cvtColor(np.clip(self.look.glare * np.minimum(g, 1.2), 0, 255).astype(np.uint8),
                                      cv2.COLOR_GRAY2BGR)
 
+    def _lens_setup(self) -> None:
+        """With a lens distortion in the calibration, the map from each camera pixel to its place
+        in the undistorted picture the rest of the renderer draws."""
+        self.lens_map = None
+        if self.cal.distortion is None:
+            return
+        w, h = self.size
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        src = self.cal.undistort(np.stack([u, v], -1).reshape(-1, 2)).reshape(h, w, 2).astype(np.float32)
+        self.lens_map = (src[..., 0].copy(), src[..., 1].copy())
+
     # --- per frame --------------------------------------------------------------------------------
     def to_px(self, xy) -> np.ndarray:
-        """Tank metres [..., 2] -> pixels (the calibration's homography, no lens distortion drawn)."""
+        """Tank metres [..., 2] -> undistorted pixels (the calibration's homography; a lens
+        distortion is applied to the whole picture at the end)."""
         return self.cal.to_image(xy)
 
     def ripples(self, t: float) -> np.ndarray:
@@ -166,6 +230,8 @@ class Renderer:
             self._draw_fish(img, x, y, yaw, joints)
         if look.glare_spots:
             cv2.add(img, self.glare_u8, dst=img)
+        if self.lens_map is not None:
+            img = cv2.remap(img, *self.lens_map, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if look.blur > 0:
             img = cv2.GaussianBlur(img, (0, 0), look.blur)
         if look.noise > 0:
@@ -187,7 +253,7 @@ class Renderer:
                         fin_root - 0.008 * n])
         for poly in (body, fin):
             cv2.fillPoly(img, [self._int(poly)], BODY_BGR, cv2.LINE_AA, shift=4)
-        for name, s in (("head", HEAD_MARKER_FROM_NOSE), ("tail", TAIL_MARKER_FROM_NOSE)):
+        for name, s in (("head", HEAD_MARKER_FROM_NOSE), ("tail", TAIL_MARKER_FROM_NOSE)) if self.markers else ():
             c = point_at(pts, ss, s)
             r = MARKER_RADIUS[name]
             ang = np.linspace(0, 2 * math.pi, 24, endpoint=False)

@@ -2,8 +2,9 @@
 
 Reads frames from `--source` (a V4L2 camera `/dev/videoN` or an index, a video file, an
 RTSP/HTTP stream: `koi.services.tracker.sources`; or `synthetic:[WxH]`: the sim's truth,
-`koi sim --truth`, rendered by the synthetic camera), finds the fish in each (marker mode:
-`koi.services.tracker.detect`), filters the track (`koi.services.tracker.track`) and publishes
+`koi sim --truth`, rendered by the synthetic camera), finds the fish in each (`--detector marker`, the
+default: `koi.services.tracker.detect`; `--detector markerless`: `koi.services.tracker.markerless`,
+the silhouette against the empty tank, `--background` or learned from the first 4.2 s), filters the track (`koi.services.tracker.track`) and publishes
 `<prefix>/<fish>/pose` (source `tracker`, `stamp` = the frame's capture time, `quality`) at the
 camera's rate. A live source that drops out is reopened with a backoff (0.5 s doubling to 8 s);
 the service keeps running and says so in its info (`source`: up / retrying) and log. A video
@@ -11,7 +12,8 @@ file plays at its own rate and the service exits at its end (`--loop`: from the 
 
 Subcommands: `koi tracker calibrate` writes a calibration file, `koi tracker track` tracks a
 video offline to JSON lines, `koi tracker render` draws a synthetic video with ground truth.
-Info state: source, state, fps; counters: frames, detections, bridged, acquired, lost.
+Info state: source, state, fps; counters: frames, detections, bridged, acquired, lost (and
+background.learning in marker-less mode).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from koi.proto import Pose
 from koi.services.helpfmt import HelpFormatter
 from koi.services.runtime import Node, add_zenoh_flags
 from koi.services.tracker.calibration import Calibration, CalibrationError
-from koi.services.tracker.pipeline import FrameTracker
+from koi.services.tracker.pipeline import MODES, FrameTracker
 from koi.services.tracker.sources import Source, SourceError
 
 BACKOFF = (0.5, 8.0)  # s: first retry, longest wait
@@ -43,8 +45,37 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--bridge-s", type=float, default=0.5, metavar="S",
                     help="publish the filter's prediction for at most this long without a detection, s")
     ap.add_argument("--loop", action="store_true", help="a video file: play it again from the start at its end")
+    add_detector_flags(ap)
     add_zenoh_flags(ap)
     return ap
+
+
+def add_detector_flags(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--detector", choices=MODES, default="marker",
+                    help="marker: the red head and yellow tail markers; markerless: the fish's silhouette against the "
+                         "empty tank (a background model)")
+    ap.add_argument("--background", metavar="FILE.png",
+                    help="markerless: an image of the empty tank (default: learned from the first frames; synthetic: "
+                         "the renderer's empty tank)")
+
+
+def load_background(path: str | None, cal: Calibration, tool: str):
+    """The --background image (BGR, the calibration's size) or None; exits 2 with the reason."""
+    if path is None:
+        return None
+    import cv2
+
+    from pathlib import Path
+
+    img = cv2.imread(path) if Path(path).is_file() else None
+    if img is None:
+        print(f"koi {tool}: error: cannot read the background image {path!r}", file=sys.stderr)
+        raise SystemExit(2)
+    if (img.shape[1], img.shape[0]) != tuple(cal.image_size):
+        print(f"koi {tool}: error: the background {path!r} is {img.shape[1]}x{img.shape[0]}, the calibration is for "
+              f"{cal.image_size[0]}x{cal.image_size[1]}", file=sys.stderr)
+        raise SystemExit(2)
+    return img
 
 
 def load_calibration(path: str, tool: str) -> Calibration:
@@ -88,12 +119,16 @@ class SyntheticService:
     more than 0.2 s old when their turn comes are skipped (`synthetic.skipped`), as a camera that
     cannot keep up drops frames."""
 
-    def __init__(self, node: Node, cal: Calibration, bridge_s: float, seed: int):
+    def __init__(self, node: Node, cal: Calibration, bridge_s: float, seed: int, mode: str = "marker",
+                 background=None):
         from koi.services.tracker.render import Renderer
 
         self.node = node
-        self.renderer = Renderer(cal, seed=seed)
-        self.tracker = FrameTracker(cal, bridge_s)
+        # marker-less mode sees a robot without markers, against the renderer's empty tank
+        self.renderer = Renderer(cal, seed=seed, markers=mode == "marker")
+        if mode == "markerless" and background is None:
+            background = self.renderer.render(0.0, 0.0, 0.0, fish=False)
+        self.tracker = FrameTracker(cal, bridge_s, mode, background)
         self.out = PoseOut(node, self.tracker)
         node.subscribe("truth", self.on_truth)
 
@@ -128,9 +163,10 @@ def synthetic_size(spec: str) -> tuple[int, int] | None:
 
 
 class TrackerService:
-    def __init__(self, node: Node, source: Source, cal: Calibration, bridge_s: float, loop: bool):
+    def __init__(self, node: Node, source: Source, cal: Calibration, bridge_s: float, loop: bool, mode: str = "marker",
+                 background=None):
         self.node, self.source, self.loop = node, source, loop
-        self.tracker = FrameTracker(cal, bridge_s)
+        self.tracker = FrameTracker(cal, bridge_s, mode, background)
         self.out = PoseOut(node, self.tracker)
         self.state_name = "up"
         self._stop = threading.Event()
@@ -221,11 +257,13 @@ def main(argv=None) -> int:
         from koi.services.tracker.render import default_calibration
 
         cal = default_calibration(size)
+    background = load_background(args.background, cal, "tracker")
     config = {"source": args.source, "calibration": args.calibration or "synthetic", "bridge_s": args.bridge_s,
-              "fish": args.fish, "prefix": args.prefix, "image_size": list(cal.image_size)}
+              "fish": args.fish, "prefix": args.prefix, "image_size": list(cal.image_size), "detector": args.detector,
+              "background": args.background or ("learned" if args.detector == "markerless" and size is None else None)}
     if size is not None:
         node = Node("tracker", args, config)
-        svc = SyntheticService(node, cal, args.bridge_s, args.seed)
+        svc = SyntheticService(node, cal, args.bridge_s, args.seed, args.detector, background)
         node.state = svc.state
         return node.run()
     try:
@@ -234,7 +272,7 @@ def main(argv=None) -> int:
         print(f"koi tracker: error: {exc}", file=sys.stderr)
         return 2
     node = Node("tracker", args, config)
-    svc = TrackerService(node, source, cal, args.bridge_s, args.loop)
+    svc = TrackerService(node, source, cal, args.bridge_s, args.loop, args.detector, background)
     node.state = svc.state
     node.call_soon(svc.start)
     return node.run()

@@ -3,9 +3,12 @@
 A physics fish (walls on) swims for `--seconds` under a simple steering rule (it heads for
 points on an ellipse round the tank's centre, with a seeded wobble, so the run has turns and
 passes near the walls); every 0.04 s the renderer (`koi.services.tracker.render`) draws the frame.
-Writes DIR/video.avi (MJPG, 25 fps), DIR/truth.jsonl (`frame`, `t`, `x`, `y`, `yaw`, `joints`:
+Writes DIR/video.avi (MPEG-4 part 2, XVID, by default: it decodes in about 40 % of MJPG's time; `--codec
+mjpg` for MJPG, 25 fps), DIR/truth.jsonl (`frame`, `t`, `x`, `y`, `yaw`, `joints`:
 the pose the tracker should report and the joint angles), DIR/calibration.json (the synthetic
-camera's) and DIR/frame0.png (the empty tank, for `koi tracker calibrate --image`).
+camera's: `--tilt`, `--k1` lens distortion) and DIR/frame0.png (the empty tank, for `koi tracker
+calibrate --image`); with `--aruco` also DIR/aruco.png and DIR/aruco.json (ArUco markers on the
+floor and their layout, for `koi tracker calibrate --aruco`).
 """
 
 from __future__ import annotations
@@ -20,9 +23,10 @@ import cv2
 import numpy as np
 
 from koi.services.helpfmt import HelpFormatter
-from koi.services.tracker.render import Look, Renderer, default_calibration
+from koi.services.tracker.render import ARUCO_LAYOUT, Look, Renderer, default_calibration
 
 FPS = 25.0
+CODECS = {"xvid": "XVID", "mjpg": "MJPG"}  # --codec -> the writer's fourcc
 
 
 def parser() -> argparse.ArgumentParser:
@@ -36,6 +40,13 @@ def parser() -> argparse.ArgumentParser:
     for f in ("lighting", "vignette", "ripples", "glare", "noise", "blur"):
         ap.add_argument(f"--{f}", type=float, default=getattr(Look(), f), help=f"Look.{f}")
     ap.add_argument("--glare-spots", type=int, default=Look().glare_spots)
+    ap.add_argument("--no-markers", action="store_true", help="a robot without the head and tail markers (marker-less mode)")
+    ap.add_argument("--aruco", action="store_true",
+                    help="also DIR/aruco.png, the empty tank with ArUco markers on the floor, and their layout DIR/aruco.json "
+                         "(koi tracker calibrate --aruco)")
+    ap.add_argument("--k1", type=float, default=0.0, help="the lens's radial distortion (focal length the image width; "
+                    "negative: barrel)")
+    ap.add_argument("--codec", choices=sorted(CODECS), default="xvid", help="the video's codec")
     return ap
 
 
@@ -63,15 +74,19 @@ def main(argv=None) -> int:
         ap.error("--size must be at least 64x64")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cal = default_calibration((w, h), a.tilt)
+    cal = default_calibration((w, h), a.tilt, a.k1)
     cal.save(out / "calibration.json")
     look = Look(lighting=a.lighting, vignette=a.vignette, ripples=a.ripples, glare_spots=a.glare_spots, glare=a.glare,
                 noise=a.noise, blur=a.blur)
-    ren = Renderer(cal, seed=a.seed, look=look)
+    ren = Renderer(cal, seed=a.seed, look=look, markers=not a.no_markers)
     cv2.imwrite(str(out / "frame0.png"), ren.render(0, 0, 0, fish=False))
-    writer = cv2.VideoWriter(str(out / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
+    if a.aruco:
+        cv2.imwrite(str(out / "aruco.png"), Renderer(cal, seed=a.seed, look=look, aruco=ARUCO_LAYOUT).render(0, 0, 0, fish=False))
+        (out / "aruco.json").write_text(json.dumps({k: ARUCO_LAYOUT[k] for k in ("dictionary", "markers")}, indent=1) + "\n")
+    fourcc = CODECS[a.codec]
+    writer = cv2.VideoWriter(str(out / "video.avi"), cv2.VideoWriter_fourcc(*fourcc), FPS, (w, h))
     if not writer.isOpened():
-        print("koi tracker render: error: OpenCV cannot write MJPG video here", file=sys.stderr)
+        print(f"koi tracker render: error: OpenCV cannot write {fourcc} video here (try --codec mjpg)", file=sys.stderr)
         return 2
     rng = np.random.default_rng(a.seed)
     fish = PhysicsFish(1, FishModel.default().with_effects(walls=Walls()))
@@ -99,7 +114,7 @@ def main(argv=None) -> int:
                 truth.write(json.dumps({"frame": k, "t": round(k / FPS, 6), "x": x, "y": y,
                                         "yaw": math.remainder(yaw, 2 * math.pi), "joints": joints}) + "\n")
     writer.release()
-    print(f"{n_frames} frames ({w}x{h}, {FPS:g} fps) in {out}/video.avi; truth in {out}/truth.jsonl")
+    print(f"{n_frames} frames ({w}x{h}, {FPS:g} fps, {fourcc}) in {out}/video.avi; truth in {out}/truth.jsonl")
     return 0
 
 

@@ -88,6 +88,12 @@ class Track:
         return (float(self.kx.statePost[0, 0] + dt * self.kx.statePost[1, 0]),
                 float(self.ky.statePost[0, 0] + dt * self.ky.statePost[1, 0]))
 
+    def velocity(self) -> tuple[float, float] | None:
+        """The track's velocity (m/s), None without a track."""
+        if not self.active:
+            return None
+        return (float(self.kx.statePost[1, 0]), float(self.ky.statePost[1, 0]))
+
     def heading(self) -> float | None:
         return None if not self.active else float(wrap_angle(float(self.kyaw.statePost[0, 0])))
 

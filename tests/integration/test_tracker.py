@@ -58,6 +58,53 @@ def test_calibrate_finds_the_tank_outline(video, tmp_path, koi):
     assert r.returncode == 2 and "four points" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_offline_markerless_track_of_a_robot_without_markers(tmp_path, koi):
+    """`--detector markerless` on videos of a robot without markers, against the empty tank's
+    image (--background) and against the background learned from a longer video itself (the
+    median of 15 frames over the video: the fish must not cover a pixel for half of it); poses
+    within a few mm of the truth; a missing background image is a clear error."""
+    from koi.services.tracker.synth import main
+
+    for name, size, seconds, bg in (("given", "960x540", "3", True), ("learned", "640x360", "12", False)):
+        out = tmp_path / name
+        assert main(["--out", str(out), "--seconds", seconds, "--size", size, "--seed", "6", "--no-markers"]) == 0
+        r = koi("tracker", "track", str(out / "video.avi"), "--calibration", str(out / "calibration.json"),
+                "--out", str(tmp_path / "poses.jsonl"), "--detector", "markerless", "--no-progress",
+                *(["--background", str(out / "frame0.png")] if bg else []))
+        assert r.returncode == 0, r.stderr
+        truth, poses = truth_and_poses(out, tmp_path / "poses.jsonl")
+        assert len(poses) == len(truth) and all(p["x"] is not None for p in poses)
+        err = [math.hypot(p["x"] - t["x"], p["y"] - t["y"]) for p, t in zip(poses, truth)]
+        yaw = [abs(math.remainder(p["yaw"] - t["yaw"], 2 * math.pi)) for p, t in zip(poses, truth)]
+        assert np.median(err) < 0.005 and np.degrees(max(yaw)) < 5, (name, err, np.degrees(yaw))
+    r = koi("tracker", "track", str(out / "video.avi"), "--calibration", str(out / "calibration.json"),
+            "--out", str(tmp_path / "p2.jsonl"), "--detector", "markerless", "--background", str(tmp_path / "none.png"))
+    assert r.returncode == 2 and "cannot read the background image" in r.stderr and "WARN" not in r.stderr
+
+
+def test_calibrate_with_aruco_markers_and_with_a_distorting_lens(tmp_path, koi):
+    from koi.services.tracker.synth import main
+
+    out = tmp_path / "cam"
+    assert main(["--out", str(out), "--seconds", "0.1", "--size", "1280x720", "--aruco", "--k1", "-0.15"]) == 0
+    r = koi("tracker", "calibrate", "--image", str(out / "frame0.png"), "--out", str(tmp_path / "cal.json"))
+    assert r.returncode == 0, r.stderr
+    assert "lens distortion estimated" in r.stdout
+    assert json.loads((tmp_path / "cal.json").read_text())["distortion"]["dist"][0] < -0.1
+    straight = tmp_path / "straight"
+    assert main(["--out", str(straight), "--seconds", "0.1", "--size", "1280x720", "--aruco"]) == 0
+    r = koi("tracker", "calibrate", "--image", str(straight / "aruco.png"), "--aruco", str(straight / "aruco.json"),
+            "--out", str(tmp_path / "ar.json"))
+    assert r.returncode == 0, r.stderr
+    assert "ArUco markers found: 8" in r.stdout and "predicted from the others" in r.stdout
+    found = np.array(json.loads((tmp_path / "ar.json").read_text())["corners_px"])
+    true = np.array(json.loads((straight / "calibration.json").read_text())["corners_px"])
+    assert np.max(np.hypot(*(found - true).T)) < 2.0  # px
+    r = koi("tracker", "calibrate", "--image", str(straight / "frame0.png"), "--aruco", str(straight / "aruco.json"),
+            "--out", str(tmp_path / "x.json"))
+    assert r.returncode == 2 and "found 0 of the layout's 8 ArUco markers" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_bad_calibration_and_missing_camera_fail_with_a_message(video, tmp_path, koi):
     (tmp_path / "bad.json").write_text('{"schema": 1}')
     r = koi("tracker", "--source", str(video / "video.avi"), "--calibration", str(tmp_path / "bad.json"))
