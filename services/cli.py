@@ -8,7 +8,8 @@ import sys
 
 COMMANDS = {
     "up": ("koi.services.up.main", "start the router and services and run episodes (koi up --sim)"),
-    "router": ("koi.services.router.service", "run a Zenoh router"),
+    "router": ("koi.services.router.service", "run a Zenoh router (--config deploy/router.json5: the lab's access control)"),
+    "secrets": ("koi.services.secrets.make", "make the lab's identities, passwords, radio key and TLS certificates"),
     "sim": ("koi.services.sim.service", "the simulated fish: reset + action in, pose out"),
     "guidance": ("koi.services.guidance.service", "path + pose in, observation out"),
     "policy": ("koi.services.policy.service", "observation in, action out (koi policy push PATH: send a policy)"),

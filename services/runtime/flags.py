@@ -22,6 +22,7 @@ import zenoh
 from koi.proto.keys import check_chunk
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+RETRY = {"period_init_ms": 250, "period_max_ms": 500, "period_increase_factor": 2}
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 log = logging.getLogger("koi")
@@ -90,6 +91,9 @@ def add_zenoh_flags(ap: argparse.ArgumentParser, fish: bool = True, mode: str = 
         k.add_argument("--fish", default="fish1", type=_chunk("fish"), help="fish name (default: fish1)")
     k.add_argument("--instance", type=_chunk("instance"), default=None,
                    help="instance name in the liveliness token (default: <host>-<pid>)")
+    k.add_argument("--identity", metavar="NAME", default=None,
+                   help="connect as this lab identity: its user and password from $KOI_SECRETS/credentials.json, its TLS "
+                        "certificate from $KOI_SECRETS/tls (koi secrets DIR writes them; default: no credentials)")
     add_logging_flags(k)
 
 
@@ -131,9 +135,17 @@ def zenoh_config(args) -> zenoh.Config:
             conf = file_conf = zenoh.Config.from_file(path)
         except Exception as exc:
             raise FlagError(f"{origin} {path}: {exc}") from None
+        if not _file_sets_multicast(path):
+            conf.insert_json5("scouting/multicast/enabled", "false")
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
+    if not path:
+        # a client that loses its router tries again every 0.25-0.5 s (zenoh's default: 1-4 s)
+        conf.insert_json5("connect/retry", json.dumps(RETRY))
+    identity = getattr(args, "identity", None)
+    if identity:
+        _insert_identity(conf, identity)
     mode = session_mode(args, file_conf)
     args.mode = mode
     try:
@@ -154,6 +166,37 @@ def zenoh_config(args) -> zenoh.Config:
         except Exception as exc:
             raise FlagError(f"--cfg {item!r}: {exc}") from None
     return conf
+
+
+def _file_sets_multicast(path: str) -> bool:
+    """Whether the config file itself says scouting/multicast/enabled (zenoh's default is on; Koi's is off)."""
+    import json5
+
+    try:
+        d = json5.loads(open(path).read())
+    except Exception:
+        return False
+    return isinstance(d, dict) and isinstance(d.get("scouting"), dict) and \
+        isinstance(d["scouting"].get("multicast"), dict) and "enabled" in d["scouting"]["multicast"]
+
+
+def _insert_identity(conf: zenoh.Config, name: str) -> None:
+    """The identity's user and password for the router's authentication, and its TLS files (used on
+    tls/ endpoints: the lab's CA to check the router, its own certificate for mutual TLS)."""
+    from koi.services.secrets.identities import IdentityError, load_identity
+
+    try:
+        ident = load_identity(name)
+    except IdentityError as exc:
+        raise FlagError(str(exc)) from None
+    conf.insert_json5("transport/auth/usrpwd/user", json.dumps(ident.user))
+    conf.insert_json5("transport/auth/usrpwd/password", json.dumps(ident.password))
+    if ident.ca.exists():
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ident.ca)))
+    if ident.certificate.exists() and ident.key.exists():
+        conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(ident.certificate)))
+        conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(ident.key)))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")  # a client sends its certificate only with this
 
 
 def open_session(args) -> zenoh.Session:
