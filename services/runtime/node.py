@@ -187,7 +187,10 @@ class Node:
         # the token goes last: whoever sees this service alive knows its subscriptions are declared
         token_key = self.keys.token(self.service, self.instance)
         self._declared.append(self.session.liveliness().declare_token(token_key))
-        self.log.info("up as %s (zenoh %s, id %s)", token_key, self.args.mode, self.session.info.zid())
+        via = ", ".join(getattr(self.args, "connect", None) or [])
+        who = getattr(self.args, "identity", None)
+        self.log.info("up as %s (zenoh %s%s%s, id %s)", token_key, self.args.mode, f" to {via}" if via else "",
+                      f" as identity {who}" if who else "", self.session.info.zid())
         if self.args.mode == "client":
             self._router_up = True
             self.every(ROUTER_WATCH_S, self._watch_router)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import signal
 import sys
@@ -71,6 +72,10 @@ def parser() -> argparse.ArgumentParser:
                     help="seconds without progress before giving up (default 15)")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     ap.add_argument("--record", action="store_true", help="record the session to DIR/session.mcap (koi record)")
+    ap.add_argument("--secure", action="store_true",
+                    help="the lab's security: throwaway secrets in DIR/secrets (koi secrets), the router with the lab's "
+                         "access control (deploy/router.json5), every process with its --identity, the policy over mutual "
+                         "TLS")
     add_zenoh_flags(ap, fish=False)
     for action in ap._actions:  # what the shared flags mean for koi up
         if action.dest == "connect":
@@ -182,6 +187,23 @@ def main(argv=None) -> int:
         print(f"koi up: error: --out {out}: cannot create it ({exc.strerror})", file=sys.stderr)
         return 2
     external = bool(args.connect)
+    if args.secure and external:
+        ap.error("--secure starts its own router with the lab's access control: it cannot use --connect")
+    secure = None
+    if args.secure:
+        from koi.services.router.acl import render
+        from koi.services.secrets.make import make
+
+        secure = out / "secrets"
+        try:
+            make(secure, force=True)
+        except OSError as exc:
+            print(f"koi up: error: cannot write the secrets in {secure}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+        (secure / "router.json5").write_text(render())
+        os.environ["KOI_SECRETS"] = str(secure.resolve())  # the children read their identities from here
+    else:
+        os.environ.pop("KOI_SECRETS", None)  # an open lab: the router must not ask for passwords
     if external:
         endpoints = list(args.connect)
     else:
@@ -196,39 +218,54 @@ def main(argv=None) -> int:
     for item in args.cfg:
         passed += ["--cfg", item]
     common = [x for e in endpoints for x in ("--connect", e)] + ["--mode", args.mode or "client"] + passed
+    tls_port = procs.free_port() if secure else None
+
+    def flags(identity: str, tls: bool = False) -> list[str]:
+        """The shared flags of one child: as `identity` under --secure (over the TLS listener if `tls`)."""
+        if not secure:
+            return common
+        connect = ["--connect", f"tls/127.0.0.1:{tls_port}"] if tls else common[:2 * len(endpoints)]
+        return connect + common[2 * len(endpoints):] + ["--identity", identity]
+
     extra = ["--model", args.model] if args.model else []
     children = []
     t_start = time.time()
     try:
         if not external:
             listen = [x for e in [endpoint, *(args.listen or [])] for x in ("--listen", e)]
+            if secure:
+                listen += ["--listen", f"tls/127.0.0.1:{tls_port}", "--config", str(secure / "router.json5")]
             router = procs.start("router", "koi.services.router", listen + ["--instance", args.instance or "up"] + passed,
                                  out / "logs")
             children.append(router)
             procs.wait_port(router, port, 10.0)
+            if secure:
+                procs.wait_port(router, tls_port, 10.0)
         tracker = args.camera == "tracker"
         sim_flags = ([] if args.realtime or tracker else ["--lockstep"]) + ["--engine", args.engine]
         sim_flags += (["--fish-model", args.fish_model] if args.fish_model else [])
         sim_flags += ["--truth"] if tracker else (["--camera-off"] if args.camera_off else [])
-        children.append(procs.start("sim", "koi.services.sim", common + sim_flags + extra, out / "logs"))
+        children.append(procs.start("sim", "koi.services.sim", flags("sim") + sim_flags + extra, out / "logs"))
         if tracker:
             children.append(procs.start("tracker", "koi.services.tracker",
-                                        common + ["--source", f"synthetic:{args.camera_size}"], out / "logs"))
-        children.append(procs.start("guidance", "koi.services.guidance", common + (["--step-clock"] if tracker else []),
-                                    out / "logs"))
+                                        flags("tracker") + ["--source", f"synthetic:{args.camera_size}"], out / "logs"))
+        children.append(procs.start("guidance", "koi.services.guidance",
+                                    flags("guidance") + (["--step-clock"] if tracker else []), out / "logs"))
         if args.policy == "los":
             policy_flags = ["--policy", "los"]
         else:
             policy_flags = ["--onnx" if args.policy.endswith(".onnx") else "--checkpoint", args.policy]
-        children.append(procs.start("policy", "koi.services.policy", common + policy_flags + extra, out / "logs"))
-        ns = argparse.Namespace(config=args.config, mode="client", connect=endpoints, listen=None, cfg=args.cfg)
+        children.append(procs.start("policy", "koi.services.policy", flags("policy", tls=True) + policy_flags + extra,
+                                    out / "logs"))
+        ns = argparse.Namespace(config=args.config, mode="client", connect=endpoints, listen=None, cfg=args.cfg,
+                                identity="task" if secure else None)
         session = open_session(ns)
         keys = Keys("koi")
         watch = AliveWatch(session, keys.all_tokens)
         try:
             wait_alive(watch, children, 20.0, SERVICES + (("tracker",) if tracker else ()))
             if args.record:
-                recorder = procs.start("record", "koi.services.record", common + ["--out", str(out / "session.mcap")],
+                recorder = procs.start("record", "koi.services.record", flags("record") + ["--out", str(out / "session.mcap")],
                                        out / "logs")
                 children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
                 wait_alive(watch, children, 20.0, ("record",))

@@ -141,3 +141,26 @@ def test_identity_and_router_config_errors_are_clear(tmp_path, koi, monkeypatch)
     monkeypatch.delenv("KOI_SECRETS")
     r = koi("router", "--config", str(ROOT / "deploy" / "router.json5"))
     assert r.returncode == 2 and "KOI_SECRETS" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_koi_up_secure_runs_the_lab_with_identities_and_gets_the_open_labs_results(tmp_path, koi):
+    """`koi up --secure`: throwaway secrets, the lab's router config, every process with its
+    identity (the policy over mutual TLS), recorded; the same metrics as the open lab, and the
+    recording holds the policy's actions (so they passed the access control)."""
+    import stat
+
+    open_run = koi("up", "--sim", "--episodes", "2", "--seed", "4", "--out", str(tmp_path / "open"), "--no-plots")
+    assert open_run.returncode == 0, open_run.stderr
+    secure = koi("up", "--sim", "--secure", "--record", "--episodes", "2", "--seed", "4", "--out", str(tmp_path / "sec"),
+                 "--no-plots")
+    assert secure.returncode == 0, secure.stderr + secure.stdout
+    metrics = [json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("open", "sec")]
+    assert metrics[0] == metrics[1]
+    secrets = tmp_path / "sec" / "secrets"
+    assert stat.S_IMODE((secrets / "credentials.json").stat().st_mode) == 0o600
+    log = (tmp_path / "sec" / "logs" / "policy.log").read_text()
+    assert "to tls/127.0.0.1:" in log and "as identity policy" in log
+    assert "as identity sim" in (tmp_path / "sec" / "logs" / "sim.log").read_text()
+    r = koi("info", str(tmp_path / "sec" / "session.mcap"), "--json")
+    counts = json.loads(r.stdout)["messages"]
+    assert counts.get("koi/fish1/action", 0) >= 40 and counts.get("koi/fish1/obs", 0) >= 40
