@@ -1,8 +1,27 @@
-# The simulated lab: a Zenoh router and the sim, guidance and policy services, one container each.
-#   docker compose -f deploy/compose.yaml up
-# Other machines (training workers, a tracker, a replay) join by connecting to tcp/<server>:7447.
-# Set a task by publishing koi/fish1/path and koi/fish1/reset (proto/README.md), or run
-#   koi up --sim on a workstation for the self-contained loop.
+# The lab: one image (deploy/Dockerfile), the service chosen by its command; configuration by
+# environment and mounted files. Every container runs as its lab identity (--identity, its own
+# credentials entry only, from `koi secrets deploy/secrets`); the router enforces the lab's access
+# control (deploy/router.json5: only the policy may put actions, over mutual TLS).
+#
+#   koi secrets deploy/secrets                                  # once
+#   docker compose -f deploy/compose.yaml --profile lab up      # camera, tracker, radio: the real tank
+#   docker compose -f deploy/compose.yaml --profile sim up      # the simulated fish instead
+#   docker compose -f deploy/compose.yaml --profile box up      # the lab in a box: camera and radio emulated
+#   docker compose -f deploy/compose.yaml --profile train up    # + a worker that trains and publishes a policy
+#   docker compose -f deploy/compose.yaml --profile replay up   # + a recording replayed under replay/
+#
+# Always: router, guidance (step clock: the poses come from a camera or a real-time sim), policy,
+# record (./recordings). A task (path + reset) comes from `koi up --compose PROFILE`, which also
+# runs any profile's services as local processes without Docker (`koi.services.up.compose`),
+# or from any client with the task identity. Other machines join at tcp/<server>:7447 (7448 TLS).
+# Expected `docker-compose --profile P config --services` (tests/deploy/test_compose.py):
+#   (none)  router guidance policy record
+#   lab     + tracker radio
+#   sim     + sim
+#   box     + sim-truth tracker-synthetic emulator radio-box
+#   train   + trainer
+#   replay  + replay
+
 x-koi: &koi
   build:
     context: ..
@@ -10,24 +29,133 @@ x-koi: &koi
   image: koi:latest
   restart: unless-stopped
   depends_on: [router]
+  environment:
+    KOI_SECRETS: /run/koi/secrets
+    KOI_LOG: ${KOI_LOG:-info}
 
 services:
   router:
     <<: *koi
     depends_on: []
-    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
-    ports: ["7447:7447"]
-  sim:
-    <<: *koi
-    command: ["sim", "--connect", "tcp/router:7447"]
+    command: ["router", "--config", "/etc/koi/router.json5",
+              "--listen", "tcp/0.0.0.0:${KOI_ROUTER_PORT:-7447}", "--listen", "tls/0.0.0.0:${KOI_ROUTER_TLS_PORT:-7448}"]
+    ports: ["${KOI_ROUTER_PORT:-7447}:${KOI_ROUTER_PORT:-7447}", "${KOI_ROUTER_TLS_PORT:-7448}:${KOI_ROUTER_TLS_PORT:-7448}"]
+    volumes:
+      - ./router.json5:/etc/koi/router.json5:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/usrpwd.txt:/run/koi/secrets/usrpwd.txt:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/ca.pem:/run/koi/secrets/tls/ca.pem:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/router.pem:/run/koi/secrets/tls/router.pem:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/router.key:/run/koi/secrets/tls/router.key:ro
+
   guidance:
     <<: *koi
-    command: ["guidance", "--connect", "tcp/router:7447"]
+    command: ["guidance", "--step-clock", "--identity", "guidance", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    volumes:
+      - ${KOI_SECRETS_DIR:-./secrets}/only/guidance.json:/run/koi/secrets/credentials.json:ro
+
   policy:
     <<: *koi
-    command: ["policy", "--policy", "los", "--connect", "tcp/router:7447"]
+    command: ["policy", "--policy", "${KOI_POLICY:-los}", "--identity", "policy",
+              "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
+    volumes:
+      - ${KOI_SECRETS_DIR:-./secrets}/only/policy.json:/run/koi/secrets/credentials.json:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/ca.pem:/run/koi/secrets/tls/ca.pem:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/policy.pem:/run/koi/secrets/tls/policy.pem:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/policy.key:/run/koi/secrets/tls/policy.key:ro
+
   record:
     <<: *koi
-    command: ["record", "--connect", "tcp/router:7447", "--out", "/recordings/session.mcap", "--rotate-minutes", "60"]
-    volumes: ["./recordings:/recordings"]
+    command: ["record", "--identity", "record", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}",
+              "--out", "/recordings/session.mcap", "--rotate-minutes", "60"]
     stop_signal: SIGINT
+    volumes:
+      - ${KOI_RECORDINGS:-./recordings}:/recordings
+      - ${KOI_SECRETS_DIR:-./secrets}/only/record.json:/run/koi/secrets/credentials.json:ro
+
+  # --- lab: the real tank -------------------------------------------------------------------------
+  tracker:
+    <<: *koi
+    profiles: [lab]
+    command: ["tracker", "--source", "/dev/video0", "--calibration", "/etc/koi/calibration.json",
+              "--identity", "tracker", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    devices: ["${KOI_CAMERA:-/dev/video0}:/dev/video0"]
+    volumes:
+      - ${KOI_CALIBRATION:-./calibration.json}:/etc/koi/calibration.json:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/only/tracker.json:/run/koi/secrets/credentials.json:ro
+
+  radio:
+    <<: *koi
+    profiles: [lab]
+    command: ["radio", "--port", "/dev/ttyUSB0", "--key", "/run/koi/secrets/radio.key", "--identity", "radio",
+              "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
+    devices: ["${KOI_SERIAL:-/dev/ttyUSB0}:/dev/ttyUSB0"]
+    volumes: &radio-secrets
+      - ${KOI_SECRETS_DIR:-./secrets}/only/radio.json:/run/koi/secrets/credentials.json:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/radio.key:/run/koi/secrets/radio.key:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/ca.pem:/run/koi/secrets/tls/ca.pem:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/radio.pem:/run/koi/secrets/tls/radio.pem:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/tls/radio.key:/run/koi/secrets/tls/radio.key:ro
+
+  # --- sim: the simulated fish instead of tracker and radio -------------------------------------
+  sim:
+    <<: *koi
+    profiles: [sim]
+    command: ["sim", "--engine", "${KOI_ENGINE:-surrogate}", "--identity", "sim",
+              "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    volumes:
+      - ${KOI_SECRETS_DIR:-./secrets}/only/sim.json:/run/koi/secrets/credentials.json:ro
+
+  # --- box: the lab in a box (physics fish -> truth -> synthetic camera + tracker -> ... -> radio ->
+  # the firmware emulator over a TCP link -> applied commands -> physics fish) ---------------------
+  sim-truth:
+    <<: *koi
+    profiles: [box]
+    command: ["sim", "--engine", "physics", "--truth", "--radio", "--identity", "sim",
+              "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    volumes:
+      - ${KOI_SECRETS_DIR:-./secrets}/only/sim.json:/run/koi/secrets/credentials.json:ro
+
+  tracker-synthetic:
+    <<: *koi
+    profiles: [box]
+    command: ["tracker", "--source", "synthetic:${KOI_CAMERA_SIZE:-1280x720}", "--identity", "tracker",
+              "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    volumes:
+      - ${KOI_SECRETS_DIR:-./secrets}/only/tracker.json:/run/koi/secrets/credentials.json:ro
+
+  emulator:
+    <<: *koi
+    profiles: [box]
+    command: ["radio", "emulate", "--port", "listen://0.0.0.0:${KOI_EMULATOR_PORT:-7450}",
+              "--key", "/run/koi/secrets/radio.key", "--identity", "radio",
+              "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
+    volumes: *radio-secrets
+
+  radio-box:
+    <<: *koi
+    profiles: [box]
+    depends_on: [router, emulator]
+    command: ["radio", "--port", "socket://emulator:${KOI_EMULATOR_PORT:-7450}", "--key", "/run/koi/secrets/radio.key",
+              "--identity", "radio", "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
+    volumes: *radio-secrets
+
+  # --- train: a worker that trains and publishes its policy ------------------------------------
+  trainer:
+    <<: *koi
+    profiles: [train]
+    restart: "no"
+    command: ["train", "--algo", "${KOI_ALGO:-a2c}", "--out", "/runs/train", "--publish", "--no-progress",
+              "--identity", "trainer", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    volumes:
+      - ${KOI_RUNS:-./runs}:/runs
+      - ${KOI_SECRETS_DIR:-./secrets}/only/trainer.json:/run/koi/secrets/credentials.json:ro
+
+  # --- replay: a recording back onto the bus, under replay/ --------------------------------------
+  replay:
+    <<: *koi
+    profiles: [replay]
+    command: ["replay", "/recordings/${KOI_REPLAY:-session.mcap}", "--prefix", "replay", "--loop",
+              "--identity", "replay", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    volumes:
+      - ${KOI_RECORDINGS:-./recordings}:/recordings:ro
+      - ${KOI_SECRETS_DIR:-./secrets}/only/replay.json:/run/koi/secrets/credentials.json:ro

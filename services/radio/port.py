@@ -1,5 +1,7 @@
 """A serial port behind a URL (pyserial: `/dev/ttyUSB0`, a pty or a symlink to one, `loop://`,
-`socket://host:port`, `rfc2217://...`) that survives the device going away: a reader thread
+`socket://host:port`, `rfc2217://...`; and Koi's `listen://host:port`, the far end of a
+`socket://` link: it listens for one TCP connection at a time, which is how the firmware emulator
+sits in its own container, since a pty cannot cross containers) that survives the device going away: a reader thread
 reads what comes, splits it into frames' chunks (`frames.Deframer`) and hands them on; when the
 port fails it is closed and reopened with backoff (0.1 s doubling to 2 s), and the owner is told
 once when it is lost and once when it is back."""
@@ -37,6 +39,8 @@ class Port:
         self._thread.start()
 
     def _open(self):
+        if self.url.startswith("listen://"):
+            return ListenLink(self.url)
         try:
             return serial.serial_for_url(self.url, baudrate=self.baud, timeout=0.05, write_timeout=1.0)
         except (serial.SerialException, OSError, ValueError) as exc:
@@ -105,6 +109,92 @@ class Port:
                 self.ser.close()
             except Exception:
                 pass
+
+
+class ListenLink:
+    """`listen://host:port`: a TCP server that takes one connection at a time and reads and
+    writes it like a serial port (pyserial's read / in_waiting / write / flush / close). With no
+    one connected, reads return nothing after the timeout and writes are dropped (a radio with no
+    receiver); a peer that hangs up is dropped and the next one accepted."""
+
+    def __init__(self, url: str, timeout: float = 0.05):
+        import socket
+
+        host, sep, port = url[len("listen://"):].rpartition(":")
+        if not sep or not port.isdigit():
+            raise PortError(f"cannot open {url}: expected listen://HOST:PORT")
+        self.timeout = timeout
+        try:
+            self.server = socket.create_server((host or "0.0.0.0", int(port)), reuse_port=False)
+        except OSError as exc:
+            raise PortError(f"cannot open {url}: {exc.strerror or exc}") from None
+        self.server.settimeout(timeout)
+        self.peer = None
+
+    def _accept(self) -> bool:
+        import socket
+
+        if self.peer is not None:
+            return True
+        try:
+            self.peer, _ = self.server.accept()
+        except (socket.timeout, BlockingIOError):
+            return False
+        self.peer.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.peer.settimeout(self.timeout)
+        return True
+
+    def _drop(self) -> None:
+        try:
+            self.peer.close()
+        except Exception:
+            pass
+        self.peer = None
+
+    def read(self, n: int = 1) -> bytes:
+        import socket
+
+        if not self._accept():
+            return b""
+        try:
+            data = self.peer.recv(n)
+        except socket.timeout:
+            return b""
+        except OSError:
+            data = b""
+        if not data:
+            self._drop()  # the gateway hung up: wait for the next
+        return data
+
+    @property
+    def in_waiting(self) -> int:
+        import fcntl
+        import struct
+        import termios
+
+        if self.peer is None:
+            return 0
+        try:
+            return struct.unpack("i", fcntl.ioctl(self.peer.fileno(), termios.FIONREAD, b"\0\0\0\0"))[0]
+        except OSError:
+            return 0
+
+    def write(self, data: bytes) -> int:
+        if self.peer is None:
+            return 0
+        try:
+            self.peer.sendall(data)
+        except OSError:
+            self._drop()
+        return len(data)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self.peer is not None:
+            self._drop()
+        self.server.close()
 
 
 def serve(port: Port, node, on_chunk: Callable[[bytes | None, float], None]) -> None:

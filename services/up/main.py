@@ -40,6 +40,8 @@ from koi.services.up.procs import UpError
 from koi.services.helpfmt import HelpFormatter
 
 SERVICES = ("sim", "guidance", "policy")
+ALIVE_SERVICES = ("sim", "guidance", "policy", "record", "tracker", "radio", "emulator")
+"""Services a run waits to see alive before its first episode (the router is waited for on its port)."""
 
 
 def parser() -> argparse.ArgumentParser:
@@ -72,6 +74,12 @@ def parser() -> argparse.ArgumentParser:
                     help="seconds without progress before giving up (default 15)")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     ap.add_argument("--record", action="store_true", help="record the session to DIR/session.mcap (koi record)")
+    ap.add_argument("--compose", metavar="PROFILE", nargs="?", const="sim",
+                    help="start the services of this deploy/compose.yaml profile (default sim) as local processes, as "
+                         "docker compose would (koi.services.up.compose: the file is the one declaration of the lab's "
+                         "processes), with throwaway secrets, and run the episodes through them as the task setter")
+    ap.add_argument("--compose-file", metavar="FILE", default="deploy/compose.yaml",
+                    help="with --compose: the compose file (default deploy/compose.yaml)")
     ap.add_argument("--secure", action="store_true",
                     help="the lab's security: throwaway secrets in DIR/secrets (koi secrets), the router with the lab's "
                          "access control (deploy/router.json5), every process with its --identity, the policy over mutual "
@@ -150,6 +158,123 @@ def wait_alive(watch: AliveWatch, children, timeout: float, services=SERVICES) -
         raise UpError(f"services not alive within {timeout:.0f} s: {', '.join(sorted(missing))}")
 
 
+def drive(args, ns, children, out: Path, episodes_plan, services, record_flags=None):
+    """Run the episodes through the started services as the task setter (a session with `ns`'s
+    flags): wait for `services` to be alive, start the recorder (--record, with `record_flags`),
+    send each path and reset, collect each episode. Returns (records, the services' infos, loop
+    seconds, steps)."""
+    record_flags = record_flags or []
+    session = open_session(ns)
+    keys = Keys("koi")
+    watch = AliveWatch(session, keys.all_tokens)
+    try:
+        wait_alive(watch, children, 20.0, services)
+        if args.record:
+            recorder = procs.start("record", "koi.services.record", record_flags + ["--out", str(out / "session.mcap")],
+                                   out / "logs")
+            children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
+            wait_alive(watch, children, 20.0, ("record",))
+        driver = Driver(session, keys, "fish1")
+
+        def check():
+            for c in children:
+                if not c.alive():
+                    raise UpError(f"{c.name} died with status {c.proc.returncode}:\n{c.log_tail()}")
+
+        records = []
+        t_loop = time.perf_counter()
+        n_steps = 0
+        for i, (P, start) in enumerate(episodes_plan):
+            driver.send_path(f"ep{i}", P)
+            log = driver.run_episode(i, start, args.timeout, check)
+            rec = episode_record(P, start, steps_of(log), log.done.reason)
+            records.append(rec)
+            n_steps += len(rec["steps"]) - 1
+            print(f"episode {i}: degree {rec['curve']['degree']}, {len(rec['steps']) - 1} steps, "
+                  f"e_bar {rec['e_bar']:.3f} m, {rec['reason']}", flush=True)
+        loop_s = time.perf_counter() - t_loop
+        infos = service_infos(session, keys)
+        driver.close()
+    finally:
+        watch.close()
+        session.close()
+    return records, infos, loop_s, n_steps
+
+
+def write_outputs(args, out: Path, records, infos, loop_s, n_steps, endpoint, external, t_start) -> None:
+    """metrics.json, run.json, the plots, table.txt; prints the table."""
+    metrics_doc = {"episodes": records, "summary": summary(records)}
+    (out / "metrics.json").write_text(json.dumps(metrics_doc, indent=1))
+    run_doc = {
+        "koi_version": koi.services.__version__, "git_revision": git_revision(), "seed": args.seed,
+        "args": vars(args), "router": endpoint, "router_started": not external, "services": infos, "python": platform.python_version(),
+        "host": platform.node(), "started": t_start, "wall_s": time.time() - t_start,
+        "loop_s": loop_s, "steps": n_steps, "steps_per_s": n_steps / loop_s if loop_s > 0 else None,
+    }
+    (out / "run.json").write_text(json.dumps(run_doc, indent=1, default=str))
+    if not args.no_plots:
+        for i, rec in enumerate(records):
+            plot_episode(rec, out / f"episode_{i:03d}.png")
+    text = table(records)
+    (out / "table.txt").write_text(text + "\n")
+    print()
+    print(text)
+    print(f"\n{n_steps} steps in {loop_s:.2f} s over Zenoh; outputs in {out}/")
+
+
+def run_compose(args, out: Path, episodes_plan) -> int:
+    """`koi up --compose PROFILE`: the profile's services from the compose file as local processes
+    (throwaway secrets in DIR/secrets, free ports, recordings in DIR/recordings), then the episodes
+    through them as the task setter, and the usual outputs."""
+    from koi.services.secrets.make import make
+    from koi.services.up.compose import ComposeError, load, local_services, profile_services, profiles
+
+    path = Path(args.compose_file)
+    secrets = out / "secrets"
+    env = {"KOI_SECRETS_DIR": str(secrets.resolve()), "KOI_ROUTER_PORT": str(procs.free_port()),
+           "KOI_ROUTER_TLS_PORT": str(procs.free_port()), "KOI_EMULATOR_PORT": str(procs.free_port()),
+           "KOI_RECORDINGS": str((out / "recordings").resolve()), "KOI_RUNS": str((out / "runs").resolve()),
+           "KOI_LOG": args.log_level.lower()}
+    try:
+        doc = load(path, dict(os.environ, **env))
+        if args.compose not in profiles(doc):
+            raise ComposeError(f"{path}: no profile {args.compose!r} (it has: {', '.join(profiles(doc))})")
+        make(secrets, force=True)
+        for d in ("recordings", "runs"):
+            (out / d).mkdir(exist_ok=True)
+        services = local_services(doc, profile_services(doc, args.compose), path.resolve().parent, out / "compose")
+    except (ComposeError, OSError) as exc:
+        print(f"koi up: error: {exc}", file=sys.stderr)
+        return 2
+    port = int(env["KOI_ROUTER_PORT"])
+    endpoint = f"tcp/127.0.0.1:{port}"
+    children = []
+    t_start = time.time()
+    os.environ["KOI_SECRETS"] = str(secrets.resolve())  # the task setter's own identity
+    try:
+        for svc in services:
+            child = procs.start(svc.name, "koi.services.cli", svc.argv, out / "logs", svc.env)
+            children.append(child)
+            if svc.service == "router":
+                procs.wait_port(child, port, 10.0)
+                procs.wait_port(child, int(env["KOI_ROUTER_TLS_PORT"]), 10.0)
+        alive = tuple(s.service for s in services if s.service in ALIVE_SERVICES)
+        ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[], identity="task")
+        # the profile records already (its record service, into DIR/recordings): no second recorder
+        records, infos, loop_s, n_steps = drive(argparse.Namespace(**{**vars(args), "record": False}), ns, children, out,
+                                                episodes_plan, alive)
+    except UpError as exc:
+        print(f"koi up: error: {exc}", file=sys.stderr)
+        return 1
+    except FlagError:
+        return 2
+    finally:
+        procs.stop_all(children)
+    print(f"compose profile {args.compose}: " + ", ".join(f"{s.name} (koi {' '.join(s.argv[:1])})" for s in services))
+    write_outputs(args, out, records, infos, loop_s, n_steps, endpoint, False, t_start)
+    return 0
+
+
 def _interrupt(signum, _frame):
     """SIGTERM and SIGHUP stop koi up as Ctrl-C does: its children are stopped on the way out."""
     raise KeyboardInterrupt(signal.Signals(signum).name)
@@ -160,8 +285,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
-    if not args.sim:
-        ap.error("only --sim is available: the tank services (tracker, radio) are not part of this build")
+    if not args.sim and not args.compose:
+        ap.error("give --sim (everything in simulation) or --compose PROFILE (a deploy/compose.yaml profile's services)")
     try:
         fish_model_for(args.engine, args.fish_model)  # fail here, not in the sim's log
     except FishModelError as exc:
@@ -187,6 +312,10 @@ def main(argv=None) -> int:
         print(f"koi up: error: --out {out}: cannot create it ({exc.strerror})", file=sys.stderr)
         return 2
     external = bool(args.connect)
+    if args.compose and (external or args.secure):
+        ap.error("--compose starts the compose file's own router (with the lab's access control): no --connect or --secure")
+    if args.compose:
+        return run_compose(args, out, episodes_plan)
     if args.secure and external:
         ap.error("--secure starts its own router with the lab's access control: it cannot use --connect")
     secure = None
@@ -259,40 +388,8 @@ def main(argv=None) -> int:
                                     out / "logs"))
         ns = argparse.Namespace(config=args.config, mode="client", connect=endpoints, listen=None, cfg=args.cfg,
                                 identity="task" if secure else None)
-        session = open_session(ns)
-        keys = Keys("koi")
-        watch = AliveWatch(session, keys.all_tokens)
-        try:
-            wait_alive(watch, children, 20.0, SERVICES + (("tracker",) if tracker else ()))
-            if args.record:
-                recorder = procs.start("record", "koi.services.record", flags("record") + ["--out", str(out / "session.mcap")],
-                                       out / "logs")
-                children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
-                wait_alive(watch, children, 20.0, ("record",))
-            driver = Driver(session, keys, "fish1")
-
-            def check():
-                for c in children:
-                    if not c.alive():
-                        raise UpError(f"{c.name} died with status {c.proc.returncode}:\n{c.log_tail()}")
-
-            records = []
-            t_loop = time.perf_counter()
-            n_steps = 0
-            for i, (P, start) in enumerate(episodes_plan):
-                driver.send_path(f"ep{i}", P)
-                log = driver.run_episode(i, start, args.timeout, check)
-                rec = episode_record(P, start, steps_of(log), log.done.reason)
-                records.append(rec)
-                n_steps += len(rec["steps"]) - 1
-                print(f"episode {i}: degree {rec['curve']['degree']}, {len(rec['steps']) - 1} steps, "
-                      f"e_bar {rec['e_bar']:.3f} m, {rec['reason']}", flush=True)
-            loop_s = time.perf_counter() - t_loop
-            infos = service_infos(session, keys)
-            driver.close()
-        finally:
-            watch.close()
-            session.close()
+        records, infos, loop_s, n_steps = drive(args, ns, children, out, episodes_plan,
+                                                SERVICES + (("tracker",) if tracker else ()), flags("record"))
     except UpError as exc:
         print(f"koi up: error: {exc}", file=sys.stderr)
         return 1
@@ -301,23 +398,7 @@ def main(argv=None) -> int:
     finally:
         procs.stop_all(children)
 
-    metrics_doc = {"episodes": records, "summary": summary(records)}
-    (out / "metrics.json").write_text(json.dumps(metrics_doc, indent=1))
-    run_doc = {
-        "koi_version": koi.services.__version__, "git_revision": git_revision(), "seed": args.seed,
-        "args": vars(args), "router": endpoint, "router_started": not external, "services": infos, "python": platform.python_version(),
-        "host": platform.node(), "started": t_start, "wall_s": time.time() - t_start,
-        "loop_s": loop_s, "steps": n_steps, "steps_per_s": n_steps / loop_s if loop_s > 0 else None,
-    }
-    (out / "run.json").write_text(json.dumps(run_doc, indent=1, default=str))
-    if not args.no_plots:
-        for i, rec in enumerate(records):
-            plot_episode(rec, out / f"episode_{i:03d}.png")
-    text = table(records)
-    (out / "table.txt").write_text(text + "\n")
-    print()
-    print(text)
-    print(f"\n{n_steps} steps in {loop_s:.2f} s over Zenoh; outputs in {out}/")
+    write_outputs(args, out, records, infos, loop_s, n_steps, endpoint, external, t_start)
     if args.camera == "tracker" and not args.no_compare:
         return compare_with_truth(argv if argv is not None else sys.argv[1:], out, records)
     return 0

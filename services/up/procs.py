@@ -67,12 +67,12 @@ def die_with_parent():
     return arm
 
 
-def start(name: str, module: str, args: list[str], log_dir: Path) -> Child:
+def start(name: str, module: str, args: list[str], log_dir: Path, env: dict[str, str] | None = None) -> Child:
     """Start `python -m module args...` with stdout and stderr to log_dir/name.log; the child dies
-    with this process."""
+    with this process. `env`: variables set on top of this process's environment."""
     log_path = log_dir / f"{name}.log"
     log = open(log_path, "w")
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, **(env or {}), PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=die_with_parent())
     log.close()

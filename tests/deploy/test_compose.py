@@ -1,31 +1,106 @@
-"""deploy/compose.yaml is a valid compose file whose commands are valid koi commands."""
+"""deploy/compose.yaml: each profile's services as written down, valid for docker-compose, every
+command a valid koi command line; the image; a profile started as local processes runs an episode."""
 
-import re
+import json
 import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
+import yaml
 
-from koi.services.cli import COMMANDS
+from koi.services.up.compose import expand, load, local_services, profile_services, profiles
 
 COMPOSE = Path(__file__).resolve().parents[2] / "deploy" / "compose.yaml"
+DEPLOY = COMPOSE.parent
+ROOT = DEPLOY.parent
+
+ALWAYS = ["router", "guidance", "policy", "record"]
+EXPECTED = {
+    None: ALWAYS,
+    "lab": ALWAYS + ["tracker", "radio"],
+    "sim": ALWAYS + ["sim"],
+    "box": ALWAYS + ["sim-truth", "tracker-synthetic", "emulator", "radio-box"],
+    "train": ALWAYS + ["trainer"],
+    "replay": ALWAYS + ["replay"],
+}
+"""What `docker compose --profile P up` starts (also written in compose.yaml's header and the README)."""
 
 
-def test_commands_are_koi_commands():
-    commands = re.findall(r'command: \["(\w+)"', COMPOSE.read_text())
-    assert set(commands) == {"router", "sim", "guidance", "policy", "record"}
-    assert set(commands) <= set(COMMANDS)
+def test_each_profile_starts_the_services_written_down():
+    doc = load(COMPOSE, {})
+    assert profiles(doc) == ["lab", "sim", "box", "train", "replay"]
+    for profile, names in EXPECTED.items():
+        assert profile_services(doc, profile) == names, profile
+    header = COMPOSE.read_text()
+    for profile, names in EXPECTED.items():
+        extra = " ".join(n for n in names if n not in ALWAYS)
+        assert (f"#   {profile:<7} + {extra}" if profile else "#   (none)  " + " ".join(ALWAYS)) in header
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose is not installed")
-def test_compose_config_validates():
-    p = subprocess.run(["docker-compose", "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr
+def test_docker_compose_validates_every_profile_and_resolves_the_same_services():
+    """docker-compose's own reading (its interpolation, anchors and merges): each profile is valid
+    and, by the profile rule, starts the written-down services. (Debian's docker-compose 1.29 lists
+    every service under `config --services` whatever the profile, so the rule is applied here to
+    its resolved file; Compose v2's `--services` applies it itself.)"""
+    for profile, names in EXPECTED.items():
+        cmd = ["docker-compose", "-f", str(COMPOSE)] + (["--profile", profile] if profile else []) + ["config"]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        assert p.returncode == 0, (profile, p.stderr)
+        resolved = yaml.safe_load(p.stdout)
+        got = {n for n, s in resolved["services"].items() if not s.get("profiles") or profile in s["profiles"]}
+        assert got == set(names), profile
+        if profile is None:
+            assert resolved["services"]["router"]["command"][-1] == "tls/0.0.0.0:7448"  # ${VAR:-x} as compose expands it
 
 
-DEPLOY = COMPOSE.parent
-ROOT = DEPLOY.parent
+def test_every_command_is_a_valid_koi_command_line(tmp_path):
+    """Each service's command (after the image's `koi` entry point) parses with that koi command's
+    own parser, the container paths made local; every identity it names is a lab identity."""
+    import importlib
+
+    from koi.services.cli import COMMANDS
+    from koi.services.secrets.identities import IDENTITIES
+
+    doc = load(COMPOSE, {"KOI_SECRETS_DIR": str(tmp_path / "secrets")})
+    names = list(doc["services"])
+    for svc in local_services(doc, names, DEPLOY, tmp_path / "sandbox"):
+        argv = svc.argv
+        assert argv[0] in COMMANDS, svc.name
+        module = importlib.import_module(COMMANDS[argv[0]][0])
+        rest = argv[1:]
+        if argv[:2] == ["radio", "emulate"]:
+            module, rest = importlib.import_module("koi.services.radio.emulate"), argv[2:]
+        args = module.parser().parse_args(rest)
+        if svc.service == "router":  # the router reads $KOI_SECRETS for its dictionary and TLS files
+            assert "--config" in argv and getattr(args, "identity", None) is None
+        else:
+            assert getattr(args, "identity", None) in IDENTITIES, svc.name
+        assert svc.env["KOI_SECRETS"].startswith(str(tmp_path / "sandbox" / svc.name)), svc.name
+
+
+def test_variables_expand_as_compose_does():
+    env = {"A": "x", "EMPTY": ""}
+    assert expand("${A:-d} ${B:-d} ${EMPTY:-d} ${EMPTY-d} $A $$", env) == "x d d  x $"
+    with pytest.raises(ValueError, match=r"\$\{B\} is required"):
+        expand("${B:?set B}", env)
+
+
+def test_a_profile_started_as_local_processes_runs_an_episode(tmp_path, koi):
+    """`koi up --compose sim`: the compose file's router (its access control and identities, with
+    throwaway secrets), guidance, policy (mutual TLS), recorder and real-time sim as local
+    processes, this test's koi up the task setter; the episode reaches the end of its path and
+    the compose recorder wrote the session."""
+    r = koi("up", "--compose", "sim", "--episodes", "1", "--curve", "line", "--out", str(tmp_path / "o"), "--no-plots",
+            "--compose-file", str(COMPOSE), timeout=180)
+    assert r.returncode == 0, r.stderr + r.stdout
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["episodes"][0]["reason"] == "end_of_path" and m["episodes"][0]["e_bar"] < 0.06
+    assert "compose profile sim: router" in r.stdout
+    assert "as identity policy" in (tmp_path / "o" / "logs" / "policy.log").read_text()
+    info = koi("info", str(tmp_path / "o" / "recordings" / "session.mcap"), "--json")
+    assert json.loads(info.stdout)["messages"].get("koi/fish1/action", 0) >= 15
 
 
 def test_the_image_serves_learned_policies_with_the_cpu_torch():
