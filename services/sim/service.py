@@ -35,7 +35,7 @@ radio -> serial -> firmware -> physics fish -> camera runs with no hardware; the
 timer is off (the radio and the emulator decide), and its poses are the camera's, without `k`
 (guidance runs with `--step-clock`, as with a tracker).
 
-Truth (`--truth`, real time): the same frames and step boundaries go out on
+Truth (`--truth`, real time, also with `--radio`): the same frames and step boundaries go out on
 `<prefix>/<fish>/truth` instead, the truth with the joint angles (`joints`), source "sim", and
 nothing on `pose`: a synthetic camera (`koi tracker --source synthetic:`) renders them and its
 tracker publishes the poses (guidance runs with `--step-clock`).
@@ -288,8 +288,8 @@ def main(argv=None) -> int:
         print("koi sim: error: --radio needs --engine physics in real time (no --lockstep): the radio's commands "
               "come on the wall clock", file=sys.stderr)
         return 2
-    if args.truth and (args.lockstep or args.radio):
-        print("koi sim: error: --truth runs in real time (no --lockstep) and not with --radio", file=sys.stderr)
+    if args.truth and args.lockstep:
+        print("koi sim: error: --truth runs in real time (no --lockstep)", file=sys.stderr)
         return 2
     if args.truth:
         spec = None  # the synthetic camera sees the truth; its own noise is the renderer's

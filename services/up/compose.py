@@ -100,6 +100,12 @@ class LocalService:
     env: dict[str, str] = field(default_factory=dict)  # its own environment (on top of the caller's)
     sandbox: Path | None = None
 
+    def listens(self) -> list[int]:
+        """The loopback TCP ports it listens on (`--listen tcp|tls/127.0.0.1:P`, `listen://127.0.0.1:P`)."""
+        text = " ".join(self.argv)
+        return [int(p) for p in re.findall(r"(?:tcp/|tls/|listen://)127\.0\.0\.1:(\d+)", text)
+                if f"--connect tcp/127.0.0.1:{p}" not in text and f"--connect tls/127.0.0.1:{p}" not in text]
+
 
 def _mounts(svc: dict, base: Path) -> list[tuple[Path, str]]:
     out = []

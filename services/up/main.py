@@ -255,9 +255,8 @@ def run_compose(args, out: Path, episodes_plan) -> int:
         for svc in services:
             child = procs.start(svc.name, "koi.services.cli", svc.argv, out / "logs", svc.env)
             children.append(child)
-            if svc.service == "router":
-                procs.wait_port(child, port, 10.0)
-                procs.wait_port(child, int(env["KOI_ROUTER_TLS_PORT"]), 10.0)
+            for p in svc.listens():  # the next service may connect at once (compose would restart it)
+                procs.wait_port(child, p, 10.0)
         alive = tuple(s.service for s in services if s.service in ALIVE_SERVICES)
         ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[], identity="task")
         # the profile records already (its record service, into DIR/recordings): no second recorder
