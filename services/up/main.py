@@ -78,6 +78,11 @@ def parser() -> argparse.ArgumentParser:
                     help="start the services of this deploy/compose.yaml profile (default sim) as local processes, as "
                          "docker compose would (koi.services.up.compose: the file is the one declaration of the lab's "
                          "processes), with throwaway secrets, and run the episodes through them as the task setter")
+    ap.add_argument("--box", action="store_true",
+                    help="the lab in a box (the compose file's box profile as local processes: physics fish -> truth -> "
+                         "synthetic camera + tracker at --camera-size 1280x720 -> guidance -> policy -> radio -> firmware "
+                         "emulator over TCP -> physics fish, recorded, in real time), then the same episodes on "
+                         "koi up --sim --engine physics --realtime --camera-off: both Table 2s and the latency chain")
     ap.add_argument("--compose-file", metavar="FILE", default="deploy/compose.yaml",
                     help="with --compose: the compose file (default deploy/compose.yaml)")
     ap.add_argument("--secure", action="store_true",
@@ -232,6 +237,7 @@ def run_compose(args, out: Path, episodes_plan) -> int:
     path = Path(args.compose_file)
     secrets = out / "secrets"
     env = {"KOI_SECRETS_DIR": str(secrets.resolve()), "KOI_ROUTER_PORT": str(procs.free_port()),
+           "KOI_CAMERA_SIZE": args.camera_size if args.camera_size != "640x360" or not args.box else "1280x720",
            "KOI_ROUTER_TLS_PORT": str(procs.free_port()), "KOI_EMULATOR_PORT": str(procs.free_port()),
            "KOI_RECORDINGS": str((out / "recordings").resolve()), "KOI_RUNS": str((out / "runs").resolve()),
            "KOI_LOG": args.log_level.lower()}
@@ -271,6 +277,42 @@ def run_compose(args, out: Path, episodes_plan) -> int:
         procs.stop_all(children)
     print(f"compose profile {args.compose}: " + ", ".join(f"{s.name} (koi {' '.join(s.argv[:1])})" for s in services))
     write_outputs(args, out, records, infos, loop_s, n_steps, endpoint, False, t_start)
+    if args.box:
+        return box_report(args, out, records)
+    return 0
+
+
+def box_report(args, out: Path, records: list[dict]) -> int:
+    """After the box: the latency chain and the poses' sources from its recording, then the same
+    episodes on the direct loop (`koi up --sim --engine physics --realtime --camera-off`), both
+    Table 2s; box.json."""
+    import subprocess
+
+    from koi.services.up.box import chain, text
+
+    doc = chain(sorted((out / "recordings").glob("*.mcap")))
+    cmd = [sys.executable, "-m", "koi.services.cli", "up", "--sim", "--engine", "physics", "--realtime", "--camera-off",
+           "--episodes", str(args.episodes), "--curve", args.curve, "--seed", str(args.seed), "--no-plots",
+           "--timeout", str(args.timeout), "--out", str(out / "direct")]
+    if args.path:
+        cmd += ["--path", args.path]
+    print("\nthe same episodes on the direct loop: koi up " + " ".join(cmd[4:]), flush=True)
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        print(f"koi up: error: the direct run failed:\n{r.stderr.strip()}", file=sys.stderr)
+        return 1
+    ref = json.loads((out / "direct" / "metrics.json").read_text())["episodes"]
+    a, b = summary(records)["by_degree"], summary(ref)["by_degree"]
+    lines = ["Table 2, the lab in a box (camera, tracker, radio, firmware) beside the direct loop: e_bar / e_max / k_o"]
+    for deg in a:
+        x, y = a[deg], b.get(deg)
+        right = f"{y['e_bar']:.3f} / {y['e_max']:.3f} / {y['k_o']:.1f}" if y else "-"
+        lines.append(f"  degree {deg:>2}: box {x['e_bar']:.3f} / {x['e_max']:.3f} / {x['k_o']:.1f}   direct {right}")
+    report = "\n".join(lines) + "\n" + text(doc)
+    (out / "table.txt").write_text((out / "table.txt").read_text() + "\n" + report + "\n")
+    doc["table2"] = {"box": a, "direct": b}
+    (out / "box.json").write_text(json.dumps(doc, indent=1))
+    print(report)
     return 0
 
 
@@ -284,6 +326,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
+    if args.box:
+        if args.compose not in (None, "box"):
+            ap.error("--box is the compose file's box profile: no other --compose")
+        args.compose = "box"
     if not args.sim and not args.compose:
         ap.error("give --sim (everything in simulation) or --compose PROFILE (a deploy/compose.yaml profile's services)")
     try:

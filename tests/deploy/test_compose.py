@@ -114,3 +114,23 @@ def test_the_image_serves_learned_policies_with_the_cpu_torch():
     assert cpu < run.index('".[learn]"') and '"torch==2.13.0"' in run
     ignored = ROOT.joinpath(".dockerignore").read_text().split()
     assert ".venv/" in ignored and "runs/" in ignored and ".git/" in ignored
+
+
+def test_the_lab_in_a_box_runs_through_camera_tracker_radio_and_firmware(tmp_path, koi):
+    """`koi up --box`: the box profile's processes at 1280x720 in real time; the recording's poses
+    are all the tracker's, telemetry and applied commands come from the radio and the emulator;
+    Table 2 beside the direct loop and the latency chain are printed and in box.json."""
+    r = koi("up", "--box", "--episodes", "1", "--curve", "line", "--out", str(tmp_path / "o"), "--no-plots",
+            "--compose-file", str(COMPOSE), timeout=240)
+    assert r.returncode == 0, r.stderr + r.stdout
+    doc = json.loads((tmp_path / "o" / "box.json").read_text())
+    assert set(doc["pose_sources"]) == {"tracker"} and doc["tracker_poses"] >= 150
+    assert doc["telemetry"] >= 5 and doc["truth_frames"] - doc["tracker_poses"] <= 0.05 * doc["truth_frames"]
+    lat = doc["latency"]
+    assert lat["action_to_frame"]["n"] >= 15 and lat["capture_to_frame"]["p50_ms"] < 200
+    assert "box" in doc["table2"] and "direct" in doc["table2"]
+    assert "latency chain" in r.stdout and "direct" in r.stdout
+    info = json.loads(koi("info", str(tmp_path / "o" / "recordings" / "session.mcap"), "--json").stdout)
+    assert info["messages"].get("koi/fish1/applied", 0) >= 15 and "emulator" in " ".join(info["services"])
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["episodes"][0]["reason"] == "end_of_path"
