@@ -50,6 +50,7 @@ services:
   guidance:
     <<: *koi
     command: ["guidance", "--step-clock", "--identity", "guidance", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "guidance", "--identity", "guidance", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
     volumes:
       - ${KOI_SECRETS_DIR:-./secrets}/only/guidance.json:/run/koi/secrets/credentials.json:ro
 
@@ -57,6 +58,7 @@ services:
     <<: *koi
     command: ["policy", "--policy", "${KOI_POLICY:-los}", "--identity", "policy",
               "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "policy", "--identity", "policy", "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"], interval: 10s, timeout: 5s, retries: 3}
     volumes:
       - ${KOI_SECRETS_DIR:-./secrets}/only/policy.json:/run/koi/secrets/credentials.json:ro
       - ${KOI_SECRETS_DIR:-./secrets}/tls/ca.pem:/run/koi/secrets/tls/ca.pem:ro
@@ -67,6 +69,7 @@ services:
     <<: *koi
     command: ["record", "--identity", "record", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}",
               "--out", "/recordings/session.mcap", "--rotate-minutes", "60"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "record", "--identity", "record", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
     stop_signal: SIGINT
     volumes:
       - ${KOI_RECORDINGS:-./recordings}:/recordings
@@ -78,6 +81,7 @@ services:
     profiles: [lab]
     command: ["tracker", "--source", "/dev/video0", "--calibration", "/etc/koi/calibration.json",
               "--identity", "tracker", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "tracker", "--identity", "tracker", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
     devices: ["${KOI_CAMERA:-/dev/video0}:/dev/video0"]
     volumes:
       - ${KOI_CALIBRATION:-./calibration.json}:/etc/koi/calibration.json:ro
@@ -88,6 +92,7 @@ services:
     profiles: [lab]
     command: ["radio", "--port", "/dev/ttyUSB0", "--key", "/run/koi/secrets/radio.key", "--identity", "radio",
               "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "radio", "--identity", "radio", "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"], interval: 10s, timeout: 5s, retries: 3}
     devices: ["${KOI_SERIAL:-/dev/ttyUSB0}:/dev/ttyUSB0"]
     volumes: &radio-secrets
       - ${KOI_SECRETS_DIR:-./secrets}/only/radio.json:/run/koi/secrets/credentials.json:ro
@@ -102,6 +107,7 @@ services:
     profiles: [sim]
     command: ["sim", "--engine", "${KOI_ENGINE:-surrogate}", "--identity", "sim",
               "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "sim", "--identity", "sim", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
     volumes:
       - ${KOI_SECRETS_DIR:-./secrets}/only/sim.json:/run/koi/secrets/credentials.json:ro
 
@@ -112,6 +118,7 @@ services:
     profiles: [box]
     command: ["sim", "--engine", "physics", "--truth", "--radio", "--identity", "sim",
               "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "sim", "--identity", "sim", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
     volumes:
       - ${KOI_SECRETS_DIR:-./secrets}/only/sim.json:/run/koi/secrets/credentials.json:ro
 
@@ -120,6 +127,7 @@ services:
     profiles: [box]
     command: ["tracker", "--source", "synthetic:${KOI_CAMERA_SIZE:-1280x720}", "--identity", "tracker",
               "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "tracker", "--identity", "tracker", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
     volumes:
       - ${KOI_SECRETS_DIR:-./secrets}/only/tracker.json:/run/koi/secrets/credentials.json:ro
 
@@ -129,6 +137,7 @@ services:
     command: ["radio", "emulate", "--port", "listen://0.0.0.0:${KOI_EMULATOR_PORT:-7450}",
               "--key", "/run/koi/secrets/radio.key", "--identity", "radio",
               "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "emulator", "--identity", "radio", "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"], interval: 10s, timeout: 5s, retries: 3}
     volumes: *radio-secrets
 
   radio-box:
@@ -137,6 +146,7 @@ services:
     depends_on: [router, emulator]
     command: ["radio", "--port", "socket://emulator:${KOI_EMULATOR_PORT:-7450}", "--key", "/run/koi/secrets/radio.key",
               "--identity", "radio", "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "radio", "--identity", "radio", "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"], interval: 10s, timeout: 5s, retries: 3}
     volumes: *radio-secrets
 
   # --- train: a worker that trains and publishes its policy ------------------------------------

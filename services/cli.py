@@ -8,6 +8,7 @@ import sys
 
 COMMANDS = {
     "up": ("koi.services.up.main", "start the router and services and run episodes (koi up --sim)"),
+    "task": ("koi.services.up.task", "the task setter alone: episodes (path + reset) on a running lab, Table 2"),
     "router": ("koi.services.router.service", "run a Zenoh router (--config deploy/router.json5: the lab's access control)"),
     "secrets": ("koi.services.secrets.make", "make the lab's identities, passwords, radio key and TLS certificates"),
     "sim": ("koi.services.sim.service", "the simulated fish: reset + action in, pose out"),

@@ -1,8 +1,9 @@
 """`koi record`: subscribes to `--keys` (default `<prefix>/**`) and writes every sample to MCAP.
 
 The file format is described in `services/record/mcapfile.py`. Reliability: every Koi publisher
-is reliable with congestion control BLOCK, so the bus does not drop what the recorder has not
-taken; the recorder queues samples and writes them on its loop. It counts what it received
+is reliable with congestion control BLOCK, and the recorder queues samples and writes them on its
+loop; a recorder that is stopped or too slow is not waited for (the router drops its messages,
+not the loop's: proto/README.md), and what it misses shows in `lost.seq`. It counts what it received
 (`rx.raw`), wrote (`written`) and the gaps in each key's `seq` (`lost.seq`), visible in
 `koi status` and in the closing `koi.session` metadata.
 

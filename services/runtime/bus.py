@@ -54,6 +54,7 @@ class AliveWatch:
     def __init__(self, session: zenoh.Session, tokens_key: str):
         self._lock = threading.Condition()
         self.alive: dict[str, set[str]] = {}  # service -> instances
+        self.appeared: dict[tuple[str, str], float] = {}  # (service, instance) -> when its token last came (time.time())
         self._sub = session.liveliness().declare_subscriber(tokens_key, self._on, history=True)
 
     def _on(self, sample: zenoh.Sample) -> None:
@@ -64,6 +65,7 @@ class AliveWatch:
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.setdefault(service, set()).add(instance)
+                self.appeared[(service, instance)] = time.time()
             else:
                 self.alive.get(service, set()).discard(instance)
                 if not self.alive.get(service):
@@ -85,6 +87,26 @@ class AliveWatch:
                 left = deadline - time.monotonic()
                 if not missing or left <= 0:
                     return missing
+                self._lock.wait(min(poll, left))
+                self._lock.release()
+                try:
+                    check()
+                finally:
+                    self._lock.acquire()
+
+    def wait_token(self, service: str, instance: str, since: float, timeout: float, check=lambda: None,
+                   poll: float = 0.2) -> float | None:
+        """Wait for the token of `service`/`instance` to come after `since` (time.time(): a
+        restarted service's new token, not its old one); when it came, or None after `timeout` s."""
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while True:
+                t = self.appeared.get((service, instance))
+                if t is not None and t > since and instance in self.alive.get(service, set()):
+                    return t
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
                 self._lock.wait(min(poll, left))
                 self._lock.release()
                 try:

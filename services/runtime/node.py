@@ -16,6 +16,7 @@ the node then undeclares everything and closes the session.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import signal
 import threading
@@ -68,7 +69,15 @@ class Node:
     # --- info -------------------------------------------------------------------------------
     def info(self) -> Info:
         return Info(self.service, self.instance, koi.services.__version__, self.config,
-                    dict(self.counters), self.state())
+                    dict(self.counters), self._state())
+
+    def _state(self) -> dict:
+        """The service's state, with `restarts` when a supervisor restarted it (KOI_RESTARTS)."""
+        state = self.state()
+        restarts = os.environ.get("KOI_RESTARTS")
+        if restarts and restarts.isdigit():
+            state = {**state, "restarts": int(restarts)}
+        return state
 
     def _on_info(self, query: zenoh.Query) -> None:
         try:

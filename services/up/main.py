@@ -37,9 +37,11 @@ from koi.services.up.plots import plot_episode
 from koi.services.sim.engines import ENGINES, fish_model_for
 from koi.services.sim.fishmodel import FishModelError
 from koi.services.up.procs import UpError
+from koi.services.up.supervise import Restarted, Supervisor, instance_of
 from koi.services.helpfmt import HelpFormatter
 
 SERVICES = ("sim", "guidance", "policy")
+MAX_RUNS_PER_EPISODE = 20  # runs of one episode ended by restarts (a crash loop is the supervisor's limit)
 ALIVE_SERVICES = ("sim", "guidance", "policy", "record", "tracker", "radio", "emulator")
 """Services a run waits to see alive before its first episode (the router is waited for on its port)."""
 
@@ -63,7 +65,7 @@ def parser() -> argparse.ArgumentParser:
                     help="tracker: the sim publishes its truth, the synthetic camera renders it and the tracker publishes "
                          "the poses (guidance on its step clock); implies --realtime and no camera model")
     ap.add_argument("--no-compare", action="store_true",
-                    help="with --camera tracker: skip the second run on the sim's truth (--realtime --camera-off)")
+                    help="with --camera tracker or --box: skip the second run (on the sim's truth, or the direct loop)")
     ap.add_argument("--camera-size", default="640x360", metavar="WxH",
                     help="with --camera tracker: the synthetic camera's image size (default 640x360: rendering larger "
                          "frames at 25 Hz starves the sim on a 2-core machine)")
@@ -147,7 +149,8 @@ def summary(episodes: list[dict]) -> dict:
 
 
 def service_infos(session, keys: Keys) -> dict:
-    return {i.service: {"instance": i.instance, "version": i.version, "config": i.config, "counters": i.counters}
+    return {i.service: {"instance": i.instance, "version": i.version, "config": i.config, "counters": i.counters,
+                        "restarts": (i.state or {}).get("restarts", 0)}
             for i in query_info(session, f"{keys.prefix}/svc/*/*/info")}
 
 
@@ -163,35 +166,48 @@ def wait_alive(watch: AliveWatch, children, timeout: float, services=SERVICES) -
         raise UpError(f"services not alive within {timeout:.0f} s: {', '.join(sorted(missing))}")
 
 
-def drive(args, ns, children, out: Path, episodes_plan, services, record_flags=None):
+def drive(args, ns, children, out: Path, episodes_plan, services, record_flags=None, service_of=None):
     """Run the episodes through the started services as the task setter (a session with `ns`'s
     flags): wait for `services` to be alive, start the recorder (--record, with `record_flags`),
-    send each path and reset, collect each episode. Returns (records, the services' infos, loop
-    seconds, steps)."""
+    send each path and reset, collect each episode, restarting a child that dies
+    (`koi.services.up.supervise`: the run in progress ends and the episode runs again). Returns
+    (records, the services' infos, loop seconds, steps); DIR/supervision.json when anything died."""
     record_flags = record_flags or []
     session = open_session(ns)
     keys = Keys("koi")
     watch = AliveWatch(session, keys.all_tokens)
+    sup = Supervisor(children, watch, service_of or {})
     try:
         wait_alive(watch, children, 20.0, services)
         if args.record:
-            recorder = procs.start("record", "koi.services.record", record_flags + ["--out", str(out / "session.mcap")],
+            recorder = procs.start("record", "koi.services.record",
+                                   record_flags + ["--out", str(out / "session.mcap"), "--instance", instance_of("record")],
                                    out / "logs")
             children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
             wait_alive(watch, children, 20.0, ("record",))
+        sup.up = True
         driver = Driver(session, keys, "fish1")
-
-        def check():
-            for c in children:
-                if not c.alive():
-                    raise UpError(f"{c.name} died with status {c.proc.returncode}:\n{c.log_tail()}")
-
         records = []
         t_loop = time.perf_counter()
         n_steps = 0
+        run = 0
         for i, (P, start) in enumerate(episodes_plan):
-            driver.send_path(f"ep{i}", P)
-            log = driver.run_episode(i, start, args.timeout, check)
+            for _attempt in range(MAX_RUNS_PER_EPISODE):
+                try:
+                    driver.send_path(f"ep{i}", P)
+                    log = driver.run_episode(run, start, args.timeout, sup.poll)
+                except Restarted as r:
+                    print(f"episode {i}: run {run} ended: {r} died and was restarted; a new run follows", flush=True)
+                    sup.note_run(run, driver.runs[run].received["action"])
+                    sup.event("run_ended", str(r), run=run)
+                    run += 1
+                    sup.wait_back(r.children)
+                    continue
+                sup.note_run(run, log.received["action"])
+                run += 1
+                break
+            else:
+                raise UpError(f"episode {i}: {MAX_RUNS_PER_EPISODE} runs in a row ended by restarts")
             rec = episode_record(P, start, steps_of(log), log.done.reason)
             records.append(rec)
             n_steps += len(rec["steps"]) - 1
@@ -203,6 +219,8 @@ def drive(args, ns, children, out: Path, episodes_plan, services, record_flags=N
     finally:
         watch.close()
         session.close()
+        if sup.events:
+            (out / "supervision.json").write_text(json.dumps({"restarts": sup.restarts(), "events": sup.events}, indent=1))
     return records, infos, loop_s, n_steps
 
 
@@ -259,7 +277,8 @@ def run_compose(args, out: Path, episodes_plan) -> int:
     os.environ["KOI_SECRETS"] = str(secrets.resolve())  # the task setter's own identity
     try:
         for svc in services:
-            child = procs.start(svc.name, "koi.services.cli", svc.argv, out / "logs", svc.env)
+            child = procs.start(svc.name, "koi.services.cli", svc.argv + ["--instance", instance_of(svc.name)], out / "logs",
+                                svc.env)
             children.append(child)
             for p in svc.listens():  # the next service may connect at once (compose would restart it)
                 procs.wait_port(child, p, 10.0)
@@ -267,7 +286,7 @@ def run_compose(args, out: Path, episodes_plan) -> int:
         ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[], identity="task")
         # the profile records already (its record service, into DIR/recordings): no second recorder
         records, infos, loop_s, n_steps = drive(argparse.Namespace(**{**vars(args), "record": False}), ns, children, out,
-                                                episodes_plan, alive)
+                                                episodes_plan, alive, service_of={s.name: s.service for s in services})
     except UpError as exc:
         print(f"koi up: error: {exc}", file=sys.stderr)
         return 1
@@ -291,6 +310,10 @@ def box_report(args, out: Path, records: list[dict]) -> int:
     from koi.services.up.box import chain, text
 
     doc = chain(sorted((out / "recordings").glob("*.mcap")))
+    if args.no_compare:
+        (out / "box.json").write_text(json.dumps(doc, indent=1))
+        print(text(doc))
+        return 0
     cmd = [sys.executable, "-m", "koi.services.cli", "up", "--sim", "--engine", "physics", "--realtime", "--camera-off",
            "--episodes", str(args.episodes), "--curve", args.curve, "--seed", str(args.seed), "--no-plots",
            "--timeout", str(args.timeout), "--out", str(out / "direct")]
@@ -402,6 +425,10 @@ def main(argv=None) -> int:
         return connect + common[2 * len(endpoints):] + ["--identity", identity]
 
     extra = ["--model", args.model] if args.model else []
+
+    def named(name: str) -> list[str]:
+        return ["--instance", instance_of(name)]
+
     children = []
     t_start = time.time()
     try:
@@ -409,7 +436,7 @@ def main(argv=None) -> int:
             listen = [x for e in [endpoint, *(args.listen or [])] for x in ("--listen", e)]
             if secure:
                 listen += ["--listen", f"tls/127.0.0.1:{tls_port}", "--config", str(secure / "router.json5")]
-            router = procs.start("router", "koi.services.router", listen + ["--instance", args.instance or "up"] + passed,
+            router = procs.start("router", "koi.services.router", listen + ["--instance", args.instance or instance_of("router")] + passed,
                                  out / "logs")
             children.append(router)
             procs.wait_port(router, port, 10.0)
@@ -419,18 +446,21 @@ def main(argv=None) -> int:
         sim_flags = ([] if args.realtime or tracker else ["--lockstep"]) + ["--engine", args.engine]
         sim_flags += (["--fish-model", args.fish_model] if args.fish_model else [])
         sim_flags += ["--truth"] if tracker else (["--camera-off"] if args.camera_off else [])
-        children.append(procs.start("sim", "koi.services.sim", flags("sim") + sim_flags + extra, out / "logs"))
+        children.append(procs.start("sim", "koi.services.sim", flags("sim") + sim_flags + extra + named("sim"),
+                                    out / "logs"))
         if tracker:
             children.append(procs.start("tracker", "koi.services.tracker",
-                                        flags("tracker") + ["--source", f"synthetic:{args.camera_size}"], out / "logs"))
+                                        flags("tracker") + ["--source", f"synthetic:{args.camera_size}"] + named("tracker"),
+                                        out / "logs"))
         children.append(procs.start("guidance", "koi.services.guidance",
-                                    flags("guidance") + (["--step-clock"] if tracker else []), out / "logs"))
+                                    flags("guidance") + (["--step-clock"] if tracker else []) + named("guidance"),
+                                    out / "logs"))
         if args.policy == "los":
             policy_flags = ["--policy", "los"]
         else:
             policy_flags = ["--onnx" if args.policy.endswith(".onnx") else "--checkpoint", args.policy]
-        children.append(procs.start("policy", "koi.services.policy", flags("policy", tls=True) + policy_flags + extra,
-                                    out / "logs"))
+        children.append(procs.start("policy", "koi.services.policy",
+                                    flags("policy", tls=True) + policy_flags + extra + named("policy"), out / "logs"))
         ns = argparse.Namespace(config=args.config, mode="client", connect=endpoints, listen=None, cfg=args.cfg,
                                 identity="task" if secure else None)
         records, infos, loop_s, n_steps = drive(args, ns, children, out, episodes_plan,

@@ -11,7 +11,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 
@@ -36,6 +36,10 @@ class Child:
     name: str
     proc: subprocess.Popen
     log_path: Path
+    module: str = ""
+    args: list = field(default_factory=list)
+    env: dict = field(default_factory=dict)
+    restarts: int = 0
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -67,16 +71,31 @@ def die_with_parent():
     return arm
 
 
-def start(name: str, module: str, args: list[str], log_dir: Path, env: dict[str, str] | None = None) -> Child:
+def start(name: str, module: str, args: list[str], log_dir: Path, extra_env: dict[str, str] | None = None) -> Child:
     """Start `python -m module args...` with stdout and stderr to log_dir/name.log; the child dies
     with this process. `env`: variables set on top of this process's environment."""
     log_path = log_dir / f"{name}.log"
     log = open(log_path, "w")
-    env = dict(os.environ, **(env or {}), PYTHONUNBUFFERED="1")
+    env = dict(os.environ, **(extra_env or {}), PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=die_with_parent())
     log.close()
-    return Child(name, proc, log_path)
+    return Child(name, proc, log_path, module, list(args), dict(extra_env or {}))
+
+
+def restart(child: Child) -> Child:
+    """Start a child that died again, with the same command and environment; its log goes on in
+    the same file, and it sees KOI_RESTARTS (how many times it was restarted: its info's
+    `state.restarts`)."""
+    child.restarts += 1
+    with open(child.log_path, "a") as log:
+        log.write(f"--- restarted ({child.restarts}) after exit status {child.proc.returncode} ---\n")
+    log = open(child.log_path, "a")
+    env = dict(os.environ, **child.env, KOI_RESTARTS=str(child.restarts), PYTHONUNBUFFERED="1")
+    child.proc = subprocess.Popen([sys.executable, "-m", child.module, *child.args], stdout=log, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=die_with_parent())
+    log.close()
+    return child
 
 
 def wait_port(child: Child, port: int, timeout: float) -> None:

@@ -78,6 +78,21 @@ def test_every_command_is_a_valid_koi_command_line(tmp_path):
         else:
             assert getattr(args, "identity", None) in IDENTITIES, svc.name
         assert svc.env["KOI_SECRETS"].startswith(str(tmp_path / "sandbox" / svc.name)), svc.name
+    # the healthchecks: koi status --require <the service> as the container's own identity
+    from koi.services.tools.status import parser as status_parser
+
+    checked = 0
+    for name, svc in doc["services"].items():
+        hc = svc.get("healthcheck")
+        if not hc:
+            continue
+        test = hc["test"]
+        assert test[:3] == ["CMD", "koi", "status"], name
+        args = status_parser().parse_args(test[3:])
+        assert args.require and args.identity in IDENTITIES and "--identity" in svc["command"], name
+        assert args.identity == svc["command"][svc["command"].index("--identity") + 1], name
+        checked += 1
+    assert checked == len(names) - 3  # all but the router, the trainer and the replay
 
 
 def test_variables_expand_as_compose_does():
