@@ -76,17 +76,16 @@ class AliveWatch:
         with self._lock:
             return set(self.alive)
 
-    def wait_for(self, services, timeout: float, check=lambda: None, poll: float = 0.2) -> set[str]:
-        """Wait until all `services` are alive; returns those still missing after `timeout` s (an
-        empty set when all came). check() runs every `poll` seconds (to raise if a child died)."""
-        want = set(services)
+    def _wait(self, ready, timeout: float, check, poll: float):
+        """Wait (holding the lock between looks) until ready() gives something truthy, or `timeout`
+        s; check() runs every `poll` seconds, without the lock. Returns ready()'s last value."""
         deadline = time.monotonic() + timeout
         with self._lock:
             while True:
-                missing = want - set(self.alive)
+                value = ready()
                 left = deadline - time.monotonic()
-                if not missing or left <= 0:
-                    return missing
+                if value or left <= 0:
+                    return value
                 self._lock.wait(min(poll, left))
                 self._lock.release()
                 try:
@@ -94,25 +93,24 @@ class AliveWatch:
                 finally:
                     self._lock.acquire()
 
+    def wait_for(self, services, timeout: float, check=lambda: None, poll: float = 0.2) -> set[str]:
+        """Wait until all `services` are alive; returns those still missing after `timeout` s (an
+        empty set when all came). check() runs every `poll` seconds (to raise if a child died)."""
+        want = set(services)
+        self._wait(lambda: not (want - set(self.alive)), timeout, check, poll)
+        with self._lock:
+            return want - set(self.alive)
+
     def wait_token(self, service: str, instance: str, since: float, timeout: float, check=lambda: None,
                    poll: float = 0.2) -> float | None:
         """Wait for the token of `service`/`instance` to come after `since` (time.time(): a
         restarted service's new token, not its old one); when it came, or None after `timeout` s."""
-        deadline = time.monotonic() + timeout
-        with self._lock:
-            while True:
-                t = self.appeared.get((service, instance))
-                if t is not None and t > since and instance in self.alive.get(service, set()):
-                    return t
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._lock.wait(min(poll, left))
-                self._lock.release()
-                try:
-                    check()
-                finally:
-                    self._lock.acquire()
+
+        def came():
+            t = self.appeared.get((service, instance))
+            return t if t is not None and t > since and instance in self.alive.get(service, set()) else None
+
+        return self._wait(came, timeout, check, poll)
 
     def close(self) -> None:
         self._sub.undeclare()

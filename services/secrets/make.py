@@ -110,7 +110,7 @@ def make(directory: Path, force: bool = False) -> None:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi secrets", description=__doc__.split("\n\n")[0])
-    ap.add_argument("dir", metavar="DIR")
+    ap.add_argument("dir", metavar="DIR", help="the directory to write the secrets into (created, 0700)")
     ap.add_argument("--force", action="store_true", help="overwrite secrets already in DIR")
     return ap
 

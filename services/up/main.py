@@ -66,9 +66,10 @@ def parser() -> argparse.ArgumentParser:
                          "the poses (guidance on its step clock); implies --realtime and no camera model")
     ap.add_argument("--no-compare", action="store_true",
                     help="with --camera tracker or --box: skip the second run (on the sim's truth, or the direct loop)")
-    ap.add_argument("--camera-size", default="640x360", metavar="WxH",
+    ap.add_argument("--camera-size", default=None, metavar="WxH",
                     help="with --camera tracker: the synthetic camera's image size (default 640x360: rendering larger "
-                         "frames at 25 Hz starves the sim on a 2-core machine)")
+                         "frames at 25 Hz starves the sim on a 2-core machine; with --box / --compose: the compose file's, "
+                         "1280x720)")
     ap.add_argument("--out", metavar="DIR", help="output folder (default: runs/<timestamp>/)")
     ap.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
     ap.add_argument("--realtime", action="store_true", help="run the sim in real time (h = 0.5 s a step)")
@@ -82,7 +83,7 @@ def parser() -> argparse.ArgumentParser:
                          "processes), with throwaway secrets, and run the episodes through them as the task setter")
     ap.add_argument("--box", action="store_true",
                     help="the lab in a box (the compose file's box profile as local processes: physics fish -> truth -> "
-                         "synthetic camera + tracker at --camera-size 1280x720 -> guidance -> policy -> radio -> firmware "
+                         "synthetic camera + tracker at 1280x720 -> guidance -> policy -> radio -> firmware "
                          "emulator over TCP -> physics fish, recorded, in real time), then the same episodes on "
                          "koi up --sim --engine physics --realtime --camera-off: both Table 2s and the latency chain")
     ap.add_argument("--compose-file", metavar="FILE", default="deploy/compose.yaml",
@@ -255,10 +256,9 @@ def run_compose(args, out: Path, episodes_plan) -> int:
     path = Path(args.compose_file)
     secrets = out / "secrets"
     env = {"KOI_SECRETS_DIR": str(secrets.resolve()), "KOI_ROUTER_PORT": str(procs.free_port()),
-           "KOI_CAMERA_SIZE": args.camera_size if args.camera_size != "640x360" or not args.box else "1280x720",
            "KOI_ROUTER_TLS_PORT": str(procs.free_port()), "KOI_EMULATOR_PORT": str(procs.free_port()),
            "KOI_RECORDINGS": str((out / "recordings").resolve()), "KOI_RUNS": str((out / "runs").resolve()),
-           "KOI_LOG": args.log_level.lower()}
+           "KOI_LOG": args.log_level.lower(), **({"KOI_CAMERA_SIZE": args.camera_size} if args.camera_size else {})}
     try:
         doc = load(path, dict(os.environ, **env))
         if args.compose not in profiles(doc):
@@ -450,7 +450,7 @@ def main(argv=None) -> int:
                                     out / "logs"))
         if tracker:
             children.append(procs.start("tracker", "koi.services.tracker",
-                                        flags("tracker") + ["--source", f"synthetic:{args.camera_size}"] + named("tracker"),
+                                        flags("tracker") + ["--source", f"synthetic:{args.camera_size or '640x360'}"] + named("tracker"),
                                         out / "logs"))
         children.append(procs.start("guidance", "koi.services.guidance",
                                     flags("guidance") + (["--step-clock"] if tracker else []) + named("guidance"),
