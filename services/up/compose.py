@@ -155,7 +155,7 @@ def local_services(doc: dict, names: list[str], compose_dir: Path, root: Path) -
                     return str(sandbox / value.lstrip("/"))
             value = value.replace("0.0.0.0", "127.0.0.1")
             for h in hosts:
-                value = re.sub(rf"(^|//|/){re.escape(h)}:", rf"\g<1>127.0.0.1:", value)
+                value = re.sub(rf"(^|//|/){re.escape(h)}:", r"\g<1>127.0.0.1:", value)
             return value
 
         argv = [localize(str(a)) for a in cmd]
