@@ -129,6 +129,8 @@ def test_the_image_serves_learned_policies_with_the_cpu_torch():
     assert cpu < run.index('".[learn]"') and '"torch==2.13.0"' in run
     ignored = ROOT.joinpath(".dockerignore").read_text().split()
     assert ".venv/" in ignored and "runs/" in ignored and ".git/" in ignored
+    # the lab's secrets (koi secrets deploy/secrets) are in neither the image nor the repository
+    assert "deploy/secrets/" in ignored and "deploy/secrets/" in ROOT.joinpath(".gitignore").read_text().split()
 
 
 def test_the_lab_in_a_box_runs_through_camera_tracker_radio_and_firmware(tmp_path, koi):
