@@ -35,7 +35,8 @@ import cv2
 import numpy as np
 
 from koi.services.helpfmt import HelpFormatter
-from koi.services.tracker.calibration import Calibration, CalibrationError, order_outline
+from koi.services.tracker.calibration import (Calibration, CalibrationError, distort_points, order_outline, radial_lens,
+                                              undistort_points)
 
 
 class OutlineError(RuntimeError):
@@ -108,11 +109,11 @@ def find_outline(frame, distortion: bool = True) -> "Outline":
         rms_straight = _straightness(edges)
         if distortion and half == 8.0:
             lens = _fit_lens(edges, (w, h), rms_straight)
-        lines = [_line(_undistort(lens, e)) for e in edges]
+        lines = [_line(undistort_points(e, lens)) for e in edges]
         corners_u = np.array([_meet(lines[i - 1], lines[i]) for i in range(4)])
         sides = [_lens_chord(lens, corners_u[i], corners_u[(i + 1) % 4]) for i in range(4)]
-    rms = _straightness([_undistort(lens, e) for e in edges])
-    return Outline(_distort(lens, corners_u), lens, rms_straight, rms)
+    rms = _straightness([undistort_points(e, lens) for e in edges])
+    return Outline(distort_points(corners_u, lens), lens, rms_straight, rms)
 
 
 class Outline(NamedTuple):
@@ -136,7 +137,7 @@ def _lens_chord(lens, a, b):
 
     def at(f):
         p = a + f * (b - a)
-        q = _distort(lens, np.array([p, p + 1e-3 * (b - a) / np.linalg.norm(b - a)]))
+        q = distort_points(np.array([p, p + 1e-3 * (b - a) / np.linalg.norm(b - a)]), lens)
         d = (q[1] - q[0]) / np.linalg.norm(q[1] - q[0])
         return q[0], np.array([-d[1], d[0]])
 
@@ -189,30 +190,6 @@ def _straightness(edges) -> float:
     return float(np.sqrt(np.mean(np.concatenate([_line_residuals(e) for e in edges]) ** 2)))
 
 
-def _lens_model(k, size) -> dict:
-    from koi.services.tracker.render import lens
-
-    d = lens(size, 1.0)
-    d["dist"] = [float(k[0]), float(k[1]), 0.0, 0.0, 0.0]
-    return d
-
-
-def _undistort(lens, px) -> np.ndarray:
-    if lens is None:
-        return px
-    K, d = np.asarray(lens["K"]), np.asarray(lens["dist"])
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-    return cv2.undistortPoints(px.reshape(-1, 1, 2), K, d, R=np.eye(3), P=K, criteria=crit).reshape(px.shape)
-
-
-def _distort(lens, px) -> np.ndarray:
-    if lens is None:
-        return px
-    from koi.services.tracker.calibration import Calibration
-
-    return Calibration(image_size=(1, 1), corners_px=np.zeros((4, 2)), homography=np.eye(3), distortion=lens).distort(px)
-
-
 def _fit_lens(edges, size, rms_straight: float) -> dict | None:
     """The radial distortion (k1, k2; focal length the image's width, principal point its centre:
     only k / f^2 is seen in one view, and the homography takes the rest) that makes the sides
@@ -220,12 +197,12 @@ def _fit_lens(edges, size, rms_straight: float) -> dict | None:
     from scipy.optimize import least_squares
 
     def resid(k):
-        lens = _lens_model(k, size)
-        return np.concatenate([_line_residuals(_undistort(lens, e)) for e in edges])
+        lens = radial_lens(size, k[0], k[1])
+        return np.concatenate([_line_residuals(undistort_points(e, lens)) for e in edges])
 
     fit = least_squares(resid, np.zeros(2), x_scale=[0.1, 0.1], loss="soft_l1", f_scale=1.0)
-    lens = _lens_model(fit.x, size)
-    rms = _straightness([_undistort(lens, e) for e in edges])
+    lens = radial_lens(size, fit.x[0], fit.x[1])
+    rms = _straightness([undistort_points(e, lens) for e in edges])
     if rms < 2 / 3 * rms_straight and rms_straight - rms > 0.1:
         return lens
     return None

@@ -57,6 +57,45 @@ def homography_from_corners(corners_px) -> np.ndarray:
     return np.append(np.linalg.solve(A, b), 1.0).reshape(3, 3)
 
 
+def radial_lens(size, k1: float, k2: float = 0.0) -> dict | None:
+    """A lens as the calibration file holds it: focal length the image's width (px), principal
+    point at the image's centre, radial distortion k1, k2 (negative k1: barrel); None for none."""
+    if k1 == 0 and k2 == 0:
+        return None
+    w, h = size
+    return {"K": [[float(w), 0.0, (w - 1) / 2], [0.0, float(w), (h - 1) / 2], [0.0, 0.0, 1.0]],
+            "dist": [float(k1), float(k2), 0.0, 0.0, 0.0]}
+
+
+def undistort_points(px, distortion: dict | None) -> np.ndarray:
+    """Pixel points [..., 2] with the lens `distortion` ({"K", "dist"}) removed: OpenCV's
+    undistortPoints with P = K, iterated to 1e-10 (unchanged without a distortion)."""
+    px = np.asarray(px, dtype=np.float64)
+    if distortion is None:
+        return px
+    import cv2
+
+    K = np.asarray(distortion["K"], dtype=np.float64)
+    d = np.asarray(distortion["dist"], dtype=np.float64)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+    return cv2.undistortPoints(px.reshape(-1, 1, 2), K, d, R=np.eye(3), P=K, criteria=crit).reshape(px.shape)
+
+
+def distort_points(px, distortion: dict | None) -> np.ndarray:
+    """Undistorted pixel points [..., 2] through the lens `distortion` to the camera's own pixels
+    (the inverse of `undistort_points`)."""
+    px = np.asarray(px, dtype=np.float64)
+    if distortion is None:
+        return px
+    import cv2
+
+    K = np.asarray(distortion["K"], dtype=np.float64)
+    d = np.asarray(distortion["dist"], dtype=np.float64)
+    norm = (px.reshape(-1, 2) - K[:2, 2]) / np.diag(K)[:2]
+    out, _ = cv2.projectPoints(np.concatenate([norm, np.ones((len(norm), 1))], 1), np.zeros(3), np.zeros(3), K, d)
+    return out.reshape(px.shape)
+
+
 def apply_homography(H, pts) -> np.ndarray:
     """Points [..., 2] through the homography H (projective division included)."""
     pts = np.asarray(pts, dtype=np.float64)
@@ -83,16 +122,7 @@ class Calibration:
     # --- geometry ---------------------------------------------------------------------------------
     def undistort(self, px) -> np.ndarray:
         """Pixel points [..., 2] with the lens distortion removed (unchanged without one)."""
-        px = np.asarray(px, dtype=np.float64)
-        if self.distortion is None:
-            return px
-        import cv2
-
-        K = np.asarray(self.distortion["K"], dtype=np.float64)
-        d = np.asarray(self.distortion["dist"], dtype=np.float64)
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-        out = cv2.undistortPoints(px.reshape(-1, 1, 2), K, d, R=np.eye(3), P=K, criteria=crit)
-        return out.reshape(px.shape)
+        return undistort_points(px, self.distortion)
 
     def to_tank(self, px) -> np.ndarray:
         """Pixels [..., 2] (u right, v down) -> tank metres [..., 2] (x, y up)."""
@@ -105,17 +135,7 @@ class Calibration:
     def distort(self, px) -> np.ndarray:
         """Undistorted pixel points [..., 2] to the camera's own pixels (the lens distortion put
         back; unchanged without one): the inverse of `undistort`."""
-        px = np.asarray(px, dtype=np.float64)
-        if self.distortion is None:
-            return px
-        import cv2
-
-        K = np.asarray(self.distortion["K"], dtype=np.float64)
-        d = np.asarray(self.distortion["dist"], dtype=np.float64)
-        norm = (px.reshape(-1, 2) - K[:2, 2]) / np.diag(K)[:2]
-        pts3 = np.concatenate([norm, np.ones((len(norm), 1))], 1)
-        out, _ = cv2.projectPoints(pts3, np.zeros(3), np.zeros(3), K, d)
-        return out.reshape(px.shape)
+        return distort_points(px, self.distortion)
 
     def to_pixels(self, xy) -> np.ndarray:
         """Tank metres [..., 2] -> the camera's pixels [..., 2] (lens distortion included)."""

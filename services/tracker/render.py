@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from koi.services.tracker.calibration import TANK_CORNERS, Calibration
+from koi.services.tracker.calibration import TANK_CORNERS, Calibration, radial_lens
 
 # the robot's outline along its spine, from the nose (s = 0) backwards, m
 HEAD_MARKER_FROM_NOSE = 0.025
@@ -53,20 +53,10 @@ class Look:
     blur: float = 0.8  # Gaussian blur sigma, px (0: none)
 
 
-def lens(size, k1: float) -> dict | None:
-    """A simple lens: focal length the image's width (px), principal point at the image's centre,
-    radial distortion k1 (negative: barrel); None for k1 = 0."""
-    if k1 == 0:
-        return None
-    w, h = size
-    return {"K": [[float(w), 0.0, (w - 1) / 2], [0.0, float(w), (h - 1) / 2], [0.0, 0.0, 1.0]],
-            "dist": [float(k1), 0.0, 0.0, 0.0, 0.0]}
-
-
 def default_calibration(size=(1280, 720), tilt: float = 0.02, k1: float = 0.0) -> Calibration:
     """A camera over the 3 x 2 m tank filling most of an image of `size` (w, h), tank (0, 0) at
     the bottom-left, the far side a little narrower by `tilt` (a camera not quite square to the
-    water), radial lens distortion k1 (`lens`)."""
+    water), radial lens distortion k1 (`calibration.radial_lens`)."""
     w, h = size
     mx, my = 0.06 * w, 0.06 * h
     sx = (w - 2 * mx) / TANK_CORNERS[1, 0]
@@ -76,7 +66,7 @@ def default_calibration(size=(1280, 720), tilt: float = 0.02, k1: float = 0.0) -
     k = tilt * s * 3.0
     corners = np.array([[ox, h - oy], [ox + 3.0 * s, h - oy], [ox + 3.0 * s - k, oy], [ox + k, oy]])
     cal = Calibration.from_corners(corners, size)
-    dist = lens(size, k1)
+    dist = radial_lens(size, k1)
     if dist is None:
         return cal
     # the same tank seen through the lens: the corners move to their distorted places
