@@ -59,15 +59,30 @@ def _mask(hsv, rng) -> np.ndarray:
     return cv2.bitwise_or(a, b)
 
 
-def _blob(mask, min_area: float, max_area: float):
-    """Centroid (u, v) of the largest blob with an area in [min_area, max_area] px, or None."""
-    n, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+def largest_blob(stats, min_area: float, max_area: float) -> int | None:
+    """The label of the largest connected component with an area in [min_area, max_area] px
+    (`stats` from cv2.connectedComponentsWithStats; label 0, the background, never), or None."""
     best, best_area = None, 0
-    for i in range(1, n):
+    for i in range(1, len(stats)):
         a = stats[i, cv2.CC_STAT_AREA]
         if min_area <= a <= max_area and a > best_area:
-            best, best_area = cents[i], a
-    return None if best is None else (float(best[0]), float(best[1]))
+            best, best_area = i, a
+    return best
+
+
+def _blob(mask, min_area: float, max_area: float):
+    """Centroid (u, v) of the largest blob with an area in [min_area, max_area] px, or None."""
+    _, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    best = largest_blob(stats, min_area, max_area)
+    return None if best is None else (float(cents[best][0]), float(cents[best][1]))
+
+
+def window(shape, centre_px, half_px) -> tuple[int, int, int, int]:
+    """The box (u0, v0, u1, v1) of +-half_px around centre_px (u, v), clipped to an image of `shape`."""
+    h, w = shape[:2]
+    u0, v0 = int(max(0, centre_px[0] - half_px)), int(max(0, centre_px[1] - half_px))
+    u1, v1 = int(min(w, centre_px[0] + half_px)), int(min(h, centre_px[1] + half_px))
+    return u0, v0, u1, v1
 
 
 class Detector:
@@ -78,12 +93,6 @@ class Detector:
         self.m_per_px = cal.metres_per_pixel()
         r_px = 0.016 / self.m_per_px
         self.marker_area = (0.15 * math.pi * r_px**2, 6.0 * math.pi * r_px**2 + 20)
-
-    def window(self, shape, centre_px, half_px):
-        h, w = shape[:2]
-        u0, v0 = int(max(0, centre_px[0] - half_px)), int(max(0, centre_px[1] - half_px))
-        u1, v1 = int(min(w, centre_px[0] + half_px)), int(min(h, centre_px[1] + half_px))
-        return u0, v0, u1, v1
 
     def find(self, frame) -> tuple[float, float] | None:
         """The head marker's pixel position searched over the whole frame (half resolution)."""
@@ -103,7 +112,7 @@ class Detector:
             centre = self.find(frame)
             if centre is None:
                 return None
-        u0, v0, u1, v1 = self.window(frame.shape, centre, half)
+        u0, v0, u1, v1 = window(frame.shape, centre, half)
         if u1 - u0 < 8 or v1 - v0 < 8:
             return None
         roi = frame[v0:v1, u0:u1]

@@ -33,7 +33,7 @@ import numpy as np
 from koi.services.angles import wrap_angle
 from koi.services.tracker.background import Background
 from koi.services.tracker.calibration import Calibration
-from koi.services.tracker.detect import Detection
+from koi.services.tracker.detect import Detection, largest_blob, window
 
 THRESHOLD = 40  # grey levels: the silhouette's least channel difference from the background
 AREA_M2 = (0.006, 0.045)  # a fish's silhouette area, m^2 (the robot's is about 0.016)
@@ -58,13 +58,12 @@ class MarkerlessDetector:
         self.last_box: tuple[int, int, int, int] | None = None
         self._kernel = np.ones((3, 3), np.uint8)
 
-    def _diff(self, frame, bg, keep: bool = False) -> np.ndarray:
+    def _diff(self, frame, bg) -> tuple[np.ndarray, np.ndarray]:
+        """The difference's magnitude (the largest channel's, grey levels) and the silhouette mask."""
         d = cv2.absdiff(frame, bg)
         m = cv2.max(cv2.max(d[..., 0], d[..., 1]), d[..., 2])
-        if keep:
-            self._magnitude = m
         mask = cv2.threshold(m, THRESHOLD, 255, cv2.THRESH_BINARY)[1]
-        return cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
+        return m, cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
 
     def find(self, frame) -> tuple[float, float] | None:
         """The centre (u, v) of the largest fish-sized blob, searched over the whole frame shrunk
@@ -75,14 +74,9 @@ class MarkerlessDetector:
             bg = cv2.resize(self.background.image, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_AREA)
         else:
             small, bg = frame, self.background.image
-        mask = self._diff(small, bg)
-        n, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        lo, hi = self.area_px[0] / f**2, self.area_px[1] / f**2
-        best = None
-        for i in range(1, n):
-            a = stats[i, cv2.CC_STAT_AREA]
-            if lo <= a <= hi and (best is None or a > stats[best, cv2.CC_STAT_AREA]):
-                best = i
+        _, mask = self._diff(small, bg)
+        _, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        best = largest_blob(stats, self.area_px[0] / f**2, self.area_px[1] / f**2)
         return None if best is None else (f * cents[best][0] + (f - 1) / 2, f * cents[best][1] + (f - 1) / 2)
 
     def detect(self, frame, predicted_xy=None, previous_yaw: float | None = None, velocity=None,
@@ -97,30 +91,18 @@ class MarkerlessDetector:
         bg.follow(frame, self.last_box)
         return d
 
-    def _window(self, shape, centre):
-        h, w = shape[:2]
-        half = WINDOW_M / self.m_per_px
-        u0, v0 = int(max(0, centre[0] - half)), int(max(0, centre[1] - half))
-        u1, v1 = int(min(w, centre[0] + half)), int(min(h, centre[1] + half))
-        return u0, v0, u1, v1
-
     def _silhouette(self, frame, centre):
-        """The fish's blob in the window around `centre` (px): its pixels (u, v) in the frame, or None."""
-        u0, v0, u1, v1 = box = self._window(frame.shape, centre)
+        """The fish in the window around `centre` (px): (its blob mask, the difference's magnitude,
+        the window's u0, v0) or None; and the window (u0, v0, u1, v1)."""
+        u0, v0, u1, v1 = box = window(frame.shape, centre, WINDOW_M / self.m_per_px)
         if u1 - u0 < 8 or v1 - v0 < 8:
             return None, box
-        mask = self._diff(frame[v0:v1, u0:u1], self.background.image[v0:v1, u0:u1], keep=True)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        lo, hi = self.area_px
-        best = None
-        for i in range(1, n):
-            a = stats[i, cv2.CC_STAT_AREA]
-            if lo <= a <= hi and (best is None or a > stats[best, cv2.CC_STAT_AREA]):
-                best = i
+        magnitude, mask = self._diff(frame[v0:v1, u0:u1], self.background.image[v0:v1, u0:u1])
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        best = largest_blob(stats, *self.area_px)
         if best is None:
             return None, box
-        blob = (labels == best).astype(np.uint8)
-        return (blob, u0, v0), box
+        return ((labels == best).astype(np.uint8), magnitude, u0, v0), box
 
     @staticmethod
     def _head_end(s, lat) -> tuple[float, bool]:
@@ -145,9 +127,10 @@ class MarkerlessDetector:
         to_lo, to_hi = centre[j] - lo, hi - centre[j]
         return (1.0 if to_hi > to_lo else -1.0), abs(to_hi - to_lo) >= HEAD_END_MARGIN_M
 
-    def _edge(self, front, e, u0: int, v0: int) -> float:
+    def _edge(self, magnitude, front, e, u0: int, v0: int) -> float:
         """The nose's position along e (m): where the difference from the background, along the
-        axis through the front-most silhouette pixel `front` (m), falls to half its level inside
+        axis through the front-most silhouette pixel `front` (m), in the window's `magnitude`
+        image at (u0, v0), falls to half its level inside
         the head (sub-pixel, whatever the contrast and the threshold); the pixel itself when the
         profile has no clear edge."""
         n = np.array([-e[1], e[0]])
@@ -155,7 +138,7 @@ class MarkerlessDetector:
         lats = (-0.004, 0.0, 0.004)
         pts = front + offs[:, None, None] * e + np.array(lats)[None, :, None] * n  # [o, lat, 2]
         px = self.cal.to_pixels(pts.reshape(-1, 2)) - (u0, v0)
-        mag = self._magnitude.astype(np.float32)
+        mag = magnitude.astype(np.float32)
         prof = cv2.remap(mag, px[:, 0:1].astype(np.float32), px[:, 1:2].astype(np.float32), cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE).reshape(len(offs), len(lats)).mean(1)
         inner = float(np.median(prof[offs <= -0.015]))
@@ -187,7 +170,7 @@ class MarkerlessDetector:
             sil, box = self._silhouette(frame, centre)
         if sil is None:
             return None
-        blob, u0, v0 = sil
+        blob, magnitude, u0, v0 = sil
         vs, us = np.nonzero(blob)
         h, w = blob.shape
         # a blob cut by the window's edge (the window was off-centre): once more around the blob
@@ -196,7 +179,7 @@ class MarkerlessDetector:
             sil, box = self._silhouette(frame, (u0 + us.mean(), v0 + vs.mean()))
             if sil is None:
                 return None
-            blob, u0, v0 = sil
+            blob, magnitude, u0, v0 = sil
             vs, us = np.nonzero(blob)
         self.last_box = box
         pts = cal.to_tank(np.stack([us + u0 + 0.0, vs + v0 + 0.0], -1))
@@ -237,8 +220,8 @@ class MarkerlessDetector:
         near = np.abs(lat - c @ n) <= NOSE_HALF_WIDTH_M
         if not near.any():
             return None
-        nose = self._edge(c + (s[near].max() - c @ e) * e, e, u0, v0)
+        nose = self._edge(magnitude, c + (s[near].max() - c @ e) * e, e, u0, v0)
         p = c + (nose - cal.cog_behind_nose_m - c @ e) * e
         yaw = float(wrap_angle(math.atan2(e[1], e[0])))
-        nose_px = tuple(float(v) for v in cal.to_image(c + (nose - c @ e) * e))
+        nose_px = tuple(float(v) for v in cal.to_pixels(c + (nose - c @ e) * e))
         return Detection(float(p[0]), float(p[1]), yaw, quality, nose_px, None)
