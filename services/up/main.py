@@ -186,7 +186,6 @@ def drive(args, ns, children, out: Path, episodes_plan, services, record_flags=N
                                    out / "logs")
             children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
             wait_alive(watch, children, 20.0, ("record",))
-        sup.up = True
         driver = Driver(session, keys, "fish1")
         records = []
         t_loop = time.perf_counter()

@@ -34,7 +34,7 @@ def port_in_use(port: int) -> bool:
 @dataclass
 class Child:
     name: str
-    proc: subprocess.Popen
+    proc: subprocess.Popen | None  # None only until _spawn starts it
     log_path: Path
     module: str = ""
     args: list = field(default_factory=list)
@@ -73,14 +73,10 @@ def die_with_parent():
 
 def start(name: str, module: str, args: list[str], log_dir: Path, extra_env: dict[str, str] | None = None) -> Child:
     """Start `python -m module args...` with stdout and stderr to log_dir/name.log; the child dies
-    with this process. `env`: variables set on top of this process's environment."""
-    log_path = log_dir / f"{name}.log"
-    log = open(log_path, "w")
-    env = dict(os.environ, **(extra_env or {}), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=die_with_parent())
-    log.close()
-    return Child(name, proc, log_path, module, list(args), dict(extra_env or {}))
+    with this process. `extra_env`: variables set on top of this process's environment."""
+    child = Child(name, None, log_dir / f"{name}.log", module, list(args), dict(extra_env or {}))
+    _spawn(child, "w")
+    return child
 
 
 def restart(child: Child) -> Child:
@@ -90,12 +86,16 @@ def restart(child: Child) -> Child:
     child.restarts += 1
     with open(child.log_path, "a") as log:
         log.write(f"--- restarted ({child.restarts}) after exit status {child.proc.returncode} ---\n")
-    log = open(child.log_path, "a")
-    env = dict(os.environ, **child.env, KOI_RESTARTS=str(child.restarts), PYTHONUNBUFFERED="1")
+    _spawn(child, "a", {"KOI_RESTARTS": str(child.restarts)})
+    return child
+
+
+def _spawn(child: Child, mode: str, more_env: dict[str, str] | None = None) -> None:
+    log = open(child.log_path, mode)
+    env = dict(os.environ, **child.env, **(more_env or {}), PYTHONUNBUFFERED="1")
     child.proc = subprocess.Popen([sys.executable, "-m", child.module, *child.args], stdout=log, stderr=subprocess.STDOUT,
                                   stdin=subprocess.DEVNULL, env=env, start_new_session=True, preexec_fn=die_with_parent())
     log.close()
-    return child
 
 
 def wait_port(child: Child, port: int, timeout: float) -> None:

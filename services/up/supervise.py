@@ -44,7 +44,6 @@ class Supervisor:
         self.watch = watch
         self.service_of = service_of or {}  # child name -> its liveliness token's service (default: the name)
         self.events: list[dict] = []
-        self.up = False  # restarts only once the lab has come up
         self._deaths: dict[str, list[float]] = {}
         self._restarted_at: dict[str, float] = {}
 
@@ -53,13 +52,11 @@ class Supervisor:
                             "child": child if isinstance(child, str) else child.name, **more})
 
     def poll(self) -> None:
-        """Restart the children that died; raise Restarted if one of them is in the loop."""
+        """Restart the children that died; raise Restarted if one of them is in the loop. Called only
+        once the lab is up (before, koi up's wait_alive fails on a dead child)."""
         dead = [c for c in self.children if not c.alive()]
         if not dead:
             return
-        if not self.up:
-            c = dead[0]
-            raise UpError(f"{c.name} exited with status {c.proc.returncode} at start-up:\n{c.log_tail()}")
         now = time.time()
         for c in dead:
             recent = [t for t in self._deaths.get(c.name, []) if now - t < WINDOW_S] + [now]
