@@ -103,19 +103,19 @@ def analyse(out: Path, every: float) -> None:
         kills, source = [(e["child"], e["t"]) for e in events if e["event"] == "died"], "the supervisor's died events"
     files = sorted((out / "recordings").glob("*.mcap"), key=lambda p: p.stat().st_mtime)
     gaps = losses(files)
+    starts = []  # each file's first message (log time), read once
+    for f in files:
+        try:
+            r = Recording(f).time_range()
+        except Exception:
+            continue
+        if r:
+            starts.append(r[0])
     rows: dict[str, list] = {}
     for j, (name, t) in enumerate(kills):
         t_next = kills[j + 1][1] if j + 1 < len(kills) else float("inf")
         if name == "record":
-            firsts = []
-            for f in files:
-                try:
-                    r = Recording(f).time_range()
-                except Exception:
-                    continue
-                if r and t < r[0] < t_next:
-                    firsts.append(r[0])
-            back = min(firsts) if firsts else None
+            back = min((t0 for t0 in starts if t < t0 < t_next), default=None)
         else:
             back = next((e["t"] for e in events if e["event"] == "resumed" and t < e["t"] < t_next), None)
         lost = sum(n for lt, n in gaps if t <= lt < min(t_next, t + every))

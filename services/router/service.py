@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from koi.services.runtime import Node, add_zenoh_flags
-from koi.services.runtime.flags import FlagError, config_file
+from koi.services.runtime.flags import FlagError, config_file, read_config_file
 from koi.services.secrets.identities import ENV, secrets_dir
 from koi.services.helpfmt import HelpFormatter
 
@@ -44,15 +44,8 @@ def secret_settings(directory: Path) -> list[str]:
 
 
 def _access_control_on(path: str | None) -> bool:
-    if not path:
-        return False
-    import json5
-
-    try:
-        d = json5.loads(Path(path).read_text())
-    except Exception:
-        return False  # zenoh's own reading reports the problem
-    return isinstance(d, dict) and isinstance(d.get("access_control"), dict) and bool(d["access_control"].get("enabled"))
+    acl = (read_config_file(path) or {}).get("access_control") if path else None
+    return isinstance(acl, dict) and bool(acl.get("enabled"))
 
 
 def main(argv=None) -> int:

@@ -168,16 +168,23 @@ def zenoh_config(args) -> zenoh.Config:
     return conf
 
 
-def _file_sets_multicast(path: str) -> bool:
-    """Whether the config file itself says scouting/multicast/enabled (zenoh's default is on; Koi's is off)."""
+def read_config_file(path: str) -> dict | None:
+    """A zenoh config file's own content as a dict (JSON5), None if it cannot be read as one
+    (zenoh's own reading then reports the problem): what the file itself sets, apart from zenoh's
+    defaults."""
     import json5
 
     try:
         d = json5.loads(open(path).read())
     except Exception:
-        return False
-    return isinstance(d, dict) and isinstance(d.get("scouting"), dict) and \
-        isinstance(d["scouting"].get("multicast"), dict) and "enabled" in d["scouting"]["multicast"]
+        return None
+    return d if isinstance(d, dict) else None
+
+
+def _file_sets_multicast(path: str) -> bool:
+    """Whether the config file itself says scouting/multicast/enabled (zenoh's default is on; Koi's is off)."""
+    scouting = (read_config_file(path) or {}).get("scouting")
+    return isinstance(scouting, dict) and isinstance(scouting.get("multicast"), dict) and "enabled" in scouting["multicast"]
 
 
 def _insert_identity(conf: zenoh.Config, name: str) -> None:

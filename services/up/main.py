@@ -325,12 +325,8 @@ def box_report(args, out: Path, records: list[dict]) -> int:
         return 1
     ref = json.loads((out / "direct" / "metrics.json").read_text())["episodes"]
     a, b = summary(records)["by_degree"], summary(ref)["by_degree"]
-    lines = ["Table 2, the lab in a box (camera, tracker, radio, firmware) beside the direct loop: e_bar / e_max / k_o"]
-    for deg in a:
-        x, y = a[deg], b.get(deg)
-        right = f"{y['e_bar']:.3f} / {y['e_max']:.3f} / {y['k_o']:.1f}" if y else "-"
-        lines.append(f"  degree {deg:>2}: box {x['e_bar']:.3f} / {x['e_max']:.3f} / {x['k_o']:.1f}   direct {right}")
-    report = "\n".join(lines) + "\n" + text(doc)
+    report = beside("Table 2, the lab in a box (camera, tracker, radio, firmware) beside the direct loop", records, ref,
+                    "box", "direct") + "\n" + text(doc)
     (out / "table.txt").write_text((out / "table.txt").read_text() + "\n" + report + "\n")
     doc["table2"] = {"box": a, "direct": b}
     (out / "box.json").write_text(json.dumps(doc, indent=1))
@@ -478,6 +474,17 @@ def main(argv=None) -> int:
     return 0
 
 
+def beside(title: str, records: list[dict], ref: list[dict], left: str, right: str) -> str:
+    """Table 2 of two runs of the same episodes, degree by degree: e_bar / e_max / k_o."""
+    a, b = summary(records)["by_degree"], summary(ref)["by_degree"]
+    lines = [f"{title}: e_bar / e_max / k_o"]
+    for deg in a:
+        x, y = a[deg], b.get(deg)
+        other = f"{y['e_bar']:.3f} / {y['e_max']:.3f} / {y['k_o']:.1f}" if y else "-"
+        lines.append(f"  degree {deg:>2}: {left} {x['e_bar']:.3f} / {x['e_max']:.3f} / {x['k_o']:.1f}   {right} {other}")
+    return "\n".join(lines)
+
+
 def compare_with_truth(argv: list[str], out: Path, records: list[dict]) -> int:
     """The same episodes again with the sim's truth as the pose (`--realtime --camera-off`, no
     tracker), as its own koi up in out/truth/, and Table 2 of both side by side."""
@@ -502,13 +509,7 @@ def compare_with_truth(argv: list[str], out: Path, records: list[dict]) -> int:
         print(f"koi up: error: the comparison run failed:\n{r.stderr.strip()}", file=sys.stderr)
         return 1
     ref = json.loads((out / "truth" / "metrics.json").read_text())["episodes"]
-    lines = ["Table 2, tracker (synthetic camera) beside the truth: e_bar / e_max / k_o"]
-    a, b = summary(records)["by_degree"], summary(ref)["by_degree"]
-    for deg in a:
-        x, y = a[deg], b.get(deg)
-        right = f"{y['e_bar']:.3f} / {y['e_max']:.3f} / {y['k_o']:.1f}" if y else "-"
-        lines.append(f"  degree {deg:>2}: tracker {x['e_bar']:.3f} / {x['e_max']:.3f} / {x['k_o']:.1f}   truth {right}")
-    text = "\n".join(lines)
+    text = beside("Table 2, tracker (synthetic camera) beside the truth", records, ref, "tracker", "truth")
     (out / "table.txt").write_text((out / "table.txt").read_text() + "\n" + text + "\n")
     print(text)
     return 0
