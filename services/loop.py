@@ -43,12 +43,17 @@ def run_episode(model: SurrogateModel, control_points, start, policy: Policy, ru
     follower = Follower(control_points, h=model.h, k_max=k_max)
     fish.reset(run, *start)
     policy.reset()
+    pose_fed = getattr(policy, "needs_pose", False)
+    if pose_fed:
+        policy.set_path(control_points)
     steps = []
     while True:
         o, step = observe_step(follower, run, fish.k, fish.x, fish.y, fish.yaw)
         steps.append(step)
         if o.done:
             return episode_record(np.asarray(control_points), start, steps, o.reason)
+        if pose_fed:
+            policy.see_pose(fish.k, fish.x, fish.y, fish.yaw)
         m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
         step["m"], step["u"] = m, float(model.X[m])
         fish.step(m)
@@ -72,8 +77,10 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
     fish.reset(starts[:, 0], starts[:, 1], starts[:, 2])
     camera = Camera(camera_spec, camera_seed) if camera_spec else None
     followers = [Follower(cp, h=table.h, k_max=k_max) for cp, _, _ in tasks]
-    for _, _, policy in tasks:
+    for cp, _, policy in tasks:
         policy.reset()
+        if getattr(policy, "needs_pose", False):
+            policy.set_path(cp)
     steps: list[list[dict]] = [[] for _ in range(n)]
     records: list[dict | None] = [None] * n
     k = 0
@@ -91,6 +98,8 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
             if o.done:
                 records[i] = episode_record(np.asarray(cp), tuple(start), steps[i], o.reason)
                 continue
+            if getattr(policy, "needs_pose", False):
+                policy.see_pose(k, float(x[i]), float(y[i]), float(yaw[i]))
             m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
             step["m"], step["u"] = m, float(table.X[m])
             u[i] = table.X[m]

@@ -9,15 +9,23 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from array_api_compat import array_namespace
+from array_api_compat import array_namespace, device
+
+
+def _powers(w, n: int, xp) -> list:
+    """[w^0, w^1, ..., w^n] by repeated products (an elementwise pow with an array exponent is
+    several times slower)."""
+    out = [xp.ones_like(w)]
+    for _ in range(n):
+        out.append(out[-1] * w)
+    return out
 
 
 def _bernstein(w, n: int, xp):
     """Bernstein basis b_{i,n}(w), shaped [..., n+1]."""
-    i = xp.arange(n + 1, dtype=w.dtype)
-    coeff = xp.asarray([math.comb(n, j) for j in range(n + 1)], dtype=w.dtype)
-    w_ = w[..., None]
-    return coeff * w_**i * (1.0 - w_) ** (n - i)
+    coeff = xp.asarray([math.comb(n, j) for j in range(n + 1)], dtype=w.dtype, device=device(w))
+    a, b = _powers(w, n, xp), _powers(1.0 - w, n, xp)
+    return coeff * xp.stack([a[i] * b[n - i] for i in range(n + 1)], axis=-1)
 
 
 def evaluate(P, w, derivatives: int = 0):

@@ -95,13 +95,16 @@ START_HEADING = (-math.pi / 8, math.pi / 8)
 """Range of the start heading relative to the path's tangent at its start, rad."""
 
 
-def start_near(rng: np.random.Generator, P: np.ndarray, offset=START_OFFSET, heading=START_HEADING):
-    """A start pose (x, y, yaw) on the right of the curve near its start point: the offset (m) is
-    drawn uniformly from `offset` along the right normal, the heading (rad, relative to the
-    tangent) uniformly from `heading`."""
+def start_near(rng: np.random.Generator, P: np.ndarray, offset=START_OFFSET, heading=START_HEADING,
+               either_side: bool = False):
+    """A start pose (x, y, yaw) near the curve's start point: the offset (m) is drawn uniformly
+    from `offset` along the right normal (either_side: then put on the left with probability 1/2),
+    the heading (rad, relative to the tangent) uniformly from `heading`."""
     B, dB = evaluate(np.asarray(P, dtype=np.float64), np.array(0.0), 1)
     theta = math.atan2(dB[1], dB[0])
     off = rng.uniform(*offset)
+    if either_side and rng.uniform() < 0.5:
+        off = -off
     x = B[0] + off * math.sin(theta)
     y = B[1] - off * math.cos(theta)
     return float(x), float(y), float(theta + rng.uniform(*heading))

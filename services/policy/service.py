@@ -12,6 +12,13 @@ wins: an update replaced before its check began is counted `superseded.policy`, 
 updates costs one thread and one pending blob. A bad update is rejected with a logged reason
 (counted as `rejected.policy`) and the old policy keeps running.
 
+`--policy mpc` serves the look-ahead reference (`mpc.py`), which decides on the pose and the path
+rather than on the observation alone: the service then also subscribes `<prefix>/<fish>/pose` (the
+poses that start steps, the last few kept by run and step) and `<prefix>/<fish>/path` (checked by
+guidance's bus-path rule; a path refused is counted `dropped.path`), and asks the task setter's
+queryable for the path if an obs names one it has not seen. A step whose pose or path has not
+arrived within 50 ms of its obs is decided by LOS and counted (`nopose.obs`, `nopath.obs`); its action says `los/1`.
+
 `koi policy push PATH` sends a policy file (see services/policy/push.py).
 """
 
@@ -23,14 +30,22 @@ import sys
 import threading
 import time
 
-from koi.proto import Action
+from koi.proto import Action, DecodeError, decode
+from koi.services.guidance import buspath
 from koi.services.policy.learned import PolicyLoadError, load_policy_bytes, load_policy_file
 from koi.services.policy.los import LOSGains, LOSPolicy
+from koi.services.policy.mpc import MPCConfig, MPCPolicy
 from koi.services.runtime import Node, add_zenoh_flags
 from koi.services.sim.surrogate import ModelError, SurrogateModel
 from koi.services.helpfmt import HelpFormatter
 
-POLICIES = ("los",)
+POLICIES = ("los", "mpc")
+POSES_KEPT = 8
+"""Step poses the service keeps for a policy that needs the pose (the MPC): the last few steps'."""
+POSE_WAIT_S = 0.05
+"""How long an obs waits for its pose before LOS decides the step instead, s."""
+PATHS_KEPT = 4
+"""Paths (by id) it keeps for such a policy."""
 
 
 class PolicyService:
@@ -45,8 +60,81 @@ class PolicyService:
         self._wake = threading.Event()
         self._worker = threading.Thread(target=self._check_loop, daemon=True, name="policy-check")
         self._worker.start()
+        self.poses: dict[tuple[int, int], tuple[float, float, float]] = {}  # (run, k) -> x, y, yaw
+        self.paths: dict[str, list] = {}  # path id -> control points
+        self.path_id: str | None = None  # the path the policy was given
+        self.fallback = LOSPolicy(model=model)  # decides a step whose pose or path has not arrived
         node.subscribe("obs", self.on_obs)
         node.subscribe("policy", self.on_update, key=node.keys.policy(name))
+        self.waiting = None  # (obs, deadline): an obs whose pose has not arrived yet
+        if getattr(policy, "needs_pose", False):
+            node.subscribe("pose", self.on_pose)
+            node.subscribe("path", self.on_path)
+            node.every(POSE_WAIT_S / 4, self._wait_for_pose)
+
+    # --- the pose and path a look-ahead policy needs ----------------------------------------------
+    def on_pose(self, msg, _key) -> None:
+        if msg.k is None or msg.run is None:
+            return  # a pose between steps
+        self.poses[(msg.run, msg.k)] = (msg.x, msg.y, msg.yaw)
+        while len(self.poses) > POSES_KEPT:
+            del self.poses[next(iter(self.poses))]
+        if self.waiting is not None and (self.waiting[0].run, self.waiting[0].k) == (msg.run, msg.k):
+            obs, self.waiting = self.waiting[0], None
+            self.answer(obs)
+
+    def on_path(self, msg, _key) -> None:
+        try:
+            self.paths[msg.id] = buspath.check(msg.control_points).tolist()
+        except buspath.BusPathError as exc:
+            self.node.count_and_log("dropped.path", "refused path %s: %s", msg.id, exc)
+            return
+        while len(self.paths) > PATHS_KEPT:
+            del self.paths[next(iter(self.paths))]
+
+    def ask_task(self) -> None:
+        """Ask the task setter for the path in force (a service started after the path was sent)."""
+        key = self.node.keys.fish(self.node.fish, "task")
+
+        def on_reply(reply) -> None:
+            if reply.ok is None:
+                return
+            try:
+                task = decode("task", reply.ok.payload.to_bytes())
+                cp = buspath.check(task.control_points).tolist()
+            except (DecodeError, buspath.BusPathError) as exc:
+                self.node.count_and_log("dropped.task", "dropped task reply: %s", exc)
+                return
+            self.node.call_soon(self.paths.__setitem__, task.path_id, cp)
+
+        try:
+            self.node.session.get(key, on_reply, timeout=2.0)
+        except Exception as exc:
+            self.node.log.warning("could not ask %s for the task: %s", key, exc)
+
+    def _decide(self, msg) -> tuple[int, str]:
+        """The action for obs `msg`: the policy's, given the pose and path when it needs them; LOS
+        for a step whose pose or path has not arrived (counted `nopose.obs`, `nopath.obs`)."""
+        p, fb = self.policy, self.fallback
+        obs = (msg.t_a, msg.v, msg.d, msg.alpha, msg.beta)
+        if not getattr(p, "needs_pose", False):
+            return p.act(*obs), p.name
+        if msg.path_id != self.path_id:
+            cp = self.paths.get(msg.path_id)
+            if cp is None:
+                self.node.count_and_log("nopath.obs", "no path %s for obs %s/%s yet: LOS decides", msg.path_id,
+                                        msg.run, msg.k)
+                self.ask_task()
+                return fb.act(*obs), fb.name
+            p.set_path(cp)
+            self.path_id = msg.path_id
+        pose = self.poses.get((msg.run, msg.k))
+        if pose is None:
+            self.node.count_and_log("nopose.obs", "no pose for obs %s/%s: LOS decides this step", msg.run, msg.k)
+            return fb.act(*obs), fb.name
+        p.see_pose(msg.k, *pose)
+        fb.act(*obs)  # LOS keeps its integral state current, in case it has to stand in
+        return p.act(*obs), p.name
 
     def state(self) -> dict:
         return {"policy": self.policy.name, "run": self.last[0] if self.last else None,
@@ -55,6 +143,21 @@ class PolicyService:
     def on_obs(self, msg, _key) -> None:
         if msg.done:
             return
+        if (getattr(self.policy, "needs_pose", False) and (msg.run, msg.k) != self.last
+                and (msg.run, msg.k) not in self.poses):
+            # the obs overtook its pose on the bus (they come from different publishers): wait for it
+            self.waiting = (msg, time.monotonic() + POSE_WAIT_S)
+            return
+        self.waiting = None
+        self.answer(msg)
+
+    def _wait_for_pose(self, _t: float) -> None:
+        if self.waiting is not None and time.monotonic() >= self.waiting[1]:
+            msg, self.waiting = self.waiting[0], None
+            self.answer(msg)
+
+    def answer(self, msg) -> None:
+        """Decide and publish the action of obs `msg`."""
         if (msg.run, msg.k) == self.last and self.last_action is not None:
             # an obs sent again (guidance saw no action for it): the same answer, the policy's state untouched
             self.node.counters["repeated.obs"] += 1
@@ -62,12 +165,13 @@ class PolicyService:
             return
         if msg.run != self.run or msg.k == 0:
             self.policy.reset()
+            self.fallback.reset()
             self.run = msg.run
-        m = self.policy.act(msg.t_a, msg.v, msg.d, msg.alpha, msg.beta)
+        m, by = self._decide(msg)
         self.last = (msg.run, msg.k)
         self.seq += 1
-        self.last_action = Action(self.node.fish, msg.run, msg.k, time.time(), m, float(self.model.X[m]),
-                                  self.policy.name, seq=self.seq)
+        self.last_action = Action(self.node.fish, msg.run, msg.k, time.time(), m, float(self.model.X[m]), by,
+                                  seq=self.seq)
         self.node.publish("action", self.last_action)
 
     # --- hot swap -------------------------------------------------------------------------------
@@ -119,7 +223,9 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi policy", description="The policy service: obs in, action out. "
                                  "`koi policy push PATH` sends a policy to running services.")
     src = ap.add_mutually_exclusive_group()
-    src.add_argument("--policy", choices=POLICIES, default="los", help="classical policy to serve (default: los)")
+    src.add_argument("--policy", choices=POLICIES, default="los", help="classical policy to serve: los, or mpc (the "
+                     "look-ahead reference on the surrogate table; it also subscribes the fish's pose and path) "
+                     "(default: los)")
     src.add_argument("--checkpoint", metavar="PATH", help="serve this learned policy (policy.pt)")
     src.add_argument("--onnx", metavar="PATH", help="serve this learned policy (policy.onnx)")
     ap.add_argument("--name", help="policy name whose updates this service takes (default: the fish's name)")
@@ -127,6 +233,8 @@ def parser() -> argparse.ArgumentParser:
                     "their turns (default: Table 1)")
     ap.add_argument("--los-delta", type=float, default=g.Delta, help=f"LOS look-ahead Delta, m (default {g.Delta})")
     ap.add_argument("--los-k", type=float, default=g.K, help=f"LOS turn gain K (default {g.K})")
+    ap.add_argument("--mpc-horizon", type=int, default=MPCConfig().horizon,
+                    help=f"MPC look-ahead, steps (7^H sequences; default {MPCConfig().horizon})")
     ap.add_argument("--los-sigma", type=float, default=g.sigma, help=f"ILOS integral gain sigma (default {g.sigma})")
     add_zenoh_flags(ap)
     return ap
@@ -142,6 +250,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.los_delta <= 0:
         ap.error("--los-delta must be positive")
+    if not 1 <= args.mpc_horizon <= 4:
+        ap.error("--mpc-horizon must be 1..4 (7^H sequences each step)")
     try:
         model = SurrogateModel.load(args.model) if args.model else SurrogateModel.default()
     except ModelError as exc:
@@ -149,6 +259,8 @@ def main(argv=None) -> int:
     try:
         if args.checkpoint or args.onnx:
             policy = load_policy_file(args.checkpoint or args.onnx)
+        elif args.policy == "mpc":
+            policy = MPCPolicy(model, MPCConfig(horizon=args.mpc_horizon))
         else:
             policy = LOSPolicy(LOSGains(args.los_delta, args.los_k, args.los_sigma), model)
     except PolicyLoadError as exc:
@@ -156,6 +268,9 @@ def main(argv=None) -> int:
     name = args.name or args.fish
     config = {"policy": policy.name, "source": args.checkpoint or args.onnx or args.policy, "name": name,
               "model": args.model or "embedded", "fish": args.fish, "prefix": args.prefix}
+    if isinstance(policy, MPCPolicy):
+        config["mpc"] = {"horizon": policy.cfg.horizon, "heading_weight": policy.cfg.heading_weight,
+                         "Delta": policy.cfg.Delta}
     if isinstance(policy, LOSPolicy):
         config["gains"] = {"Delta": policy.gains.Delta, "K": policy.gains.K, "sigma": policy.gains.sigma}
     node = Node("policy", args, config)

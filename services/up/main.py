@@ -54,8 +54,9 @@ def parser() -> argparse.ArgumentParser:
                     help="curve of each episode; paper = degrees 6, 10, 8 in turn as in Table 2 (default)")
     ap.add_argument("--path", metavar="FILE", help="follow this path file in every episode instead")
     ap.add_argument("--seed", type=int, default=0, help="seed of the curves and starts (default 0)")
-    ap.add_argument("--policy", default="los", metavar="los|PATH",
-                    help="policy to serve: los (default) or a learned policy.pt / policy.onnx")
+    ap.add_argument("--policy", default="los", metavar="los|mpc|PATH",
+                    help="policy to serve: los (default), mpc (the look-ahead reference on the surrogate table) or a "
+                         "learned policy.pt / policy.onnx")
     ap.add_argument("--model", metavar="FILE", help="surrogate table for the sim and the policy (default: Table 1)")
     ap.add_argument("--engine", choices=ENGINES, default="surrogate",
                     help="the sim's fish: surrogate (a table) or physics (the physics fish seen by the camera model)")
@@ -361,8 +362,8 @@ def main(argv=None) -> int:
         ap.error(f"--port {args.port}: a TCP port is 0 (a free one) to 65535")
     if not args.timeout > 0:
         ap.error(f"--timeout {args.timeout}: must be a positive number of seconds")
-    if args.policy != "los" and not Path(args.policy).is_file():
-        ap.error(f"--policy {args.policy}: no such file (give los, or a policy.pt / policy.onnx)")
+    if args.policy not in ("los", "mpc") and not Path(args.policy).is_file():
+        ap.error(f"--policy {args.policy}: no such file (give los, mpc, or a policy.pt / policy.onnx)")
     try:
         episodes_plan = plan(args)
     except (PathFileError, CurveError) as exc:
@@ -450,8 +451,8 @@ def main(argv=None) -> int:
         children.append(procs.start("guidance", "koi.services.guidance",
                                     flags("guidance") + (["--step-clock"] if tracker else []) + named("guidance"),
                                     out / "logs"))
-        if args.policy == "los":
-            policy_flags = ["--policy", "los"]
+        if args.policy in ("los", "mpc"):
+            policy_flags = ["--policy", args.policy]
         else:
             policy_flags = ["--onnx" if args.policy.endswith(".onnx") else "--checkpoint", args.policy]
         children.append(procs.start("policy", "koi.services.policy",

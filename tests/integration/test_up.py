@@ -55,6 +55,24 @@ def test_up_equals_the_in_process_loop(up_run):
         assert json.loads(json.dumps(ref)) == e
 
 
+def test_up_with_the_mpc_equals_the_in_process_loop(tmp_path, koi):
+    """`koi up --policy mpc`: the policy service takes the pose and the path off the bus and decides
+    exactly as the MPC in one process (no step left to the LOS stand-in)."""
+    from koi.services.policy.mpc import MPCPolicy
+
+    p = koi("up", "--sim", "--policy", "mpc", "--episodes", "2", "--seed", "3", "--out", str(tmp_path), "--no-plots")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads((tmp_path / "metrics.json").read_text())
+    model = SurrogateModel.default()
+    for e in doc["episodes"]:
+        st = e["start"]
+        ref = run_episode(model, np.array(e["curve"]["control_points"]), (st["x"], st["y"], st["yaw"]), MPCPolicy(model))
+        assert json.loads(json.dumps(ref)) == e
+    counters = json.loads((tmp_path / "run.json").read_text())
+    text = json.dumps(counters)
+    assert "nopose.obs" not in text and "nopath.obs" not in text
+
+
 def test_same_seed_same_metrics(up_run, tmp_path, koi):
     _, out = up_run
     p = koi("up", "--sim", "--episodes", "3", "--seed", "5", "--out", str(tmp_path), "--no-plots")

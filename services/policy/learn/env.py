@@ -14,7 +14,10 @@ right by U(0, 0.3) m with heading within +-pi/4 of the tangent; reaching the end
 Observation s_k = [t_a, v, d, alpha, beta] (raw units; the policy network scales it). Optional
 robustness: Gaussian observation noise (`obs_noise`, standard deviations in the observation's
 units, applied to what the policy sees, not to the reward) and per-fish randomised surrogate
-tables (`randomize_D`: relative spread of D, `randomize_A`: spread of A in rad, both uniform).
+tables (`randomize_D`: relative spread of D, `randomize_A`: spread of A in rad, both uniform per
+entry; `randomize_bias`: one uniform turn per fish added to every entry of A, rad per step;
+`randomize_split`: one uniform turn per fish added to the first half beat's entries (t_a = 0) and
+taken from the second's, rad: where in the beat the camera catches the head's yaw).
 
 Effects (a schema-2 model's `effects`, e.g. `koi mismatch`'s corrected.json) act on every step as
 they do in `koi sim`; each fish keeps its previous action and turn, and a session clock for the
@@ -60,6 +63,8 @@ class EnvConfig:
     obs_noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # std of v (m/s), d (m), alpha, beta (rad)
     randomize_D: float = 0.0  # relative half-width of the uniform spread of D per fish
     randomize_A: float = 0.0  # half-width of the uniform spread of A per fish, rad
+    randomize_bias: float = 0.0  # half-width of a per-fish turn added to every entry of A, rad per step
+    randomize_split: float = 0.0  # half-width of a per-fish turn moved from the second half beat to the first, rad
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"  # float32 for training speed; float64 reproduces the services bit for bit
@@ -94,7 +99,7 @@ class FishEnv:
         self.h = m.h
         self.D0 = torch.as_tensor(m.D, dtype=self.dtype, device=self.device)
         self.A0 = torch.as_tensor(m.A, dtype=self.dtype, device=self.device)
-        self.randomized = cfg.randomize_D > 0 or cfg.randomize_A > 0
+        self.randomized = any(v > 0 for v in (cfg.randomize_D, cfg.randomize_A, cfg.randomize_bias, cfg.randomize_split))
         self.D = self.D0.expand(self.n, 7, 2).clone() if self.randomized else self.D0
         self.A = self.A0.expand(self.n, 7, 2).clone() if self.randomized else self.A0
         self.noise = torch.tensor([0.0, *cfg.obs_noise], dtype=self.dtype, device=self.device)
@@ -169,6 +174,12 @@ class FishEnv:
             cfg = self.cfg
             self.D[ids] = self.D0 * (1.0 + cfg.randomize_D * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1))
             self.A[ids] = self.A0 + cfg.randomize_A * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
+            if cfg.randomize_bias > 0:  # one bias per fish on every action: a fish that drifts to one side
+                bias = cfg.randomize_bias * (2 * torch.rand(n, 1, 1, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
+                self.A[ids] = self.A[ids] + bias
+            if cfg.randomize_split > 0:  # the beat's turn split differently between its halves (t_a 0 and 1)
+                split = cfg.randomize_split * (2 * torch.rand(n, 1, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
+                self.A[ids] = self.A[ids] + torch.stack([split, -split], dim=-1)
         o = task.observe(self.table, x, y, yaw, self.k[ids], x, y, self.i_prev[ids], self.h, self.cfg.k_max,
                          self.end_counts, first=torch.ones(n, dtype=torch.bool, device=self.device), rows=rows)
         self.i_prev[ids] = o.proj.i

@@ -2,12 +2,13 @@
 
 The policy (trained on the line) follows seeded random Bezier curves of degree 6, 10 and 8
 (`--curves` of each, default 1 as in the paper), `--repeats` runs each (default 5) from seeded
-starts near the curve's start; the LOS baseline runs the same curves from the same starts. For
+starts near the curve's start (`--start-offset`, `--start-heading` widen them); the LOS baseline
+and the MPC reference (`koi.services.policy.mpc`) run the same curves from the same starts. For
 each curve it reports e_bar, e_max and k_o averaged over the runs (as Table 2) and the completion
 (share of runs that reached the end), and draws a PNG with both policies' tracks.
 
 The runs use the in-process loop (`koi.services.loop`): the same cores as the services. POLICY is a
-policy.pt, a policy.onnx, or `los`.
+policy.pt, a policy.onnx, `los` or `mpc`.
 
 `--engine physics` deploys on the physics fish (`--fish-model FILE`, default the shipped one),
 seen through the camera model (`--camera-*`, as `koi sim`), all runs of a curve in one batch:
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -29,6 +31,7 @@ from koi.services.guidance.curves import CurveError, random_curve, start_near
 from koi.services.loop import run_episode, run_episodes_physics
 from koi.services.policy.learned import PolicyLoadError, load_policy_file
 from koi.services.policy.los import LOSPolicy
+from koi.services.policy.mpc import MPCConfig, MPCPolicy
 from koi.services.sim.fishmodel import FishModelError
 from koi.services.sim.engines import add_engine_flags, camera_spec, load_engine
 from koi.services.sim.surrogate import ModelError, SurrogateModel
@@ -38,14 +41,23 @@ DEGREES = (6, 10, 8)
 """The paper's curves P1, P2, P3."""
 
 
-def eval_curves(seed: int, n_curves: int, repeats: int):
-    """[(label, control points, [starts])] for the evaluation, all from `seed`."""
+def eval_curves(seed: int, n_curves: int, repeats: int, offset=None, heading: float | None = None):
+    """[(label, control points, [starts])] for the evaluation, all from `seed`.
+
+    offset: (lo, hi) m, starts that far from the curve's start point on either side (default: the
+    paper-like 0.02-0.15 m on the right); heading: starts within +-heading rad of the tangent
+    (default +-pi/8)."""
     out = []
+    kw = {}
+    if offset is not None:
+        kw.update(offset=tuple(offset), either_side=True)
+    if heading is not None:
+        kw.update(heading=(-heading, heading))
     for j, deg in enumerate(DEGREES):
         for i in range(n_curves):
             rng = np.random.default_rng([seed, deg, i])
             P = random_curve(rng, deg)
-            starts = [start_near(np.random.default_rng([seed, deg, i, r]), P) for r in range(repeats)]
+            starts = [start_near(np.random.default_rng([seed, deg, i, r]), P, **kw) for r in range(repeats)]
             label = f"P{j + 1}" if n_curves == 1 else f"P{j + 1}.{i + 1}"
             out.append((label, P, starts))
     return out
@@ -126,10 +138,18 @@ def plot(result: dict, names: list[str], out_dir: Path) -> None:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi eval", description=__doc__.split("\n\n")[0])
-    ap.add_argument("policy", metavar="POLICY", help="policy.pt, policy.onnx, or los")
+    ap.add_argument("policy", metavar="POLICY", help="policy.pt, policy.onnx, los or mpc; LOS and the MPC reference "
+                    "always run beside it")
     ap.add_argument("--repeats", type=int, default=5, help="runs per curve (default 5)")
     ap.add_argument("--curves", type=int, default=1, help="curves of each degree (default 1)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the curves and starts (default 0)")
+    ap.add_argument("--start-offset", type=float, nargs=2, metavar=("LO", "HI"),
+                    help="start LO..HI m from the curve's start point, on either side (default: 0.02..0.15 m on its "
+                         "right)")
+    ap.add_argument("--start-heading", type=float, metavar="RAD",
+                    help="start heading within +-RAD of the curve's tangent (default: pi/8)")
+    ap.add_argument("--mpc-horizon", type=int, default=MPCConfig().horizon,
+                    help=f"look-ahead of the MPC reference, steps (default {MPCConfig().horizon})")
     add_engine_flags(ap)
     ap.add_argument("--json", action="store_true", help="print the result as JSON instead of the table")
     ap.add_argument("--out", metavar="DIR", help="folder for eval.json and the PNGs (default runs/eval-<time>)")
@@ -141,25 +161,35 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.repeats < 1 or a.curves < 1:
         ap.error("--repeats and --curves must be at least 1")
+    if a.start_offset is not None and not (0 <= a.start_offset[0] <= a.start_offset[1] < 0.6):
+        ap.error("--start-offset needs 0 <= LO <= HI < 0.6 m (R_E = 0.643 m ends a run)")
+    if a.start_heading is not None and not 0 <= a.start_heading <= math.pi / 2:
+        ap.error("--start-heading must be in [0, pi/2] rad")
+    if not 1 <= a.mpc_horizon <= 4:
+        ap.error("--mpc-horizon must be 1..4")
     try:
         model, fish_model = load_engine(a)
         camera = camera_spec(a)
     except (ModelError, FishModelError) as exc:
         ap.exit(2, f"koi eval: error: {exc}\n")
     policies = {}
-    if a.policy != "los":
+    if a.policy not in ("los", "mpc"):
         try:
             learned = load_policy_file(a.policy)
         except PolicyLoadError as exc:
             ap.exit(2, f"koi eval: error: {exc}\n")
         policies[learned.name] = lambda: learned
     policies["los"] = lambda: LOSPolicy(model=model)
+    policies["mpc"] = lambda: MPCPolicy(model, MPCConfig(horizon=a.mpc_horizon))
+    if a.policy == "mpc":
+        policies = {"mpc": policies["mpc"], "los": policies["los"]}
     try:
-        curves = eval_curves(a.seed, a.curves, a.repeats)
+        curves = eval_curves(a.seed, a.curves, a.repeats, a.start_offset, a.start_heading)
     except CurveError as exc:
         ap.exit(2, f"koi eval: error: {exc}\n")
     result = evaluate(policies, model, curves, fish_model, camera, a.camera_seed)
     result["config"] = {"policy": a.policy, "repeats": a.repeats, "curves": a.curves, "seed": a.seed,
+                        "start_offset": a.start_offset, "start_heading": a.start_heading, "mpc_horizon": a.mpc_horizon,
                         "model": a.model or "embedded", "engine": a.engine,
                         "fish_model": (a.fish_model or "embedded") if fish_model else None,
                         "camera": camera.__dict__ if camera else None}

@@ -81,6 +81,11 @@ def parser() -> argparse.ArgumentParser:
                                  "(the paper's protocol by default).")
     ap.add_argument("--algo", choices=("a2c", "ppo"), default="a2c", help="a2c: the paper's actor-critic; "
                     "ppo: rsl-rl-lib's PPO (default a2c)")
+    ap.add_argument("--recipe", choices=("deploy",), help="deploy: the project's recipe for a policy to deploy "
+                    "(DAgger from the MPC reference on curves and the line, wide starts, camera-like noise, "
+                    "randomised tables, 64x64; see services/policy/learn/recipe.py); explicit flags override it")
+    ap.add_argument("--teacher-horizon", type=POSITIVE_INT, help="--recipe deploy: the MPC teacher's look-ahead, "
+                    "steps (default 3)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the fish and the networks (default 0)")
     ap.add_argument("--envs", type=POSITIVE_INT, help="fish stepped together (default: 256)")
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
@@ -108,6 +113,10 @@ def parser() -> argparse.ArgumentParser:
                     help="std of Gaussian noise on v (m/s), d (m), alpha, beta (rad) seen by the policy")
     ap.add_argument("--randomize-D", type=float, default=0.0, help="per-fish relative spread of the table's D")
     ap.add_argument("--randomize-A", type=float, default=0.0, help="per-fish spread of the table's A, rad")
+    ap.add_argument("--randomize-bias", type=float, default=0.0,
+                    help="per-fish turn added to every entry of A (a fish that drifts), half-width, rad per step")
+    ap.add_argument("--randomize-split", type=float, default=0.0,
+                    help="per-fish turn moved from A's second half beat to its first, half-width, rad")
     ap.add_argument("--compile", action="store_true", help="torch.compile the environment step (faster at large "
                     "--envs; costs a compile of 5-30 s at start)")
     ap.add_argument("--resume", metavar="CKPT", help="start from this checkpoint's weights and optimizer state "
@@ -156,9 +165,24 @@ class _Ranks:
             self.dist.destroy_process_group()
 
 
+def explicit_flags(ap: argparse.ArgumentParser, argv) -> dict:
+    """The options given on the command line (dest -> value), defaults left out."""
+    import copy
+
+    quiet = copy.deepcopy(ap)
+    for action in quiet._actions:
+        action.default = argparse.SUPPRESS
+    return vars(quiet.parse_args(argv))
+
+
 def main(argv=None) -> int:
     ap = parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     a = ap.parse_args(argv)
+    if a.recipe:
+        return _main_recipe(ap, a, argv)
+    if a.teacher_horizon is not None:
+        ap.error("--teacher-horizon belongs to --recipe deploy")
     d = DEFAULTS[a.algo]
     for name in ("envs", "lr", "rollout", "entropy"):
         if getattr(a, name) is None:
@@ -187,7 +211,8 @@ def main(argv=None) -> int:
     if a.alpha0:
         starts["alpha0"] = tuple(a.alpha0)
     env_cfg = EnvConfig(n_envs=a.envs, curve=a.curve, **starts, obs_noise=tuple(a.obs_noise), randomize_D=a.randomize_D,
-                        randomize_A=a.randomize_A, seed=a.seed * 1000 + ranks.rank, device=device, model=model,
+                        randomize_A=a.randomize_A, randomize_bias=a.randomize_bias,
+                        randomize_split=a.randomize_split, seed=a.seed * 1000 + ranks.rank, device=device, model=model,
                         compile=a.compile)
     env = FishEnv(env_cfg)
     stop = StopRule(a.threshold, a.window)
@@ -368,6 +393,36 @@ def main(argv=None) -> int:
         sys.stderr.flush()
         os._exit(status)
     return status
+
+
+def _main_recipe(ap: argparse.ArgumentParser, a, argv) -> int:
+    from koi.services.policy.learn import recipe
+
+    explicit = explicit_flags(ap, argv)
+    wrong = [f"--{n.replace('_', '-')}" for n in recipe.NOT_APPLICABLE if n in explicit]
+    if wrong:
+        ap.error(f"{', '.join(wrong)} do{'es' if len(wrong) == 1 else ''} not apply to --recipe {a.recipe} "
+                 f"(it imitates the MPC by DAgger; see koi help train)")
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        ap.exit(2, "koi train: error: --recipe deploy runs in one process\n")
+    if a.teacher_horizon is not None and a.teacher_horizon > 3:
+        ap.error("--teacher-horizon must be 1..3 (7^H sequences per fish and step)")
+    if a.device.startswith("cuda") and not torch.cuda.is_available():
+        ap.exit(2, "koi train: error: --device cuda asked for, but torch sees no CUDA device\n")
+    try:
+        model = SurrogateModel.load(a.model) if a.model else SurrogateModel.default()
+    except ModelError as exc:
+        ap.exit(2, f"koi train: error: {exc}\n")
+    out = Path(a.out or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    doc = recipe.run(a, explicit, model, out)
+    if doc["signal"]:
+        return 128 + doc["signal"]
+    if a.publish:
+        from koi.services.policy.push import push
+
+        push(a, out / "policy.pt", a.name)
+    return 0
 
 
 def _cpu_copy(actor: torch.nn.Module) -> PolicyNet:

@@ -1,0 +1,152 @@
+"""Imitation of the MPC reference by DAgger: the learning half of `koi train --recipe deploy`.
+
+The teacher is the look-ahead controller of `koi.services.policy.mpc` (its `plan`, batched in
+torch over every fish of the batched environment): it knows the pose, the path and the table, the
+student sees only s_k = [t_a, v, d, alpha, beta] (with the camera-like noise of the recipe). Each
+round the fish swim `steps_per_round` steps; the teacher labels every state they visit; the
+student is fitted to all labels so far (cross-entropy against soft labels: the softmin of the
+teacher's least cost of each first action, temperature `tau` metres, so near-ties between actions
+teach a near-even choice instead of an arbitrary one). Round 0 is driven by the teacher, the later
+rounds by the student's greedy actions (DAgger, Ross et al. 2011: the student learns to recover
+from the states its own mistakes lead to).
+
+Stop rule: after at least `min_rounds` student-driven rounds, stop when the student's mean
+episode reward on the training curves has not beaten its best by `min_gain` for `patience`
+rounds, or after `max_rounds`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+
+from koi.services.policy.learn.env import FishEnv
+from koi.services.policy.learn.nets import PolicyNet
+from koi.services.policy.mpc import MPCConfig, plan
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """horizon: the teacher's look-ahead, steps; tau: soft-label temperature, m of cost; lr: Adam's
+    rate; batch: minibatch size; first_updates / updates: gradient steps after round 0 / each later
+    round; steps_per_round: env steps per round; min_rounds, max_rounds, patience, min_gain: the
+    stop rule (module docstring; min_gain in mean episode reward)."""
+
+    horizon: int = 2
+    tau: float = 0.003
+    lr: float = 3e-3
+    batch: int = 1024
+    first_updates: int = 1500
+    updates: int = 800
+    steps_per_round: int = 100
+    min_rounds: int = 3
+    max_rounds: int = 12
+    patience: int = 2
+    min_gain: float = 0.0005
+
+
+def teacher(env: FishEnv, cfg: MPCConfig, privileged: bool = True):
+    """(action [N], least cost of each first action [N, 7]) of the MPC for every fish of env; a
+    privileged teacher plans with each fish's own (randomised) table, else with the nominal one."""
+    D, A = (env.D, env.A) if privileged else (env.D0, env.A0)
+    return plan(env.table, D, A, env.ramp_base, env.h, env.effects, env.x, env.y, env.yaw, env.k,
+                env.m_prev, env.turn_prev, env.i_prev, env.rows, cfg)
+
+
+def soft_labels(cost, tau: float):
+    """Softmin over the first actions' costs [N, 7] at temperature tau (m): the label distribution."""
+    return torch.softmax(-(cost - cost.min(dim=1, keepdim=True).values) / tau, dim=1)
+
+
+class Dagger:
+    """The student, its optimiser and the aggregated labels; `round(envs, student_drives)`."""
+
+    def __init__(self, actor: PolicyNet, cfg: DaggerConfig, mpc: MPCConfig, seed: int):
+        self.actor, self.cfg, self.mpc = actor, cfg, mpc
+        self.optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+        self.obs: list[torch.Tensor] = []
+        self.labels: list[torch.Tensor] = []
+        self.gen = torch.Generator().manual_seed(seed)
+        self.history: list[float] = []  # mean reward of every finished episode, in order
+        self.episodes = 0
+
+    def collect(self, envs: list[FishEnv], student_drives: bool) -> list[float]:
+        """Swim every env `steps_per_round` steps; returns each env's mean finished-episode reward."""
+        sums = [0.0] * len(envs)
+        counts = [0] * len(envs)
+        obs = [e.observations() for e in envs]
+        for _ in range(self.cfg.steps_per_round):
+            for j, env in enumerate(envs):
+                m_t, cost = teacher(env, self.mpc)
+                self.obs.append(obs[j].float().cpu())
+                self.labels.append(soft_labels(cost, self.cfg.tau).float().cpu())
+                if student_drives:
+                    with torch.no_grad():
+                        m = torch.argmax(self.actor(obs[j].float()), dim=-1)
+                else:
+                    m = m_t
+                obs[j], _, done, info = env.step(m)
+                if bool(done.any()):
+                    ep = info["episode_reward"][done].double().cpu()
+                    sums[j] += float(ep.sum())
+                    counts[j] += int(ep.numel())
+                    if j == 0:
+                        self.history.extend(ep.tolist())
+                    self.episodes += int(ep.numel())
+        return [s / c if c else math.nan for s, c in zip(sums, counts)]
+
+    def fit(self, updates: int) -> float:
+        """`updates` minibatch steps of cross-entropy on all labels so far; the last minibatch's loss."""
+        X, Y = torch.cat(self.obs), torch.cat(self.labels)
+        dev = next(self.actor.parameters()).device
+        loss = torch.zeros(())
+        for _ in range(updates):
+            idx = torch.randint(0, X.shape[0], (self.cfg.batch,), generator=self.gen)
+            logits = self.actor(X[idx].to(dev))
+            loss = -(Y[idx].to(dev) * torch.log_softmax(logits, dim=-1)).sum(dim=-1).mean()
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+        return float(loss.detach())
+
+    def agreement(self, n: int = 50_000) -> float:
+        """Share of (the last n) labelled states where the student's greedy action is the teacher's."""
+        X, Y = torch.cat(self.obs)[-n:], torch.cat(self.labels)[-n:]
+        with torch.no_grad():
+            a = torch.argmax(self.actor(X.to(next(self.actor.parameters()).device)), dim=-1).cpu()
+        return float((a == torch.argmax(Y, dim=-1)).float().mean())
+
+    def train(self, envs: list[FishEnv], max_seconds: float, log=None, interrupted=lambda: False) -> dict:
+        """Rounds until the stop rule (or max_seconds, or interrupted() after a round); returns the
+        figures for train.json."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        rounds, best, since_best, reason = [], -math.inf, 0, "max_rounds"
+        for r in range(cfg.max_rounds):
+            returns = self.collect(envs, student_drives=r > 0)
+            loss = self.fit(cfg.first_updates if r == 0 else cfg.updates)
+            row = {"round": r, "driver": "student" if r > 0 else "teacher", "returns": returns, "loss": loss,
+                   "agreement": self.agreement(), "labels": sum(o.shape[0] for o in self.obs),
+                   "wall_s": time.perf_counter() - t0}
+            rounds.append(row)
+            if log:
+                log(row)
+            if r > 0:
+                if returns[0] > best + cfg.min_gain:
+                    best, since_best = returns[0], 0
+                else:
+                    since_best += 1
+                if r >= cfg.min_rounds and since_best >= cfg.patience:
+                    reason = "converged"
+                    break
+            if interrupted():
+                reason = "interrupted"
+                break
+            if time.perf_counter() - t0 > max_seconds:
+                reason = "max_seconds"
+                break
+        return {"rounds": rounds, "stopped_by": reason, "best_student_return": best,
+                "wall_s": time.perf_counter() - t0}

@@ -1,0 +1,161 @@
+"""`koi train --recipe deploy`: the project's recipe for a policy to deploy.
+
+Why each choice (the figures are in the README and on the learning issue):
+- Imitate the MPC reference by DAgger (`dagger.py`) instead of maximising the reward by trial:
+  the reward of eq. 9 separates a 2 cm from a 2.6 cm mean error by 0.01 per step, a signal PPO
+  and A2C need millions of episodes to resolve, while the teacher's choice is a label on every
+  state. The teacher looks `teacher_horizon` steps ahead with the exact surrogate table.
+- Curves and the line: 3/4 of the fish follow the curve generator's paths (degrees 6, 8, 10;
+  a pool of 256 drawn from the training seed, a stream disjoint from `koi eval`'s), 1/4 the
+  training line, so the policy that tracks curves also keeps the paper's line bar (0.94).
+- Starts wider than the evaluation's: on curves 0.35 m to either side and heading within pi/4
+  (`koi eval --start-offset 0.05 0.2 --start-heading 0.3` is inside that), on the line 0.6 m to
+  either side.
+- Observation noise like the camera's (3 mm, 0.02 rad: v 0.01 m/s, d 3 mm, alpha and beta 0.02
+  rad) on what the student sees; the teacher labels the true state.
+- Randomised tables (D by +-5 %, A by +-0.01 rad per entry and fish), with a privileged teacher
+  that plans with each fish's own table: the fish the student rides is never exactly the nominal
+  model, as the physics fish and the robot are not. A per-fish drift (`--randomize-bias`) and a
+  per-fish split of the beat's turn between its halves (`--randomize-split`) are available but
+  off: with them the student did worse, not better, on the physics fish (README).
+- Network: two hidden layers of 64 (tanh); the one ONNX input `obs` [batch, 5] is unchanged
+  (the observation carries what the student needs: no action history).
+Explicit flags override the recipe (`--envs`, `--hidden`, `--lr`, `--obs-noise`, `--randomize-D`,
+`--randomize-A`, `--d0`, `--alpha0`, `--curve`, `--max-seconds`, `--teacher-horizon`, ...);
+train.json records the recipe and what was overridden. SIGINT or SIGTERM ends the round in
+progress and writes the policy so far (train.json: `"complete": false`; exit status 128 + signal).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import signal
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+import koi.services
+from koi.services.policy.learn.a2c import greedy_eval
+from koi.services.policy.learn.dagger import Dagger, DaggerConfig
+from koi.services.policy.learn.env import EnvConfig, FishEnv
+from koi.services.policy.learn.nets import PolicyNet, make_checkpoint
+from koi.services.policy.mpc import MPCConfig
+
+RECIPES = ("deploy",)
+DEPLOY = {
+    "envs": 512,
+    "line_share": 0.25,
+    "curve": "bezier",
+    "n_curves": 256,
+    "d0": [-0.35, 0.35],
+    "line_d0": [-0.6, 0.6],
+    "alpha0": [-math.pi / 4, math.pi / 4],
+    "obs_noise": [0.01, 0.003, 0.02, 0.02],
+    "randomize_D": 0.05,
+    "randomize_A": 0.01,
+    "randomize_bias": 0.0,
+    "randomize_split": 0.0,
+    "hidden": [64, 64],
+    "lr": 3e-3,
+    "teacher_horizon": 3,
+    "max_seconds": 600.0,
+}
+"""The deploy recipe's settings (see the module docstring for why)."""
+
+OVERRIDABLE = {"envs": "envs", "curve": "curve", "d0": "d0", "alpha0": "alpha0", "obs_noise": "obs_noise",
+               "randomize_D": "randomize_D", "randomize_A": "randomize_A", "randomize_bias": "randomize_bias",
+               "randomize_split": "randomize_split", "hidden": "hidden", "lr": "lr",
+               "teacher_horizon": "teacher_horizon", "max_seconds": "max_seconds"}
+"""Recipe setting -> the koi train flag (argparse dest) that overrides it."""
+NOT_APPLICABLE = ("algo", "rollout", "entropy", "gamma", "compile", "resume", "window", "threshold", "max_episodes")
+"""Flags of the RL protocols that mean nothing to the deploy recipe: given with it, they are an error."""
+
+
+def settings(explicit: dict) -> tuple[dict, list[str]]:
+    """The recipe with the explicitly given flags applied, and the names overridden."""
+    rec = dict(DEPLOY)
+    over = []
+    for key, dest in OVERRIDABLE.items():
+        if dest in explicit:
+            rec[key] = explicit[dest]
+            over.append(key)
+    return rec, over
+
+
+def run(a, explicit: dict, model, out: Path, log=print) -> dict:
+    """Train by the deploy recipe into `out`; returns the train.json document."""
+    rec, over = settings(explicit)
+    torch.manual_seed(a.seed)
+    n_line = max(1, round(rec["envs"] * rec["line_share"])) if rec["line_share"] > 0 else 0
+    n_curve = max(1, rec["envs"] - n_line)
+    common = dict(obs_noise=tuple(rec["obs_noise"]), randomize_D=rec["randomize_D"], randomize_A=rec["randomize_A"],
+                  randomize_bias=rec["randomize_bias"], randomize_split=rec["randomize_split"],
+                  device=a.device, model=model, alpha0=tuple(rec["alpha0"]))
+    envs = [FishEnv(EnvConfig(n_envs=n_curve, curve=rec["curve"], curve_d0=tuple(rec["d0"]), n_curves=rec["n_curves"],
+                              seed=a.seed * 1000, **common))]
+    if n_line:
+        envs.append(FishEnv(EnvConfig(n_envs=n_line, curve="line", d0=tuple(rec["line_d0"]), seed=a.seed * 1000 + 1,
+                                      **common)))
+    actor = PolicyNet(tuple(rec["hidden"])).to(a.device)
+    cfg = DaggerConfig(horizon=rec["teacher_horizon"], lr=rec["lr"])
+    mpc = MPCConfig(horizon=cfg.horizon)
+    trainer = Dagger(actor, cfg, mpc, a.seed)
+
+    def progress(row):
+        if not a.no_progress:
+            rets = " ".join(f"{x:.4f}" for x in row["returns"])
+            print(f"round {row['round']} ({row['driver']} drives): mean episode reward {rets} (curves, line); "
+                  f"agreement with the teacher {row['agreement']:.3f}; {row['labels']} labels; {row['wall_s']:.0f} s",
+                  file=sys.stderr, flush=True)
+
+    asked: list[int] = []  # SIGINT/SIGTERM: finish the round, then write what there is
+
+    def on_signal(signum, _frame):
+        if asked:
+            raise KeyboardInterrupt
+        asked.append(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    t0 = time.perf_counter()
+    figures = trainer.train(envs, rec["max_seconds"], progress, lambda: bool(asked))
+    wall = time.perf_counter() - t0
+    actor_cpu = PolicyNet(tuple(rec["hidden"]))
+    actor_cpu.load_state_dict({k: v.detach().cpu() for k, v in actor.state_dict().items()})
+    actor_cpu.eval()
+    greedy = greedy_eval(actor_cpu, FishEnv(EnvConfig(n_envs=a.eval_episodes, curve="line", seed=a.seed + 10007,
+                                                      model=model)))
+    complete = figures["stopped_by"] != "interrupted"
+    train = {"complete": complete, "recipe": "deploy", "stopped_by": figures["stopped_by"],
+             "reached_stop_rule": figures["stopped_by"] in ("converged", "max_rounds"),
+             "rounds": figures["rounds"], "episodes": trainer.episodes,
+             "env_steps": sum(e.total_steps for e in envs), "wall_s": wall,
+             "greedy_eval": {"episodes": a.eval_episodes, "mean_reward": greedy, "bar": 0.94},
+             "seed": a.seed}
+    cfg_doc = {"recipe": "deploy", "settings": rec, "overridden": over, "dagger": asdict(cfg), "mpc": asdict(mpc),
+               "seed": a.seed, "device": a.device, "model": a.model or "embedded"}
+    ck = make_checkpoint(actor_cpu, "dagger", model.X, model.to_dict(), cfg_doc, train, None, trainer.optimizer)
+    from koi.services.policy.learn.export import export_onnx
+    from koi.services.policy.learn.plots import learning_curve
+    from koi.services.policy.learn.train import _atomic
+
+    _atomic(out / "policy.pt", lambda f: torch.save(ck, f))
+    _atomic(out / "policy.onnx", lambda f: export_onnx(
+        actor_cpu, f, {"koi_policy": f"dagger/{ck['version']}", "obs_order": "t_a,v,d,alpha,beta"}))
+    learning_curve(trainer.history, 50, greedy, out / "learning_curve.png",
+                   f"deploy recipe (DAgger from the MPC): {len(figures['rounds'])} rounds, {wall:.0f} s")
+    doc = {"koi_version": koi.services.__version__, "version": ck["version"], "complete": complete, "train": train,
+           "config": cfg_doc, "env": [{k: v for k, v in asdict(e.cfg).items() if k != "model"} for e in envs],
+           "model_source": model.source, "host": platform.node(), "torch": torch.__version__}
+    _atomic(out / "train.json", lambda f: f.write_bytes(json.dumps(doc, indent=1, default=str).encode()))
+    log(f"deploy recipe: {figures['stopped_by']} after {len(figures['rounds'])} rounds, {trainer.episodes} episodes, "
+        f"{wall:.1f} s; greedy line reward {greedy:.3f} over {a.eval_episodes} fresh episodes (bar 0.94); "
+        f"version {ck['version']}; outputs in {out}/")
+    doc["signal"] = asked[0] if asked else None
+    return doc
+

@@ -1,0 +1,75 @@
+"""`koi train --recipe deploy`: a short seeded budget already follows better than LOS; the recipe
+is recorded, explicit flags override it, flags that mean nothing to it are refused."""
+
+import json
+
+import numpy as np
+import pytest
+
+from koi.services.policy.learn import train
+from koi.services.policy.learn.evaluate import eval_curves, evaluate
+from koi.services.policy.learned import load_policy_file
+from koi.services.policy.los import LOSPolicy
+from koi.services.sim.surrogate import SurrogateModel
+
+
+@pytest.fixture(scope="module")
+def short_recipe(tmp_path_factory):
+    out = tmp_path_factory.mktemp("deploy")
+    # one round (the time cap ends it after the first), 2-step teacher, 128 fish: about 20 s
+    rc = train.main(["--recipe", "deploy", "--envs", "128", "--teacher-horizon", "2", "--max-seconds", "1",
+                     "--seed", "3", "--eval-episodes", "200", "--no-progress", "--out", str(out)])
+    assert rc == 0
+    return out, json.loads((out / "train.json").read_text())
+
+
+def test_the_recipes_policy_beats_los_on_unseen_curves(short_recipe):
+    out, doc = short_recipe
+    model = SurrogateModel.default()
+    policy = load_policy_file(out / "policy.onnx")
+    curves = eval_curves(5, 1, 4, offset=(0.05, 0.2), heading=0.3)  # wide starts, seeds the training never drew
+    res = evaluate({"policy": lambda: policy, "los": lambda: LOSPolicy(model=model)}, model, curves)
+    mine, los = res["summary"]["policy"], res["summary"]["los"]
+    assert mine["completion"] == 1.0
+    assert mine["e_bar"] < los["e_bar"], (mine, los)
+    assert doc["train"]["greedy_eval"]["mean_reward"] >= 0.94  # the paper's bar on the line, kept
+
+
+def test_train_json_records_the_recipe_and_the_overrides(short_recipe):
+    out, doc = short_recipe
+    cfg = doc["config"]
+    assert cfg["recipe"] == "deploy" and sorted(cfg["overridden"]) == ["envs", "max_seconds", "teacher_horizon"]
+    assert cfg["settings"]["envs"] == 128 and cfg["settings"]["hidden"] == [64, 64]
+    assert cfg["settings"]["teacher_horizon"] == 2 and cfg["mpc"]["horizon"] == 2
+    tr = doc["train"]
+    assert tr["stopped_by"] == "max_seconds" and len(tr["rounds"]) == 1 and tr["rounds"][0]["driver"] == "teacher"
+    assert tr["rounds"][0]["labels"] == 100 * 128
+    assert doc["version"] in load_policy_file(out / "policy.pt").name
+    assert [e["curve"] for e in doc["env"]] == ["bezier", "line"]
+    assert doc["env"][0]["curve_d0"] == [-0.35, 0.35] and doc["env"][0]["n_envs"] == 96
+
+
+@pytest.mark.parametrize("flag", [["--rollout", "4"], ["--algo", "ppo"], ["--resume", "x.pt"], ["--threshold", "0.9"]])
+def test_flags_of_the_rl_protocols_are_refused(flag, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main(["--recipe", "deploy", *flag, "--out", str(tmp_path)])
+    assert e.value.code == 2
+    assert f"{flag[0]} does not apply to --recipe deploy" in capsys.readouterr().err
+
+
+def test_the_teacher_horizon_belongs_to_the_recipe(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        train.main(["--teacher-horizon", "2", "--out", str(tmp_path)])
+    assert "--teacher-horizon belongs to --recipe deploy" in capsys.readouterr().err
+
+
+def test_soft_labels_prefer_the_cheaper_action():
+    import torch
+
+    from koi.services.policy.learn.dagger import soft_labels
+
+    cost = torch.tensor([[0.010, 0.013, 0.040, 0.010, 0.5, 0.5, 0.5]])
+    p = soft_labels(cost, 0.003)[0]
+    assert abs(float(p.sum()) - 1) < 1e-6
+    assert float(p[0]) == pytest.approx(float(p[3])) and p[0] > p[1] > p[2] > p[4]
+    assert np.isclose(float(p[1] / p[0]), np.exp(-1.0))

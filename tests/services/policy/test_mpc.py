@@ -1,0 +1,86 @@
+"""The MPC reference: better than LOS on seeded curves, one planner for one fish and for a batch."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from koi.services.guidance import bezier, path
+from koi.services.guidance.curves import random_curve
+from koi.services.loop import run_episode
+from koi.services.policy.learn.evaluate import eval_curves, evaluate
+from koi.services.policy.los import LOSPolicy
+from koi.services.policy.mpc import MPCConfig, MPCPolicy, plan
+from koi.services.sim.surrogate import SurrogateModel
+
+
+def test_mpc_beats_los_on_seeded_curves():
+    model = SurrogateModel.default()
+    curves = eval_curves(3, 1, 3)
+    res = evaluate({"mpc": lambda: MPCPolicy(model), "los": lambda: LOSPolicy(model=model)}, model, curves)
+    mpc, los = res["summary"]["mpc"], res["summary"]["los"]
+    assert mpc["completion"] == 1.0 and los["completion"] == 1.0
+    assert mpc["e_bar"] < 0.95 * los["e_bar"], (mpc, los)
+    assert mpc["e_max"] <= los["e_max"] + 0.005
+
+
+def test_mpc_needs_the_path_and_the_pose():
+    with pytest.raises(RuntimeError, match="needs the path"):
+        MPCPolicy().act(0, 0.0, 0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="horizon"):
+        MPCPolicy(cfg=MPCConfig(horizon=0))
+
+
+def test_the_batched_plan_decides_as_the_one_fish_plan():
+    """The trainer's teacher (torch, many fish on many paths) and the loop's MPC (numpy, one fish)
+    are one function: the same actions and costs to 1e-9 in float64."""
+    model = SurrogateModel.default()
+    rng = np.random.default_rng(4)
+    curves = [random_curve(rng, d) for d in (6, 8, 10)]
+    table = path.build(curves)
+    n = 12
+    rows = np.arange(n) % 3
+    (B0,) = bezier.evaluate(table.P[rows], np.full(n, 0.1))
+    x, y = B0[:, 0] + rng.uniform(-0.1, 0.1, n), B0[:, 1] + rng.uniform(-0.1, 0.1, n)
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    k = rng.integers(0, 50, n)
+    m_prev = rng.integers(-1, 7, n)
+    turn_prev = rng.uniform(-0.2, 0.2, n)
+    from koi.services.guidance.geometry import locate
+
+    i_prev = locate(table, x, y, rows).i
+    cfg = MPCConfig()
+    tt = table.to(__import__("array_api_compat.torch", fromlist=["x"]), "cpu", torch.float64)
+    T = lambda a: torch.as_tensor(a)  # noqa: E731
+    best_t, cost_t = plan(tt, T(model.D), T(model.A), model.ramp_base, model.h, model.effects, T(x), T(y), T(yaw),
+                          T(k), T(m_prev), T(turn_prev), T(i_prev), T(rows), cfg)
+    for j in range(n):
+        one = path.build([curves[rows[j]]])
+        best, cost = plan(one, model.D, model.A, model.ramp_base, model.h, model.effects, x[j:j + 1], y[j:j + 1],
+                          yaw[j:j + 1], k[j:j + 1], m_prev[j:j + 1], turn_prev[j:j + 1], i_prev[j:j + 1],
+                          np.zeros(1, dtype=np.int64), cfg)
+        assert int(best[0]) == int(best_t[j])
+        np.testing.assert_allclose(cost[0], cost_t[j].numpy(), atol=1e-9)
+
+
+def test_mpc_with_the_models_effects_uses_them():
+    """An actuator bias the table leaves out: the MPC that models it (the effects block) follows
+    better than the one that does not, on a fish that has it."""
+    base = SurrogateModel.default()
+    biased = base.with_effects({"actuator_bias": {"rad_per_step": 0.06}})
+    P, start = random_curve(np.random.default_rng(11), 8), None
+    from koi.services.guidance.curves import start_near
+
+    start = start_near(np.random.default_rng(12), P)
+    knows = run_episode(biased, P, start, MPCPolicy(biased))
+    blind = run_episode(biased, P, start, MPCPolicy(base))
+    assert knows["e_bar"] < blind["e_bar"]
+
+
+def test_bernstein_by_products_equals_the_power_form():
+    w = np.linspace(0.0, 1.0, 101)
+    for n in (1, 2, 6, 10):
+        i = np.arange(n + 1)
+        ref = np.array([math.comb(n, j) for j in i]) * w[:, None] ** i * (1 - w[:, None]) ** (n - i)
+        np.testing.assert_allclose(bezier._bernstein(w, n, np), ref, rtol=0, atol=1e-15)
