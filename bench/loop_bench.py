@@ -2,10 +2,12 @@
 published (its `stamp`, set by the sim) to the action for it arriving (at this client).
 
 Starts a router and the sim, guidance and policy services as processes on loopback, exactly as
-`koi up --sim` does, and drives --episodes seeded episodes (curve kind --curve). Prints the
-figures; medians and percentiles over all steps of one run.
+`koi up --sim` does, and drives --episodes seeded episodes (curve kind --curve). Then, in the same
+run, the bare topology (bench/bare_relay.py: a router and three processes relaying msgpack maps,
+no work) for as many steps, and prints Koi's rate as a share of the bare rate and the two p99s.
+Medians and percentiles over all steps of one run.
 
-    python bench/loop_bench.py [--episodes 30] [--curve paper]
+    python bench/loop_bench.py [--episodes 30] [--curve paper] [--policy los|mpc]
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=30)
     ap.add_argument("--curve", default="paper")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--policy", default="los", help="policy service's --policy (default los)")
     a = ap.parse_args()
     port = procs.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -48,7 +51,7 @@ def main() -> int:
         common = ["--connect", endpoint]
         children.append(procs.start("sim", "koi.services.sim", common + ["--lockstep"], logs))
         children.append(procs.start("guidance", "koi.services.guidance", common, logs))
-        children.append(procs.start("policy", "koi.services.policy", common, logs))
+        children.append(procs.start("policy", "koi.services.policy", common + ["--policy", a.policy], logs))
         s = zenoh.open(zenoh_config(_ap.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])))
         keys = Keys()
         watch = AliveWatch(s, keys.all_tokens)
@@ -80,7 +83,41 @@ def main() -> int:
     print(f"pose published -> action received: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
           f"max {lat.max():.2f} ms")
     print(f"pose k -> pose k+1 (one full step round): p50 {np.percentile(st, 50):.2f} ms, p99 {np.percentile(st, 99):.2f} ms")
+    bare = bare_topology(max(1, n_steps // 100), logs)
+    bare_rate = bare["steps"] / bare["seconds"]
+    blat = np.array(bare["latency_s"]) * 1e3
+    print(f"bare topology (router + 3 relay processes, msgpack maps, no work): {bare_rate:.0f} steps/s; pose -> action "
+          f"p50 {np.percentile(blat, 50):.2f} ms, p99 {np.percentile(blat, 99):.2f} ms")
+    print(f"Koi / bare: rate {n_steps / loop_s / bare_rate:.2f}, p99 {np.percentile(lat, 99) / np.percentile(blat, 99):.2f} x")
     return 0
+
+
+def bare_topology(runs: int, logs: Path) -> dict:
+    """Run bench/bare_relay.py's topology for `runs` runs of 100 steps; its drive() figures."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    sys.path.insert(0, str(here))
+    import bare_relay
+
+    port = procs.free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = procs.start("bare-router", "koi.services.router", ["--listen", endpoint], logs)
+    relays = []
+    try:
+        procs.wait_port(router, port, 10)
+        for role in ("sim", "guidance", "policy"):
+            p = subprocess.Popen([sys.executable, str(here / "bare_relay.py"), role, endpoint], stdout=subprocess.PIPE,
+                                 stderr=open(logs / f"bare-{role}.log", "w"), text=True)
+            relays.append(p)
+            if p.stdout.readline().strip() != "ready":
+                raise RuntimeError(f"bare {role} relay did not start (see {logs})")
+        return bare_relay.drive(endpoint, 100, runs)
+    finally:
+        for p in relays:
+            p.kill()
+            p.wait()
+        procs.stop_all([router])
 
 
 if __name__ == "__main__":

@@ -12,9 +12,14 @@ import numpy as np
 from array_api_compat import array_namespace, device
 
 
+SMALL = 4096
+"""Below this many basis values the basis is computed with one elementwise power (fewest array
+operations: a one-fish observation is bound by per-operation overhead); above it by repeated
+products (an elementwise pow with an array exponent is several times slower per element)."""
+
+
 def _powers(w, n: int, xp) -> list:
-    """[w^0, w^1, ..., w^n] by repeated products (an elementwise pow with an array exponent is
-    several times slower)."""
+    """[w^0, w^1, ..., w^n] by repeated products."""
     out = [xp.ones_like(w)]
     for _ in range(n):
         out.append(out[-1] * w)
@@ -24,6 +29,10 @@ def _powers(w, n: int, xp) -> list:
 def _bernstein(w, n: int, xp):
     """Bernstein basis b_{i,n}(w), shaped [..., n+1]."""
     coeff = xp.asarray([math.comb(n, j) for j in range(n + 1)], dtype=w.dtype, device=device(w))
+    if math.prod(w.shape) * (n + 1) < SMALL:
+        i = xp.arange(n + 1, dtype=w.dtype, device=device(w))
+        w_ = w[..., None]
+        return coeff * w_**i * (1.0 - w_) ** (n - i)
     a, b = _powers(w, n, xp), _powers(1.0 - w, n, xp)
     return coeff * xp.stack([a[i] * b[n - i] for i in range(n + 1)], axis=-1)
 

@@ -1,6 +1,9 @@
 """The physics fish: a planar swimmer of a head and three links, driven by the CPG through servos.
 
-Pure numpy, batched over N fish (every state array has the fish first). A fish model (body,
+Batched over N fish (every state array has the fish first), written against an array namespace:
+numpy by default (the reference the services, `koi experiment` and `koi mismatch` run), torch
+(`PhysicsFish(n, model, xp=array_api_compat.torch, device=...)`) for batched training on CPU or
+GPU; the two agree to rounding (tests/services/sim/test_physics_torch.py). A fish model (body,
 servos, calibration, switchable effects) comes from one JSON file (`koi.services.sim.fishmodel`); the
 shipped default is `physics_fish.json`, calibrated against Table 1 (see its "calibration" block
 and bench/physics_calibration.py).
@@ -69,6 +72,7 @@ import dataclasses
 import math
 
 import numpy as np
+from array_api_compat import array_namespace
 
 from koi.services.sim import cpg
 from koi.services.sim.fishmodel import FishModel
@@ -81,17 +85,19 @@ def pump_field(xy, speed: float, sense: float, tank):
     """The circulation cell of a pump in the tank: stream function
     psi = A sin(pi x / Lx) sin(pi y / Ly), no flow through the walls, largest speed `speed` (m/s)
     at the middle of the long walls; sense +1 counter-clockwise. xy [..., 2] (m) -> [..., 2] m/s."""
+    xp = array_namespace(xy)
     Lx, Ly = tank
     A = sense * speed * Ly / math.pi
     x, y = xy[..., 0], xy[..., 1]
-    u = A * (math.pi / Ly) * np.sin(math.pi * x / Lx) * np.cos(math.pi * y / Ly)  # d psi / dy
-    v = -A * (math.pi / Lx) * np.cos(math.pi * x / Lx) * np.sin(math.pi * y / Ly)  # -d psi / dx
-    return np.stack([u, v], axis=-1)
+    u = A * (math.pi / Ly) * xp.sin(math.pi * x / Lx) * xp.cos(math.pi * y / Ly)  # d psi / dy
+    v = -A * (math.pi / Lx) * xp.cos(math.pi * x / Lx) * xp.sin(math.pi * y / Ly)  # -d psi / dx
+    return xp.stack([u, v], axis=-1)
 
 
 def solve3(A, b):
     """x with A x = b for a batch of 3 x 3 systems, A [N, 3, 3], b [N, 3] (Cramer's rule written
     out: on small batches it is several times faster than numpy.linalg.solve)."""
+    xp = array_namespace(A)
     a00, a01, a02 = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
     a10, a11, a12 = A[:, 1, 0], A[:, 1, 1], A[:, 1, 2]
     a20, a21, a22 = A[:, 2, 0], A[:, 2, 1], A[:, 2, 2]
@@ -103,7 +109,12 @@ def solve3(A, b):
     x0 = b0 * m0 + a01 * (b2 * a12 - b1 * a22) + a02 * (b1 * a21 - b2 * a11)
     x1 = a00 * (b1 * a22 - b2 * a12) + b0 * m1 + a02 * (b2 * a10 - b1 * a20)
     x2 = a00 * (b2 * a11 - b1 * a21) + a01 * (b1 * a20 - b2 * a10) + b0 * m2
-    return np.stack([x0, x1, x2], axis=-1) / det[:, None]
+    return xp.stack([x0, x1, x2], axis=-1) / det[:, None]
+
+
+def _matvec(M, v, xp):
+    """M [N, i, j] times v [N, j] -> [N, i]."""
+    return xp.matmul(M, v[..., None])[..., 0]
 
 
 class PhysicsFish:
@@ -112,72 +123,93 @@ class PhysicsFish:
     State: head centre and heading q = (X, Y, theta) [N, 3] (m, rad) and its rates qd, servo angles
     phi [N, 3] (rad) and rates phid, the CPG state, the time within the current step tau [N] and
     the session time t_session [N] (s, for battery fade). `u_prev` [N] is the last step's input
-    (for the command delay)."""
+    (for the command delay). `xp`: the array namespace of the state (numpy by default; e.g.
+    `array_api_compat.torch`), `device` its device, float64 throughout."""
 
-    def __init__(self, n: int, model: FishModel | None = None):
+    def __init__(self, n: int, model: FishModel | None = None, xp=np, device=None):
         self.n = n
+        self.xp, self.device = xp, device
         self.model = model = model or FishModel.default()
         b = model.body
-        self.l = np.asarray(b.length, dtype=np.float64)
-        self.m = np.asarray(b.mass, dtype=np.float64)
-        self.h = np.asarray(b.height, dtype=np.float64)
-        self.C_N = np.asarray(b.C_N, dtype=np.float64)
-        self.I = self.m * self.l**2 / 12.0
-        self.m_n = math.pi / 4 * RHO * self.h**2 * self.l * b.beta
-        self.m_a = b.axial_ratio * self.m_n
-        self.I_a = self.m_n * self.l**2 / 12.0
-        self.A_side = self.h * self.l
-        self.A_wet = 2.0 * self.h * self.l
-        self.CfA_wet = b.C_f * self.A_wet  # skin friction C_f A_wet per link, m^2
+        c = self._const
+        l_ = np.asarray(b.length, dtype=np.float64)
+        m_ = np.asarray(b.mass, dtype=np.float64)
+        h_ = np.asarray(b.height, dtype=np.float64)
+        self.l, self.m, self.h = c(l_), c(m_), c(h_)
+        self.C_N = c(b.C_N)
+        self.I = c(m_ * l_**2 / 12.0)
+        m_n = math.pi / 4 * RHO * h_**2 * l_ * b.beta
+        self.m_n = c(m_n)
+        self.m_a = c(b.axial_ratio * m_n)
+        self.I_a = c(m_n * l_**2 / 12.0)
+        self.A_side = c(h_ * l_)
+        self.A_wet = c(2.0 * h_ * l_)
+        self.CfA_wet = c(b.C_f * 2.0 * h_ * l_)  # skin friction C_f A_wet per link, m^2
         self.m_te = math.pi / 4 * RHO * b.fin_span**2 * b.beta
+        self.l_tail = float(l_[-1])
         e = model.effects
         self.CdA_head = b.C_D_head * b.A_front + (e.added_drag or 0.0)
-        L = len(self.l)
+        L = len(l_)
         # link centres r_i = R + sum_j a[i, j] e(theta_j), R the head's centre
         a = np.zeros((L, L))
         for i in range(1, L):
-            a[i, 0] = -self.l[0] / 2
+            a[i, 0] = -l_[0] / 2
             for j in range(1, i):
-                a[i, j] = -self.l[j]
-            a[i, i] = -self.l[i] / 2
-        self.a = a
+                a[i, j] = -l_[j]
+            a[i, i] = -l_[i] / 2
+        self.a, self.aT = c(a), c(a.T.copy())
+        self.com_off = float(m_ @ a[:, 0] / m_.sum())  # centre of gravity along the heading from R
         # d alpha_i / dz for z = (X'', Y'', theta'', phi_1'', phi_2'', phi_3''): link i turns
         # with the head and against every joint ahead of it (theta_i = theta - sum_{j <= i} phi_j)
         S = np.zeros((L, 6))
         S[:, 2] = 1.0
         for i in range(1, L):
             S[i, 3:3 + i] = -1.0
-        self.S = S
-        self.behind = np.tril(np.ones((L, L))).T.copy()  # [o, i]: link i is link o or behind it
-        self.behind[0] = 1.0  # R, the head's centre: every link
+        self.S, self.S_joints = c(S), c(S[:, 2:].copy())
+        behind = np.tril(np.ones((L, L))).T.copy()  # [o, i]: link i is link o or behind it
+        behind[0] = 1.0  # R, the head's centre: every link
+        self.behind, self.behind_T, self._behind_np = c(behind), c(behind.T.copy()), behind
         # contact points (walls): the nose, the three joints and the tail tip, each on a link at
         # an offset along it from its centre
         self.pt_link = np.array([0, 1, 2, 3, 3])
-        self.pt_off = np.array([self.l[0] / 2, self.l[1] / 2, self.l[2] / 2, self.l[3] / 2, -self.l[3] / 2])
-        self.bias_cpg = model.cpg.bias()
-        self.joint_bias = np.asarray(model.servo.bias, dtype=np.float64) + np.asarray(e.joint_bias or (0.0, 0.0, 0.0))
-        self.t_session = np.zeros(n)
-        self.amplitude = np.ones(n)  # the CPG's amplitude target, a share of R (0: stop swimming)
+        self.pt_off = c([l_[0] / 2, l_[1] / 2, l_[2] / 2, l_[3] / 2, -l_[3] / 2])
+        self._behind_pts = {}  # point-force links -> the columns of `behind` they need
+        self.bias_cpg = c(model.cpg.bias())
+        self.joint_bias = c(np.asarray(model.servo.bias, dtype=np.float64) + np.asarray(e.joint_bias or (0.0, 0.0, 0.0)))
+        self.eye3 = c(np.eye(3))
+        self.t_session = self._zeros(n)
+        self.amplitude = self._zeros(n) + 1.0  # the CPG's amplitude target, a share of R (0: stop swimming)
         self.reset()
+
+    # --- arrays -----------------------------------------------------------------------------------
+    def _const(self, a):
+        """A float64 array of this fish's namespace and device."""
+        return self.xp.asarray(np.asarray(a, dtype=np.float64), dtype=self.xp.float64, device=self.device)
+
+    def _zeros(self, *shape):
+        return self.xp.zeros(shape, dtype=self.xp.float64, device=self.device)
+
+    def _copy(self, a):
+        return self.xp.asarray(a, copy=True)
 
     # --- state ------------------------------------------------------------------------------------
     def reset(self, x=0.0, y=0.0, yaw=0.0, ids=None) -> None:
         """Put fish `ids` (all by default) at rest, straight, centre of gravity at (x, y) (m),
         heading yaw (rad); CPG at rest. The session clock (battery) keeps running."""
-        n = self.n
+        xp, n = self.xp, self.n
         if ids is None:
-            ids = np.arange(n)
-            self.q = np.zeros((n, 3))
-            self.qd = np.zeros((n, 3))
-            self.phi = np.zeros((n, 3))
-            self.phid = np.zeros((n, 3))
-            self.cpg = cpg.CPGState.rest((n,))
-            self.tau = np.zeros(n)
-            self.u_prev = np.zeros(n)
-        ids = np.asarray(ids)
-        off = self.m @ self.a[:, 0] / self.m.sum()  # centre of gravity along the heading from R
-        x, y, yaw = (np.broadcast_to(np.asarray(v, dtype=np.float64), ids.shape) for v in (x, y, yaw))
-        self.q[ids] = np.stack([x - off * np.cos(yaw), y - off * np.sin(yaw), yaw], -1)
+            ids = xp.arange(n, device=self.device)
+            self.q = self._zeros(n, 3)
+            self.qd = self._zeros(n, 3)
+            self.phi = self._zeros(n, 3)
+            self.phid = self._zeros(n, 3)
+            self.cpg = cpg.CPGState(*(self._zeros(n, 3) for _ in range(4)))
+            self.tau = self._zeros(n)
+            self.u_prev = self._zeros(n)
+        ids = xp.asarray(ids, device=self.device)
+        off = self.com_off
+        x, y, yaw = (xp.broadcast_to(xp.asarray(v, dtype=xp.float64, device=self.device), ids.shape) for v in (x, y, yaw))
+        self.q[ids] = xp.stack([x - off * xp.cos(yaw), y - off * xp.sin(yaw), yaw], axis=-1)
         for arr in (self.qd, self.phi, self.phid, self.cpg.r, self.cpg.x, self.cpg.phi, self.cpg.phi_dot):
             arr[ids] = 0.0
         self.tau[ids] = 0.0
@@ -186,44 +218,48 @@ class PhysicsFish:
     def snapshot(self) -> tuple:
         """A copy of the whole state (for re-planning a step)."""
         c = self.cpg
-        return tuple(np.copy(v) for v in (self.q, self.qd, self.phi, self.phid, c.r, c.x, c.phi, c.phi_dot,
-                                          self.tau, self.u_prev, self.t_session, self.amplitude))
+        return tuple(self._copy(v) for v in (self.q, self.qd, self.phi, self.phid, c.r, c.x, c.phi, c.phi_dot,
+                                             self.tau, self.u_prev, self.t_session, self.amplitude))
 
     def restore(self, snap: tuple) -> None:
         (self.q, self.qd, self.phi, self.phid, r, x, ph, phd, self.tau, self.u_prev, self.t_session,
-         self.amplitude) = (np.copy(v) for v in snap)
+         self.amplitude) = (self._copy(v) for v in snap)
         self.cpg = cpg.CPGState(r, x, ph, phd)
 
     # --- kinematics -------------------------------------------------------------------------------
     def link_angles(self, q, phi):
         """Absolute link angles [N, 4] (rad); link i points from its tail end toward its head end
         along e(theta_i)."""
-        cum = np.concatenate([np.zeros((q.shape[0], 1)), -np.cumsum(phi, axis=1)], axis=1)
+        xp = self.xp
+        cum = xp.concat([self._zeros(q.shape[0], 1), -xp.cumulative_sum(phi, axis=1)], axis=1)
         return q[:, 2:3] + cum
 
     def centres(self, q, phi):
         """Link centres [N, 4, 2] (m)."""
+        xp = self.xp
         th = self.link_angles(q, phi)
-        return np.stack([q[:, 0:1] + np.cos(th) @ self.a.T, q[:, 1:2] + np.sin(th) @ self.a.T], axis=-1)
+        return xp.stack([q[:, 0:1] + xp.cos(th) @ self.aT, q[:, 1:2] + xp.sin(th) @ self.aT], axis=-1)
 
     def centre_of_mass(self, q=None, phi=None):
         """Centre of gravity [N, 2] (m)."""
         q = self.q if q is None else q
         phi = self.phi if phi is None else phi
-        return np.einsum("nld,l->nd", self.centres(q, phi), self.m) / self.m.sum()
+        r = self.centres(q, phi)
+        return self.xp.sum(r * self.m[None, :, None], axis=1) / self.xp.sum(self.m)
 
     def points(self, q=None, phi=None):
         """The contact points [N, 5, 2] (m): nose, joints 1-3, tail tip."""
+        xp = self.xp
         q = self.q if q is None else q
         phi = self.phi if phi is None else phi
         th = self.link_angles(q, phi)[:, self.pt_link]
         r = self.centres(q, phi)[:, self.pt_link]
-        return r + self.pt_off[:, None] * np.stack([np.cos(th), np.sin(th)], -1)
+        return r + self.pt_off[:, None] * xp.stack([xp.cos(th), xp.sin(th)], axis=-1)
 
     def pose(self):
         """(x, y, yaw) [N] each: the centre of gravity (m) and the head's heading (rad, unwrapped)."""
         com = self.centre_of_mass()
-        return com[:, 0], com[:, 1], self.q[:, 2].copy()
+        return com[:, 0], com[:, 1], self._copy(self.q[:, 2])
 
     # --- the flow ---------------------------------------------------------------------------------
     def current_at(self, xy):
@@ -232,7 +268,7 @@ class PhysicsFish:
         if c is None:
             return None
         if c.kind == "uniform":
-            return np.broadcast_to(np.asarray(c.velocity, dtype=np.float64), xy.shape)
+            return self.xp.broadcast_to(self._const(c.velocity), xy.shape)
         return pump_field(xy, c.speed, c.sense, self.model.effects.tank)
 
     def current_accel(self, xy):
@@ -242,9 +278,10 @@ class PhysicsFish:
         if c is None or c.kind == "uniform":
             return None
         eps = 1e-4
+        ex, ey = self._const([eps, 0.0]), self._const([0.0, eps])
         u = self.current_at(xy)
-        dx = (self.current_at(xy + [eps, 0.0]) - self.current_at(xy - [eps, 0.0])) / (2 * eps)
-        dy = (self.current_at(xy + [0.0, eps]) - self.current_at(xy - [0.0, eps])) / (2 * eps)
+        dx = (self.current_at(xy + ex) - self.current_at(xy - ex)) / (2 * eps)
+        dy = (self.current_at(xy + ey) - self.current_at(xy - ey)) / (2 * eps)
         return u[..., 0:1] * dx + u[..., 1:2] * dy
 
     # --- dynamics ---------------------------------------------------------------------------------
@@ -252,22 +289,24 @@ class PhysicsFish:
         """Per link [N, L]: angle th (rad), its cos and sin (tangent e = (c, s) toward the head,
         normal n = (-s, c)), angular rate om (rad/s), centre relative to R (rx, ry, m) and centre
         velocity (vx, vy, m/s): v_i = R' + sum_j a_ij om_j n_j."""
+        xp = self.xp
         n = q.shape[0]
         th = self.link_angles(q, phi)
-        om = qd[:, 2:3] + np.concatenate([np.zeros((n, 1)), -np.cumsum(phid, axis=1)], axis=1)
-        c, s = np.cos(th), np.sin(th)
-        rx, ry = c @ self.a.T, s @ self.a.T
-        vx = qd[:, 0:1] + (-s * om) @ self.a.T
-        vy = qd[:, 1:2] + (c * om) @ self.a.T
+        om = qd[:, 2:3] + xp.concat([self._zeros(n, 1), -xp.cumulative_sum(phid, axis=1)], axis=1)
+        c, s = xp.cos(th), xp.sin(th)
+        rx, ry = c @ self.aT, s @ self.aT
+        vx = qd[:, 0:1] + (-s * om) @ self.aT
+        vy = qd[:, 1:2] + (c * om) @ self.aT
         return th, c, s, om, rx, ry, vx, vy
 
     def wall_force(self):
         """The walls' total contact force on each fish now [N, 2] (N); zero without walls."""
+        xp = self.xp
         if self.model.effects.walls is None:
-            return np.zeros((self.n, 2))
+            return self._zeros(self.n, 2)
         th, _, _, om, rx, ry, vx, vy = self.link_state(self.q, self.qd, self.phi, self.phid)
         fx, fy, _, _ = self.contact(self.q, th, rx, ry, vx, vy, om)
-        return np.stack([fx.sum(1), fy.sum(1)], -1)
+        return xp.stack([xp.sum(fx, axis=1), xp.sum(fy, axis=1)], axis=-1)
 
     def equations(self, q, qd, phi, phid):
         """The equations of motion, linear in z = (X'', Y'', theta'', phi_1'', phi_2'', phi_3''):
@@ -284,20 +323,21 @@ class PhysicsFish:
         H_i = I_i alpha_i + munk_i - tau_i. The body's balance sums them over all links against
         the trailing-edge force and the wall contacts; the moment about joint j sums them over
         the links behind it."""
+        xp = self.xp
         n = q.shape[0]
-        L = len(self.l)
+        L = self.a.shape[0]
         th, c, s, om, rx, ry, vx, vy = self.link_state(q, qd, phi, phid)
         # d alpha_i / dz = S[i] and d a_i / dz = Ja[:, i] ([N, L, 2, 6]); centripetal b_i
         S = self.S
-        Ja = np.zeros((n, L, 2, 6))
+        Ja = self._zeros(n, L, 2, 6)
         Ja[:, :, 0, 0] = 1.0
         Ja[:, :, 1, 1] = 1.0
         # sum_k a_ik n_k S_k: [N, L, 6] per component
-        Ja[:, :, 0, 2:] = (-s[:, None, :] * self.a) @ S[:, 2:]
-        Ja[:, :, 1, 2:] = (c[:, None, :] * self.a) @ S[:, 2:]
-        bx = (-c * om**2) @ self.a.T
-        by = (-s * om**2) @ self.a.T
-        centres = np.stack([q[:, 0:1] + rx, q[:, 1:2] + ry], -1)
+        Ja[:, :, 0, 2:] = (-s[:, None, :] * self.a) @ self.S_joints
+        Ja[:, :, 1, 2:] = (c[:, None, :] * self.a) @ self.S_joints
+        bx = (-c * om**2) @ self.aT
+        by = (-s * om**2) @ self.aT
+        centres = xp.stack([q[:, 0:1] + rx, q[:, 1:2] + ry], axis=-1)
         ux, uy = vx, vy  # velocity relative to the water
         flow = self.current_at(centres)
         if flow is not None:
@@ -305,12 +345,12 @@ class PhysicsFish:
         vt = ux * c + uy * s
         vn = -ux * s + uy * c
         # resistive forces
-        Ft = -0.5 * RHO * self.CfA_wet * np.abs(vt) * vt
-        Ft[:, 0] -= 0.5 * RHO * self.CdA_head * np.abs(vt[:, 0]) * vt[:, 0]
-        Fn = -0.5 * RHO * self.C_N * self.A_side * np.abs(vn) * vn
+        Ft = -0.5 * RHO * self.CfA_wet * xp.abs(vt) * vt
+        Ft[:, 0] -= 0.5 * RHO * self.CdA_head * xp.abs(vt[:, 0]) * vt[:, 0]
+        Fn = -0.5 * RHO * self.C_N * self.A_side * xp.abs(vn) * vn
         Fx = Ft * c - Fn * s
         Fy = Ft * s + Fn * c
-        tau = -(1.0 / 64.0) * RHO * self.C_N * self.h * self.l**4 * np.abs(om) * om
+        tau = -(1.0 / 64.0) * RHO * self.C_N * self.h * self.l**4 * xp.abs(om) * om
         # added mass: p = m_a vt e + m_n vn n; with e' = om n and n' = -om e, the velocity part of
         # dp/dt is om (m_a - m_n)(vn e + vt n); the fluid's moment on the link is -(v x p)
         k = om * (self.m_a - self.m_n)
@@ -326,18 +366,19 @@ class PhysicsFish:
             Fx = Fx + Mxx * acc[..., 0] + Mxy * acc[..., 1]
             Fy = Fy + Mxy * acc[..., 0] + Myy * acc[..., 1]
         # the trailing edge: the tip of the last link
-        lt = self.l[-1] / 2
+        lt = self.l_tail / 2
         tip_rx, tip_ry = rx[:, -1] - lt * c[:, -1], ry[:, -1] - lt * s[:, -1]
         tvx = vx[:, -1] + lt * s[:, -1] * om[:, -1]
         tvy = vy[:, -1] - lt * c[:, -1] * om[:, -1]
         if flow is not None:
-            tf = self.current_at(np.stack([q[:, 0] + tip_rx, q[:, 1] + tip_ry], -1))
+            tf = self.current_at(xp.stack([q[:, 0] + tip_rx, q[:, 1] + tip_ry], axis=-1))
             tvx, tvy = tvx - tf[:, 0], tvy - tf[:, 1]
         u_te = tvx * c[:, -1] + tvy * s[:, -1]
         w_te = -tvx * s[:, -1] + tvy * c[:, -1]
-        w_sep = self.model.body.w_sep + np.abs(u_te) * math.tan(self.model.body.stall_angle)
-        if np.any(w_sep > 0):
-            w_te = w_sep * np.tanh(w_te / np.where(w_sep > 0, w_sep, 1.0))
+        body = self.model.body
+        w_sep = body.w_sep + xp.abs(u_te) * math.tan(body.stall_angle)
+        if bool(xp.any(w_sep > 0)):
+            w_te = w_sep * xp.tanh(w_te / xp.where(w_sep > 0, w_sep, xp.ones_like(w_sep)))
         gain = self.m_te * self.wall_gain(q[:, 0] + tip_rx, q[:, 1] + tip_ry)
         f_t = gain * 0.5 * w_te**2
         f_n = -gain * u_te * w_te
@@ -348,51 +389,52 @@ class PhysicsFish:
         ppx, ppy, plink = [tip_rx], [tip_ry], [L - 1]
         if self.model.effects.walls is not None:
             cfx, cfy, cpx, cpy = self.contact(q, th, rx, ry, vx, vy, om)
-            pfx += list(cfx.T)
-            pfy += list(cfy.T)
-            ppx += list(cpx.T)
-            ppy += list(cpy.T)
-            plink += list(self.pt_link)
-        pfx, pfy, ppx, ppy = (np.stack(v, -1) for v in (pfx, pfy, ppx, ppy))
-        plink = np.asarray(plink)
+            pfx += [cfx[:, i] for i in range(cfx.shape[1])]
+            pfy += [cfy[:, i] for i in range(cfy.shape[1])]
+            ppx += [cpx[:, i] for i in range(cpx.shape[1])]
+            ppy += [cpy[:, i] for i in range(cpy.shape[1])]
+            plink += [int(i) for i in self.pt_link]
+        pfx, pfy, ppx, ppy = (xp.stack(v, axis=-1) for v in (pfx, pfy, ppx, ppy))
         # per link: E_i = Ec_i z + E0_i, H_i = Hc_i z + H0_i
         Ecx = Mxx[..., None] * Ja[:, :, 0] + Mxy[..., None] * Ja[:, :, 1]  # [N, L, 6]
         Ecy = Mxy[..., None] * Ja[:, :, 0] + Myy[..., None] * Ja[:, :, 1]
         E0x = Mxx * bx + Mxy * by + gx - Fx
         E0y = Mxy * bx + Myy * by + gy - Fy
-        Hc = Itot[None, :, None] * S[None]  # [1, L, 6]
+        Hc = Itot[:, None] * S  # [L, 6]
         H0 = munk - tau
         # the moments about R (row 2) and about joint j, the head end of link j (rows 2 + j), each
         # over the links behind that point (W) and the point forces on them (Wp)
-        ox = np.concatenate([np.zeros((n, 1)), rx[:, 1:] + self.l[1:] / 2 * c[:, 1:]], 1)  # [N, L]
-        oy = np.concatenate([np.zeros((n, 1)), ry[:, 1:] + self.l[1:] / 2 * s[:, 1:]], 1)
+        zero = self._zeros(n, 1)
+        ox = xp.concat([zero, rx[:, 1:] + self.l[1:] / 2 * c[:, 1:]], axis=1)  # [N, L]
+        oy = xp.concat([zero, ry[:, 1:] + self.l[1:] / 2 * s[:, 1:]], axis=1)
         W = self.behind  # [L, L]: W[o, i] = 1 when link i is behind point o
-        Wp = W[:, plink]
+        key = tuple(plink)
+        Wp = self._behind_pts.get(key)
+        if Wp is None:
+            Wp = self._behind_pts[key] = self._const(self._behind_np[:, list(key)])
         lx = W * (rx[:, None, :] - ox[:, :, None])  # [N, L, L]
         ly = W * (ry[:, None, :] - oy[:, :, None])
-        rows = lx @ Ecy - ly @ Ecx + W @ Hc[0]  # [N, L, 6]
-        const = (lx * E0y[:, None, :] - ly * E0x[:, None, :]).sum(-1) + H0 @ W.T
+        rows = lx @ Ecy - ly @ Ecx + W @ Hc  # [N, L, 6]
+        const = xp.sum(lx * E0y[:, None, :] - ly * E0x[:, None, :], axis=-1) + H0 @ self.behind_T
         qx = ppx[:, None, :] - ox[:, :, None]
         qy = ppy[:, None, :] - oy[:, :, None]
-        ext = (Wp * (qx * pfy[:, None, :] - qy * pfx[:, None, :])).sum(-1)
-        M = np.empty((n, 6, 6))
-        f = np.empty((n, 6))
-        M[:, 0] = Ecx.sum(1)
-        M[:, 1] = Ecy.sum(1)
-        f[:, 0] = pfx.sum(1) - E0x.sum(1)
-        f[:, 1] = pfy.sum(1) - E0y.sum(1)
-        M[:, 2], f[:, 2] = rows[:, 0], ext[:, 0] - const[:, 0]
+        ext = xp.sum(Wp * (qx * pfy[:, None, :] - qy * pfx[:, None, :]), axis=-1)
+        M = xp.concat([xp.sum(Ecx, axis=1)[:, None, :], xp.sum(Ecy, axis=1)[:, None, :], rows[:, 0:1], -rows[:, 1:]],
+                      axis=1)
         # the servo's moment on link j is counter-clockwise, -T_j (phi_j grows clockwise)
-        M[:, 3:], f[:, 3:] = -rows[:, 1:], const[:, 1:] - ext[:, 1:]
+        f = xp.concat([(xp.sum(pfx, axis=1) - xp.sum(E0x, axis=1))[:, None],
+                       (xp.sum(pfy, axis=1) - xp.sum(E0y, axis=1))[:, None],
+                       ext[:, 0:1] - const[:, 0:1], const[:, 1:] - ext[:, 1:]], axis=1)
         return M, f
 
     def prescribed(self, q, qd, phi, phid, phidd):
         """The head's accelerations (X'', Y'', theta'') [N, 3] and the joint torques T [N, 3] (N m)
         when the joints move with accelerations phidd [N, 3] whatever it takes (ideal servos)."""
+        xp = self.xp
         M, f = self.equations(q, qd, phi, phid)
-        qdd = solve3(M[:, :3, :3], f[:, :3] - np.einsum("nij,nj->ni", M[:, :3, 3:], phidd))
-        z = np.concatenate([qdd, phidd], -1)
-        return qdd, np.einsum("nij,nj->ni", M[:, 3:], z) - f[:, 3:]
+        qdd = solve3(M[:, :3, :3], f[:, :3] - _matvec(M[:, :3, 3:], phidd, xp))
+        z = xp.concat([qdd, phidd], axis=-1)
+        return qdd, _matvec(M[:, 3:], z, xp) - f[:, 3:]
 
     def servo_torque(self, phi, phid, cmd):
         """The torque (N m, along phi) each servo's motor gives at its output: an R/C servo drives
@@ -401,85 +443,95 @@ class PhysicsFish:
         speed, from `stall_torque` at rest to 0 at `no_load_speed` (back EMF):
         T_m = stall_torque (clip(gain (cmd - phi), -1, 1) - phid / no_load_speed)."""
         sv = self.model.servo
-        return sv.stall_torque * (np.clip(sv.gain * (cmd - phi), -1.0, 1.0) - phid / sv.no_load_speed)
+        return sv.stall_torque * (self.xp.clip(sv.gain * (cmd - phi), -1.0, 1.0) - phid / sv.no_load_speed)
 
     def servo_motion(self, q, qd, phi, phid, cmd):
         """z = (X'', Y'', theta'', phi'') [N, 6] under the servos' torques: the joints are not
         prescribed, each moves as its motor's torque (`servo_torque`) less the load and the
         motor's own inertia reflected through the gears (`servo.inertia`) allow:
         T_j(z) = T_m,j - J_r phi_j''."""
+        xp = self.xp
         M, f = self.equations(q, qd, phi, phid)
-        M[:, 3:, 3:] += self.model.servo.inertia * np.eye(3)
+        M[:, 3:, 3:] += self.model.servo.inertia * self.eye3
         f[:, 3:] += self.servo_torque(phi, phid, cmd)
-        return np.linalg.solve(M, f[..., None])[..., 0]
+        return xp.linalg.solve(M, f[..., None])[..., 0]
 
     def wall_gain(self, x, y):
         """Factor on the trailing-edge force near a wall (1 away from walls or without them)."""
+        xp = self.xp
         w = self.model.effects.walls
         if w is None or w.thrust_gain == 0:
             return 1.0
         Lx, Ly = self.model.effects.tank
-        d = np.minimum(np.minimum(x, Lx - x), np.minimum(y, Ly - y))
-        return 1.0 + w.thrust_gain * np.exp(-np.maximum(d, 0.0) / self.model.body.fin_span)
+        d = xp.minimum(xp.minimum(x, Lx - x), xp.minimum(y, Ly - y))
+        return 1.0 + w.thrust_gain * xp.exp(-xp.clip(d, 0.0, None) / self.model.body.fin_span)
 
     def contact(self, q, th, rx, ry, vx, vy, om):
         """Wall contact: each contact point closer to a wall than the body's half width is pushed
         back by a spring-damper normal force (no friction); returns the forces (N) and the points
         relative to R (m), each [N, 5] (nose, joints 1-3, tail tip)."""
+        xp = self.xp
         w = self.model.effects.walls
         Lx, Ly = self.model.effects.tank
         li = self.pt_link
-        c, s = np.cos(th[:, li]), np.sin(th[:, li])
+        c, s = xp.cos(th[:, li]), xp.sin(th[:, li])
         prx = rx[:, li] + self.pt_off * c
         pry = ry[:, li] + self.pt_off * s
         px, py = q[:, 0:1] + prx, q[:, 1:2] + pry
         pvx = vx[:, li] - self.pt_off * s * om[:, li]
         pvy = vy[:, li] + self.pt_off * c * om[:, li]
         r0 = w.half_width
-        fx = np.zeros_like(px)
-        fy = np.zeros_like(py)
-        for pen, vel, sign, out in ((r0 - px, pvx, 1.0, fx), (px - (Lx - r0), pvx, -1.0, fx),
-                                    (r0 - py, pvy, 1.0, fy), (py - (Ly - r0), pvy, -1.0, fy)):
-            f = np.where(pen > 0, w.stiffness * pen - w.damping * sign * vel, 0.0)
-            out += sign * np.maximum(f, 0.0)
+        fx = xp.zeros_like(px)
+        fy = xp.zeros_like(py)
+        for pen, vel, sign, axis in ((r0 - px, pvx, 1.0, 0), (px - (Lx - r0), pvx, -1.0, 0),
+                                     (r0 - py, pvy, 1.0, 1), (py - (Ly - r0), pvy, -1.0, 1)):
+            f = xp.where(pen > 0, w.stiffness * pen - w.damping * sign * vel, xp.zeros_like(pen))
+            if axis == 0:
+                fx = fx + sign * xp.clip(f, 0.0, None)
+            else:
+                fy = fy + sign * xp.clip(f, 0.0, None)
         return fx, fy, prx, pry
 
     # --- integration ------------------------------------------------------------------------------
     def x_command(self, tau, u):
         """Eq. 2 with the command delay d: the CPG's offset target X_c (rad) at time tau into the
         step. It sees u(k) from tau = d to d + h/2; before d, the previous step's late tail."""
+        xp = self.xp
         h = self.model.cpg.h
         d = self.model.effects.delay
         s = tau - d
         prev = (s + h) < h / 2
-        return np.where(s >= 0, np.where(s < h / 2, u, 0.0), np.where(prev, self.u_prev, 0.0))
+        zero = xp.zeros_like(u)
+        return xp.where(s >= 0, xp.where(s < h / 2, u, zero), xp.where(prev, self.u_prev, zero))
 
     def cpg_params(self) -> cpg.CPGParams:
         """The CPG's parameters now: the amplitude target (`amplitude`, 1 = swim, 0 = stop: eq. 1's
         amplitudes then decay smoothly to 0, as the robot's CPG stops) and battery fade scale the
         amplitudes, battery fade the frequency, per fish."""
+        xp = self.xp
         p = self.model.cpg
         bat = self.model.effects.battery
-        full = bool(np.all(self.amplitude == 1.0))
+        full = bool(xp.all(self.amplitude == 1.0))
         if bat is None and full:
             return p
         scale = self.amplitude[:, None]
         f = p.f
         if bat is not None:
-            frac = np.clip(self.t_session / bat.over_s, 0.0, 1.0)[:, None]
+            frac = xp.clip(self.t_session / bat.over_s, 0.0, 1.0)[:, None]
             scale = scale * (1.0 - bat.amplitude_drop * frac)
             f = p.f * (1.0 - bat.frequency_drop * frac)
-        return dataclasses.replace(p, R=np.asarray(p.R) * scale, f=f)
+        return dataclasses.replace(p, R=self._const(p.R) * scale, f=f)
 
     def substep(self, u) -> None:
         """Advance every fish by dt (s) under its step input u [N] (rad)."""
+        xp = self.xp
         dt = self.model.dt
         X_c = self.x_command(self.tau, u)
         self.cpg = cpg.step_rk4(self.cpg, X_c, dt, self.cpg_params(), self.bias_cpg)
         cmd = cpg.joint_angles(self.cpg)
         asym = self.model.servo.asymmetry
         if asym:
-            cmd = np.where(cmd < 0, cmd * (1.0 + asym), cmd)
+            cmd = xp.where(cmd < 0, cmd * (1.0 + asym), cmd)
         cmd = cmd + self.joint_bias
 
         def deriv(q, qd, phi, phid):
@@ -496,20 +548,26 @@ class PhysicsFish:
         self.tau = self.tau + dt
         self.t_session = self.t_session + dt
 
+    def _inputs(self, u):
+        """u as a float64 array [N] of this fish's namespace (a scalar is every fish's)."""
+        xp = self.xp
+        u = xp.asarray(u, dtype=xp.float64, device=self.device)
+        return xp.asarray(xp.broadcast_to(u, (self.n,)), copy=True)
+
     def advance(self, u, until: float) -> None:
         """Integrate the current step under u [N] (rad) up to `until` seconds into it."""
-        u = np.asarray(u, dtype=np.float64)
+        u = self._inputs(u)
         dt = self.model.dt
-        while self.tau[0] < until - dt / 2:
+        while float(self.tau[0]) < until - dt / 2:
             self.substep(u)
 
     def step(self, u) -> None:
         """One control step h (s) with inputs u [N] (rad), eq. 2; the next step starts after it."""
-        u = np.broadcast_to(np.asarray(u, dtype=np.float64), (self.n,))
+        u = self._inputs(u)
         self.advance(u, self.model.cpg.h)
         self.end_step(u)
 
     def end_step(self, u) -> None:
         """Close the current step (taken under u [N], rad): the next one starts at tau = 0."""
-        self.tau = np.zeros(self.n)
-        self.u_prev = np.array(np.broadcast_to(np.asarray(u, dtype=np.float64), (self.n,)))
+        self.tau = self._zeros(self.n)
+        self.u_prev = self._inputs(u)

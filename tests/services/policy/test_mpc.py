@@ -78,8 +78,10 @@ def test_mpc_with_the_models_effects_uses_them():
     assert knows["e_bar"] < blind["e_bar"]
 
 
-def test_bernstein_by_products_equals_the_power_form():
-    w = np.linspace(0.0, 1.0, 101)
+@pytest.mark.parametrize("size", [101, 5001])
+def test_bernstein_by_products_equals_the_power_form(size):
+    """Small batches take the power form, large ones the products: the same basis to 1e-15."""
+    w = np.linspace(0.0, 1.0, size)
     for n in (1, 2, 6, 10):
         i = np.arange(n + 1)
         ref = np.array([math.comb(n, j) for j in i]) * w[:, None] ** i * (1 - w[:, None]) ** (n - i)

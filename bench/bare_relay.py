@@ -1,0 +1,122 @@
+"""The bare lockstep topology of the loop, for bench/loop_bench.py: processes that relay msgpack maps
+over Zenoh and do no other work, in Koi's topology (router; sim, guidance and policy as client
+processes; pose -> obs -> action -> pose ...), with Koi's publisher settings (reliable, blocking,
+express). What the loop would cost if the services were free: the transport's own limit.
+
+    python bench/bare_relay.py ROLE ENDPOINT      # ROLE: sim | guidance | policy
+    python bench/bare_relay.py drive ENDPOINT --steps N --runs R   # the bench's side, prints JSON
+
+The sim relay answers action k with pose k+1 (and a `go` with pose 0) until the run's K steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from koi.services.runtime.bus import declare_publisher  # noqa: E402
+
+PREFIX = "bare/fish1"
+
+
+def session(endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf)
+
+
+
+
+def relay(role: str, endpoint: str) -> None:
+    s = session(endpoint)
+    out = "pose" if role == "sim" else ("obs" if role == "guidance" else "action")
+    pub = declare_publisher(s, f"{PREFIX}/{out}")
+
+    def on_sample(sample) -> None:
+        msg = msgpack.unpackb(sample.payload.to_bytes())
+        topic = str(sample.key_expr).rsplit("/", 1)[-1]
+        if role == "sim":
+            k = -1 if topic == "go" else msg["k"]
+            if k + 1 > msg["K"]:
+                return
+            reply = {"fish": "fish1", "run": msg["run"], "k": k + 1, "K": msg["K"], "stamp": time.time(),
+                     "x": 1.0, "y": 1.0, "yaw": 0.0, "source": "sim"}
+        elif role == "guidance":
+            reply = {"fish": "fish1", "run": msg["run"], "k": msg["k"], "K": msg["K"], "stamp": msg["stamp"],
+                     "t_a": msg["k"] % 2, "v": 0.3, "d": 0.01, "alpha": 0.0, "beta": 0.0, "reward": 0.98,
+                     "done": msg["k"] >= msg["K"], "path_id": "p"}
+        else:
+            if msg["done"]:
+                return
+            reply = {"fish": "fish1", "run": msg["run"], "k": msg["k"], "K": msg["K"], "stamp": msg["stamp"],
+                     "m": 3, "u": 0.0, "policy": "bare"}
+        pub.put(msgpack.packb(reply))
+
+    inputs = {"sim": ["action", "go"], "guidance": ["pose"], "policy": ["obs"]}[role]
+    subs = [s.declare_subscriber(f"{PREFIX}/{t}", on_sample) for t in inputs]
+    print("ready", flush=True)
+    try:
+        threading.Event().wait()
+    finally:
+        del subs
+        s.close()
+
+
+def drive(endpoint: str, steps: int, runs: int) -> dict:
+    """Run `runs` lockstep runs of `steps` steps; step rate and pose stamp -> action latency."""
+    s = session(endpoint)
+    go = declare_publisher(s, f"{PREFIX}/go")
+    lat, done = [], threading.Event()
+    state = {"run": -1}
+
+    def on_action(sample) -> None:
+        msg = msgpack.unpackb(sample.payload.to_bytes())
+        if msg["run"] != state["run"]:
+            return
+        lat.append(time.time() - msg["stamp"])
+        if msg["k"] + 1 >= msg["K"]:
+            done.set()
+
+    sub = s.declare_subscriber(f"{PREFIX}/action", on_action)
+    time.sleep(0.5)
+    total = 0.0
+    for r in range(runs):
+        state["run"] = r
+        done.clear()
+        t = time.perf_counter()
+        go.put(msgpack.packb({"run": r, "K": steps}))
+        if not done.wait(30):
+            raise RuntimeError(f"bare run {r} stalled")
+        total += time.perf_counter() - t
+    del sub
+    s.close()
+    return {"steps": steps * runs, "seconds": total, "latency_s": lat}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("role", choices=("sim", "guidance", "policy", "drive"))
+    ap.add_argument("endpoint")
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--runs", type=int, default=20)
+    a = ap.parse_args()
+    if a.role == "drive":
+        print(json.dumps(drive(a.endpoint, a.steps, a.runs)))
+        return 0
+    relay(a.role, a.endpoint)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
