@@ -193,11 +193,15 @@ class FishEnv:
         return self.obs_raw
 
     # --- step -----------------------------------------------------------------------------------
+    def _motion(self, x0, y0, yaw0, k0, m, D, A, m_prev, turn_prev, t_session):
+        """Where every fish's step under action m [N] takes it: (x, y, yaw, the step's turn); here
+        the surrogate's step with the model's effects."""
+        return advance(x0, y0, yaw0, m, StepState(k0, m_prev, turn_prev, t_session), D, A, self.ramp_base, self.h,
+                       self.effects)
+
     def _advance_eager(self, x0, y0, yaw0, k0, i_prev, rows, m, D, A, m_prev, turn_prev, t_session):
-        """One step of every fish, pure: the surrogate's motion (with the effects), then the task's
-        observation."""
-        x, y, yaw, turn = advance(x0, y0, yaw0, m, StepState(k0, m_prev, turn_prev, t_session), D, A, self.ramp_base,
-                                  self.h, self.effects)
+        """One step of every fish, pure: the motion (`_motion`), then the task's observation."""
+        x, y, yaw, turn = self._motion(x0, y0, yaw0, k0, m, D, A, m_prev, turn_prev, t_session)
         yaw = wrap_angle(yaw)
         k = k0 + 1
         o = task.observe(self.table, x, y, yaw, k, x0, y0, i_prev, self.h, self.cfg.k_max, self.end_counts,
@@ -236,3 +240,36 @@ then their new obs 0."""
             self.obs_raw = final_obs.clone()  # the reset overwrites rows of obs_raw in place
             self.reset(torch.nonzero(done)[:, 0])
         return self.observations(), reward, done, info
+
+
+class PhysicsFishEnv(FishEnv):
+    """The batched environment on the physics fish (`koi.services.sim.physics`, on torch): the same
+    tasks, observation and reward, the motion from the physics fish under u = X^m of the table
+    (which otherwise plays no part), its centre of gravity and heading seen at each step's end.
+    Camera-like noise on what the policy sees is the config's `obs_noise`. Float64 (the physics
+    fish's precision); no torch.compile."""
+
+    def __init__(self, cfg: EnvConfig, fish_model=None, paths: list | None = None):
+        import dataclasses
+
+        import array_api_compat.torch as xt
+
+        from koi.services.sim.physics import PhysicsFish
+
+        if cfg.compile:
+            raise ValueError("the physics fish's environment is not compiled")
+        self.fish = PhysicsFish(cfg.n_envs, fish_model, xp=xt, device=cfg.device)
+        self.X = torch.as_tensor(cfg.model.X, dtype=torch.float64, device=cfg.device)
+        super().__init__(dataclasses.replace(cfg, dtype="float64"), paths)
+
+    def reset(self, ids=None, starts=None, rows=None):
+        obs = super().reset(ids, starts, rows)
+        ids = torch.arange(self.n, device=self.device) if ids is None else ids
+        if int(ids.shape[0]):
+            self.fish.reset(self.x[ids], self.y[ids], self.yaw[ids], ids)
+        return obs
+
+    def _motion(self, x0, y0, yaw0, k0, m, D, A, m_prev, turn_prev, t_session):
+        self.fish.step(self.X[m])
+        x, y, yaw = self.fish.pose()
+        return x, y, yaw, wrap_angle(yaw - yaw0)

@@ -39,7 +39,7 @@ import torch
 
 import koi.services
 from koi.services.policy.learn.a2c import A2C, A2CConfig, greedy_eval
-from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv
+from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv, PhysicsFishEnv
 from koi.services.policy.learn.nets import (CheckpointError, PolicyNet, ValueNet, load_checkpoint, make_checkpoint,
                                            weights_version)
 from koi.services.policy.learn.stoprule import StopRule
@@ -117,6 +117,10 @@ def parser() -> argparse.ArgumentParser:
                     help="per-fish turn added to every entry of A (a fish that drifts), half-width, rad per step")
     ap.add_argument("--randomize-split", type=float, default=0.0,
                     help="per-fish turn moved from A's second half beat to its first, half-width, rad")
+    ap.add_argument("--engine", choices=("surrogate", "physics"), default="surrogate",
+                    help="the fish trained on: the surrogate table (default) or the physics fish (its torch port; "
+                         "u = X^m of --model drives it); the greedy line evaluation stays on the surrogate")
+    ap.add_argument("--fish-model", metavar="FILE", help="--engine physics: the physics fish model (default: the shipped one)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the environment step (faster at large "
                     "--envs; costs a compile of 5-30 s at start)")
     ap.add_argument("--resume", metavar="CKPT", help="start from this checkpoint's weights and optimizer state "
@@ -214,7 +218,20 @@ def main(argv=None) -> int:
                         randomize_A=a.randomize_A, randomize_bias=a.randomize_bias,
                         randomize_split=a.randomize_split, seed=a.seed * 1000 + ranks.rank, device=device, model=model,
                         compile=a.compile)
-    env = FishEnv(env_cfg)
+    if a.engine == "physics":
+        if a.compile:
+            ap.error("--compile does not apply to --engine physics")
+        from koi.services.sim.fishmodel import FishModel, FishModelError
+
+        try:
+            fish_model = FishModel.load(a.fish_model) if a.fish_model else FishModel.default()
+        except FishModelError as exc:
+            ap.exit(2, f"koi train: error: {exc}\n")
+        env = PhysicsFishEnv(env_cfg, fish_model)
+    else:
+        if a.fish_model:
+            ap.error("--fish-model needs --engine physics")
+        env = FishEnv(env_cfg)
     stop = StopRule(a.threshold, a.window)
     out = Path(a.out or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
     if ranks.rank == 0:

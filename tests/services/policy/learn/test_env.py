@@ -171,3 +171,48 @@ def test_the_module_qualified_id_registers_itself():
             "o, _ = e.reset(seed=0); print(o.shape)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "(5,)", out.stderr
+
+
+def test_the_physics_env_swims_as_the_physics_fish_and_observes_as_guidance():
+    """PhysicsFishEnv: the physics fish (numpy reference) under the same inputs reaches the same
+    poses, and guidance's Follower sees them as the env's observations."""
+    from koi.services.policy.learn.env import PhysicsFishEnv
+    from koi.services.angles import wrap_angle
+    from koi.services.sim.physics import PhysicsFish
+
+    rng = np.random.default_rng(2)
+    P = random_curve(rng, 8)
+    env = PhysicsFishEnv(EnvConfig(n_envs=3, curve="bezier8", seed=0), paths=[P])
+    starts = torch.tensor([[P[0, 0], P[0, 1] - 0.05 * i, 0.2 * i - 0.2] for i in range(3)], dtype=torch.float64)
+    env.reset(starts=starts)
+    ref = PhysicsFish(3)
+    ref.reset(starts[:, 0].numpy(), starts[:, 1].numpy(), starts[:, 2].numpy())
+    X = SurrogateModel.default().X
+    follower = [Follower(P) for _ in range(3)]
+    for i in range(3):
+        follower[i].observe(0, 0, *starts[i].tolist())
+    for k in range(4):
+        m = rng.integers(0, 7, 3)
+        _, _, done, info = env.step(torch.as_tensor(m))
+        ref.step(X[m])
+        x, y, yaw = ref.pose()
+        pose = info["final_pose"].numpy()
+        np.testing.assert_allclose(pose, np.stack([x, y, wrap_angle(yaw)], -1), atol=1e-6)
+        for i in range(3):
+            o = follower[i].observe(0, k + 1, *pose[i].tolist())
+            np.testing.assert_allclose(info["final_obs"][i].numpy(), [o.t_a, o.v, o.d, o.alpha, o.beta], atol=1e-9)
+        assert not bool(done.any())
+
+
+def test_koi_train_on_the_physics_fish(tmp_path):
+    from koi.services.policy.learn import train
+
+    out = tmp_path / "phys"
+    rc = train.main(["--engine", "physics", "--curve", "bezier", "--envs", "8", "--max-seconds", "2", "--out", str(out),
+                     "--no-progress", "--eval-episodes", "20", "--checkpoint-seconds", "0"])
+    assert rc == 0
+    import json
+
+    doc = json.loads((out / "train.json").read_text())
+    assert doc["config"]["engine"] == "physics" and doc["train"]["env_steps"] > 0
+    assert (out / "policy.onnx").exists()
