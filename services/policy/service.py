@@ -14,7 +14,8 @@ updates costs one thread and one pending blob. A bad update is rejected with a l
 
 `--policy mpc` serves the look-ahead reference (`mpc.py`), which decides on the pose and the path
 rather than on the observation alone: the service then also subscribes `<prefix>/<fish>/pose` (the
-poses that start steps, the last few kept by run and step) and `<prefix>/<fish>/path` (checked by
+poses that start steps, the last few kept by run and step; for a source that does not number
+steps, such as the tracker with guidance on its step clock, the latest pose if under 0.2 s old) and `<prefix>/<fish>/path` (checked by
 guidance's bus-path rule; a path refused is counted `dropped.path`), and asks the task setter's
 queryable for the path if an obs names one it has not seen. A step whose pose or path has not
 arrived within 50 ms of its obs is decided by LOS and counted (`nopose.obs`, `nopath.obs`); its action says `los/1`.
@@ -44,6 +45,9 @@ POSES_KEPT = 8
 """Step poses the service keeps for a policy that needs the pose (the MPC): the last few steps'."""
 POSE_WAIT_S = 0.05
 """How long an obs waits for its pose before LOS decides the step instead, s."""
+LATEST_FRESH_S = 0.2
+"""A pose without a step number younger than this stands for the obs's pose, s (a tracker's poses
+come every 40 ms)."""
 PATHS_KEPT = 4
 """Paths (by id) it keeps for such a policy."""
 
@@ -67,6 +71,8 @@ class PolicyService:
         node.subscribe("obs", self.on_obs)
         node.subscribe("policy", self.on_update, key=node.keys.policy(name))
         self.waiting = None  # (obs, deadline): an obs whose pose has not arrived yet
+        self.latest = None  # (monotonic time, x, y, yaw) of the last pose without a step number
+        self.numbered_run = None  # the run of the last pose with a step number
         if getattr(policy, "needs_pose", False):
             node.subscribe("pose", self.on_pose)
             node.subscribe("path", self.on_path)
@@ -75,7 +81,11 @@ class PolicyService:
     # --- the pose and path a look-ahead policy needs ----------------------------------------------
     def on_pose(self, msg, _key) -> None:
         if msg.k is None or msg.run is None:
-            return  # a pose between steps
+            # a pose between steps, or from a source that does not number steps (a tracker, with
+            # guidance on its step clock taking the latest pose): kept as the latest
+            self.latest = (time.monotonic(), msg.x, msg.y, msg.yaw)
+            return
+        self.numbered_run = msg.run
         self.poses[(msg.run, msg.k)] = (msg.x, msg.y, msg.yaw)
         while len(self.poses) > POSES_KEPT:
             del self.poses[next(iter(self.poses))]
@@ -128,13 +138,22 @@ class PolicyService:
                 return fb.act(*obs), fb.name
             p.set_path(cp)
             self.path_id = msg.path_id
-        pose = self.poses.get((msg.run, msg.k))
+        pose = self._pose_of(msg)
         if pose is None:
             self.node.count_and_log("nopose.obs", "no pose for obs %s/%s: LOS decides this step", msg.run, msg.k)
             return fb.act(*obs), fb.name
         p.see_pose(msg.k, *pose)
         fb.act(*obs)  # LOS keeps its integral state current, in case it has to stand in
         return p.act(*obs), p.name
+
+    def _pose_of(self, msg):
+        """The pose obs `msg` was computed from: the numbered pose of its run and step, or, where
+        the run's poses carry no step numbers, the latest pose if it is fresh (< LATEST_FRESH_S)."""
+        pose = self.poses.get((msg.run, msg.k))
+        if pose is None and self.numbered_run != msg.run and self.latest is not None \
+                and time.monotonic() - self.latest[0] < LATEST_FRESH_S:
+            pose = self.latest[1:]
+        return pose
 
     def state(self) -> dict:
         return {"policy": self.policy.name, "run": self.last[0] if self.last else None,
@@ -144,7 +163,7 @@ class PolicyService:
         if msg.done:
             return
         if (getattr(self.policy, "needs_pose", False) and (msg.run, msg.k) != self.last
-                and (msg.run, msg.k) not in self.poses):
+                and self._pose_of(msg) is None):
             # the obs overtook its pose on the bus (they come from different publishers): wait for it
             self.waiting = (msg, time.monotonic() + POSE_WAIT_S)
             return
