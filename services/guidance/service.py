@@ -31,7 +31,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from koi.proto import DecodeError, Obs, decode
+from koi.proto import Obs
 from koi.services.guidance import buspath
 from koi.services.guidance.follower import Follower
 from koi.services.guidance.task import K_MAX
@@ -77,22 +77,7 @@ class GuidanceService:
     # --- rejoining ------------------------------------------------------------------------------
     def ask_task(self) -> None:
         """Ask the task setter for the task in force (answered on the loop when it replies)."""
-        key = self.node.keys.fish(self.node.fish, "task")
-
-        def on_reply(reply) -> None:
-            if reply.ok is None:
-                return
-            try:
-                task = decode("task", reply.ok.payload.to_bytes())
-            except DecodeError as exc:
-                self.node.count_and_log("dropped.task", "dropped bad task reply: %s", exc)
-                return
-            self.node.call_soon(self.rejoin, task)
-
-        try:
-            self.node.session.get(key, on_reply, timeout=2.0)
-        except Exception as exc:
-            self.node.log.warning("could not ask %s for the task: %s", key, exc)
+        self.node.ask_task(self.rejoin)
 
     def rejoin(self, task) -> None:
         if self.follower is not None:

@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 
-from koi.proto import Action, DecodeError, decode
+from koi.proto import Action
 from koi.services.guidance import buspath
 from koi.services.policy.learned import PolicyLoadError, load_policy_bytes, load_policy_file
 from koi.services.policy.los import LOSGains, LOSPolicy
@@ -104,23 +104,13 @@ class PolicyService:
 
     def ask_task(self) -> None:
         """Ask the task setter for the path in force (a service started after the path was sent)."""
-        key = self.node.keys.fish(self.node.fish, "task")
+        self.node.ask_task(self._task_path)
 
-        def on_reply(reply) -> None:
-            if reply.ok is None:
-                return
-            try:
-                task = decode("task", reply.ok.payload.to_bytes())
-                cp = buspath.check(task.control_points).tolist()
-            except (DecodeError, buspath.BusPathError) as exc:
-                self.node.count_and_log("dropped.task", "dropped task reply: %s", exc)
-                return
-            self.node.call_soon(self.paths.__setitem__, task.path_id, cp)
-
+    def _task_path(self, task) -> None:
         try:
-            self.node.session.get(key, on_reply, timeout=2.0)
-        except Exception as exc:
-            self.node.log.warning("could not ask %s for the task: %s", key, exc)
+            self.paths[task.path_id] = buspath.check(task.control_points).tolist()
+        except buspath.BusPathError as exc:
+            self.node.count_and_log("dropped.task", "task's path %s refused: %s", task.path_id, exc)
 
     def _decide(self, msg) -> tuple[int, str]:
         """The action for obs `msg`: the policy's, given the pose and path when it needs them; LOS

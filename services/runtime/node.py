@@ -138,6 +138,26 @@ class Node:
         pub.put(payload)
         self.counters[f"tx.{topic}"] += 1
 
+    def ask_task(self, handler: Callable[[Any], None], timeout: float = 2.0) -> None:
+        """Query this fish's task setter (`<prefix>/<fish>/task`) and call handler(task) on the loop
+        with each valid reply; a bad reply is counted `dropped.task`, no answer is no call."""
+        key = self.keys.fish(self.fish, "task")
+
+        def on_reply(reply) -> None:
+            if reply.ok is None:
+                return
+            try:
+                task = decode("task", reply.ok.payload.to_bytes())
+            except DecodeError as exc:
+                self.count_and_log("dropped.task", "dropped bad task reply: %s", exc)
+                return
+            self.call_soon(handler, task)
+
+        try:
+            self.session.get(key, on_reply, timeout=timeout)
+        except Exception as exc:
+            self.log.warning("could not ask %s for the task: %s", key, exc)
+
     # --- loop -------------------------------------------------------------------------------
     def call_soon(self, fn: Callable, *args) -> None:
         """Run fn(*args) on the loop."""

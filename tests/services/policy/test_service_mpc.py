@@ -18,7 +18,10 @@ class FakeNode:
     def __init__(self):
         self.keys, self.counters, self.sent, self.handlers = Keys(), Counter(), [], {}
         self.config, self.log = {}, SimpleNamespace(warning=lambda *a, **k: None, info=lambda *a, **k: None)
-        self.session = SimpleNamespace(get=lambda *a, **k: None)
+        self.asked = 0
+
+    def ask_task(self, handler):
+        self.asked += 1
 
     def subscribe(self, topic, handler, key=None):
         self.handlers[topic] = handler
@@ -79,4 +82,4 @@ def test_an_unknown_path_is_asked_for_and_los_decides_meanwhile():
     o = obs(0, 0)
     o.path_id = "other"
     node.handlers["obs"](o, "")
-    assert node.sent[-1].policy == "los/1" and node.counters["nopath.obs"] == 1
+    assert node.sent[-1].policy == "los/1" and node.counters["nopath.obs"] == 1 and node.asked == 1
