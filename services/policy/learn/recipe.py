@@ -13,7 +13,7 @@ Why each choice (the figures are in the README and on the learning issue):
   either side.
 - Observation noise like the camera's (3 mm, 0.02 rad: v 0.01 m/s, d 3 mm, alpha and beta 0.02
   rad) on what the student sees; the teacher labels the true state.
-- Randomised tables (D by +-5 %, A by +-0.01 rad per entry and fish), with a privileged teacher
+- Randomised tables (D by +-20 %, A by +-0.05 rad per entry and fish), with a privileged teacher
   that plans with each fish's own table: the fish the student rides is never exactly the nominal
   model, as the physics fish and the robot are not. A per-fish drift (`--randomize-bias`) and a
   per-fish split of the beat's turn between its halves (`--randomize-split`) are available but
@@ -56,8 +56,8 @@ DEPLOY = {
     "line_d0": [-0.6, 0.6],
     "alpha0": [-math.pi / 4, math.pi / 4],
     "obs_noise": [0.01, 0.003, 0.02, 0.02],
-    "randomize_D": 0.05,
-    "randomize_A": 0.01,
+    "randomize_D": 0.2,
+    "randomize_A": 0.05,
     "randomize_bias": 0.0,
     "randomize_split": 0.0,
     "hidden": [64, 64],
@@ -147,7 +147,7 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     _atomic(out / "policy.pt", lambda f: torch.save(ck, f))
     _atomic(out / "policy.onnx", lambda f: export_onnx(
         actor_cpu, f, {"koi_policy": f"dagger/{ck['version']}", "obs_order": "t_a,v,d,alpha,beta"}))
-    learning_curve(trainer.history, 50, greedy, out / "learning_curve.png",
+    learning_curve(trainer.history, 50, a.threshold, out / "learning_curve.png",
                    f"deploy recipe (DAgger from the MPC): {len(figures['rounds'])} rounds, {wall:.0f} s")
     doc = {"koi_version": koi.services.__version__, "version": ck["version"], "complete": complete, "train": train,
            "config": cfg_doc, "env": [{k: v for k, v in asdict(e.cfg).items() if k != "model"} for e in envs],
