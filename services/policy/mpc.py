@@ -4,8 +4,8 @@ At step k the controller knows the pose that starts the step (x, y, yaw), the pa
 previous action. It simulates every sequence of `horizon` actions (7^2 = 49 pairs by default)
 with the surrogate table and its effects (`koi.services.sim.effects.advance`, the sim's own step),
 measures each predicted pose with guidance's own geometry (`koi.services.guidance.geometry`: the
-same windowed projection, d and alpha as the observation), and applies the first action of the sequence
-of least cost
+same projection, d and alpha as the observation, searched in a narrower window, PLAN_BACK and
+PLAN_AHEAD), and applies the first action of the sequence of least cost
 
     J = sum_j |d_j| + heading_weight * |alpha_H - atan(d_H / Delta)| * Delta,
 

@@ -16,7 +16,7 @@ from koi.services.sim.surrogate import SurrogateModel
 @pytest.fixture(scope="module")
 def short_recipe(tmp_path_factory):
     out = tmp_path_factory.mktemp("deploy")
-    # one round (the time cap ends it after the first), 2-step teacher, 128 fish: about 20 s
+    # one round (the time cap ends it after the first), 2-step teacher, 128 fish: a few seconds
     rc = train.main(["--recipe", "deploy", "--envs", "128", "--teacher-horizon", "2", "--max-seconds", "1",
                      "--seed", "3", "--eval-episodes", "200", "--no-progress", "--out", str(out)])
     assert rc == 0
