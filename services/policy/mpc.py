@@ -26,11 +26,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from array_api_compat import array_namespace
+from array_api_compat import array_namespace, device
 
 from koi.services.angles import wrap_angle
 from koi.services.guidance import path as path_mod
-from koi.services.guidance import geometry, task
+from koi.services.guidance import geometry
 from koi.services.guidance.geometry import R_E
 from koi.services.sim.effects import StepState, advance
 from koi.services.sim.surrogate import N_ACTIONS, SurrogateModel
@@ -65,13 +65,13 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
     step j simulates 7^(j+1) branches per fish, each step once (7 + 49 poses for 2 steps)."""
     xp = array_namespace(x)
     n = x.shape[0]
-    acts = xp.arange(N_ACTIONS, dtype=xp.int64, device=_device(x))
+    acts = xp.arange(N_ACTIONS, dtype=xp.int64, device=device(x))
 
     def grow(a, width):  # [N * width] -> [N * width * 7], each branch followed by its 7 children
         return xp.reshape(xp.broadcast_to(xp.reshape(a, (n * width, 1)), (n * width, N_ACTIONS)), (-1,))
 
     per_fish = model_D.ndim == 3
-    fid = xp.arange(n, dtype=xp.int64, device=_device(x))
+    fid = xp.arange(n, dtype=xp.int64, device=device(x))
     xs, ys, yaws, kk, m_last, turn_last, i_last, rows_e = x, y, yaw, k, m_prev, turn_prev, i_prev, rows
     cost = xp.zeros_like(x)
     alive = xp.ones_like(x, dtype=xp.bool)
@@ -100,10 +100,6 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
         cost = cost + xp.where(alive, term, xp.zeros_like(term))
     first = xp.min(xp.reshape(cost, (n, N_ACTIONS, width // N_ACTIONS)), axis=2)
     return xp.argmin(first, axis=1), first
-
-
-def _device(a):
-    return getattr(a, "device", None) if not isinstance(a, np.ndarray) else None
 
 
 class MPCPolicy:
@@ -140,9 +136,9 @@ class MPCPolicy:
         k, x, y, yaw = self.pose
         mod = self.model
         X, Y, YAW, K = np.array([x]), np.array([y]), np.array([yaw]), np.array([k])
-        first = self.k_prev is None or k <= self.k_prev  # a run's first decision: find the progress on the path
-        o = task.observe(self.table, X, Y, YAW, K, X, Y, np.array([self.i_prev]), mod.h, k_max=2**62, first=first)
-        self.i_prev = int(o.proj.i[0])
+        first = self.k_prev is None or k <= self.k_prev  # a run's first decision: search the whole path
+        proj = geometry.locate(self.table, X, Y) if first else geometry.project(self.table, X, Y, np.array([self.i_prev]))
+        self.i_prev = int(proj.i[0])
         m_prev, turn_prev = np.array([self.m_prev]), np.array([self.turn_prev])
         best, _ = plan(self.table, mod.D, mod.A, mod.ramp_base, mod.h, mod.effects, X, Y, YAW, K, m_prev, turn_prev,
                        np.array([self.i_prev]), np.zeros(1, dtype=np.int64), self.cfg)

@@ -123,6 +123,23 @@ def plan(args) -> list[tuple[np.ndarray, tuple]]:
     return [episode_curve(args.curve, args.seed, i) for i in range(args.episodes)]
 
 
+def plan_and_folder(args, prog: str, default_dir: str):
+    """The episodes' plan and the output folder (created, with logs/), or None after printing
+    `prog: error: ...` for a bad path file, curve or --out (the caller exits 2)."""
+    try:
+        episodes_plan = plan(args)
+    except (PathFileError, CurveError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return None
+    out = Path(args.out or default_dir)
+    try:
+        (out / "logs").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"{prog}: error: --out {out}: cannot create it ({exc.strerror})", file=sys.stderr)
+        return None
+    return episodes_plan, out
+
+
 def table(episodes: list[dict]) -> str:
     """The printed table: one row per episode, then Table 2's means per curve degree."""
     lines = [f"{'ep':>3} {'degree':>6} {'K':>4} {'e_bar (m)':>10} {'e_max (m)':>10} {'k_o':>4}  reason"]
@@ -364,17 +381,10 @@ def main(argv=None) -> int:
         ap.error(f"--timeout {args.timeout}: must be a positive number of seconds")
     if args.policy not in ("los", "mpc") and not Path(args.policy).is_file():
         ap.error(f"--policy {args.policy}: no such file (give los, mpc, or a policy.pt / policy.onnx)")
-    try:
-        episodes_plan = plan(args)
-    except (PathFileError, CurveError) as exc:
-        print(f"koi up: error: {exc}", file=sys.stderr)
+    prepared = plan_and_folder(args, "koi up", f"runs/{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    if prepared is None:
         return 2
-    out = Path(args.out or f"runs/{datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    try:
-        (out / "logs").mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"koi up: error: --out {out}: cannot create it ({exc.strerror})", file=sys.stderr)
-        return 2
+    episodes_plan, out = prepared
     external = bool(args.connect)
     if args.compose and (external or args.secure):
         ap.error("--compose starts the compose file's own router (with the lab's access control): no --connect or --secure")

@@ -13,10 +13,8 @@ import argparse
 import sys
 import time
 from datetime import datetime
-from pathlib import Path
 
-from koi.services.guidance.curves import CURVE_KINDS, CurveError
-from koi.services.guidance.pathfile import PathFileError
+from koi.services.guidance.curves import CURVE_KINDS
 from koi.services.helpfmt import HelpFormatter
 from koi.services.runtime.flags import FlagError, add_zenoh_flags
 from koi.services.up.procs import UpError
@@ -38,7 +36,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from koi.services.up.main import drive, plan, write_outputs
+    from koi.services.up.main import drive, plan_and_folder, write_outputs
 
     ap = parser()
     args = ap.parse_args(argv)
@@ -47,17 +45,10 @@ def main(argv=None) -> int:
     if not args.timeout > 0:
         ap.error("--timeout must be a positive number of seconds")
     args.record, args.box, args.camera, args.no_compare = False, False, "model", True
-    try:
-        episodes_plan = plan(args)
-    except (PathFileError, CurveError) as exc:
-        print(f"koi task: error: {exc}", file=sys.stderr)
+    prepared = plan_and_folder(args, "koi task", f"runs/task-{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    if prepared is None:
         return 2
-    out = Path(args.out or f"runs/task-{datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    try:
-        (out / "logs").mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"koi task: error: --out {out}: cannot create it ({exc.strerror})", file=sys.stderr)
-        return 2
+    episodes_plan, out = prepared
     services = tuple(s for s in args.wait.split(",") if s)
     t_start = time.time()
     try:

@@ -89,6 +89,8 @@ def settings(explicit: dict) -> tuple[dict, list[str]]:
 
 def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     """Train by the deploy recipe into `out`; returns the train.json document."""
+    from koi.services.policy.learn.train import _atomic, _cpu_copy
+
     rec, over = settings(explicit)
     torch.manual_seed(a.seed)
     n_line = max(1, round(rec["envs"] * rec["line_share"])) if rec["line_share"] > 0 else 0
@@ -125,9 +127,7 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     t0 = time.perf_counter()
     figures = trainer.train(envs, rec["max_seconds"], progress, lambda: bool(asked))
     wall = time.perf_counter() - t0
-    actor_cpu = PolicyNet(tuple(rec["hidden"]))
-    actor_cpu.load_state_dict({k: v.detach().cpu() for k, v in actor.state_dict().items()})
-    actor_cpu.eval()
+    actor_cpu = _cpu_copy(actor)
     greedy = greedy_eval(actor_cpu, FishEnv(EnvConfig(n_envs=a.eval_episodes, curve="line", seed=a.seed + 10007,
                                                       model=model)))
     complete = figures["stopped_by"] != "interrupted"
@@ -142,7 +142,6 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     ck = make_checkpoint(actor_cpu, "dagger", model.X, model.to_dict(), cfg_doc, train, None, trainer.optimizer)
     from koi.services.policy.learn.export import export_onnx
     from koi.services.policy.learn.plots import learning_curve
-    from koi.services.policy.learn.train import _atomic
 
     _atomic(out / "policy.pt", lambda f: torch.save(ck, f))
     _atomic(out / "policy.onnx", lambda f: export_onnx(
