@@ -28,9 +28,7 @@ progress and writes the policy so far (train.json: `"complete": false`; exit sta
 
 from __future__ import annotations
 
-import json
 import math
-import platform
 import signal
 import sys
 import time
@@ -39,7 +37,6 @@ from pathlib import Path
 
 import torch
 
-import koi.services
 from koi.services.policy.learn.a2c import greedy_eval
 from koi.services.policy.learn.dagger import Dagger, DaggerConfig
 from koi.services.policy.learn.env import EnvConfig, FishEnv
@@ -89,7 +86,7 @@ def settings(explicit: dict) -> tuple[dict, list[str]]:
 
 def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     """Train by the deploy recipe into `out`; returns the train.json document."""
-    from koi.services.policy.learn.train import _atomic, _cpu_copy
+    from koi.services.policy.learn.train import _cpu_copy, write_outputs
 
     rec, over = settings(explicit)
     torch.manual_seed(a.seed)
@@ -140,18 +137,9 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     cfg_doc = {"recipe": "deploy", "settings": rec, "overridden": over, "dagger": asdict(cfg), "mpc": asdict(mpc),
                "seed": a.seed, "device": a.device, "model": a.model or "embedded"}
     ck = make_checkpoint(actor_cpu, "dagger", model.X, model.to_dict(), cfg_doc, train, None, trainer.optimizer)
-    from koi.services.policy.learn.export import export_onnx
-    from koi.services.policy.learn.plots import learning_curve
-
-    _atomic(out / "policy.pt", lambda f: torch.save(ck, f))
-    _atomic(out / "policy.onnx", lambda f: export_onnx(
-        actor_cpu, f, {"koi_policy": f"dagger/{ck['version']}", "obs_order": "t_a,v,d,alpha,beta"}))
-    learning_curve(trainer.history, 50, a.threshold, out / "learning_curve.png",
-                   f"deploy recipe (DAgger from the MPC): {len(figures['rounds'])} rounds, {wall:.0f} s")
-    doc = {"koi_version": koi.services.__version__, "version": ck["version"], "complete": complete, "train": train,
-           "config": cfg_doc, "env": [{k: v for k, v in asdict(e.cfg).items() if k != "model"} for e in envs],
-           "model_source": model.source, "host": platform.node(), "torch": torch.__version__}
-    _atomic(out / "train.json", lambda f: f.write_bytes(json.dumps(doc, indent=1, default=str).encode()))
+    doc = write_outputs(out, ck, actor_cpu, trainer.history, 50, a.threshold,
+                  f"deploy recipe (DAgger from the MPC): {len(figures['rounds'])} rounds, {wall:.0f} s",
+                  {"env": [{k: v for k, v in asdict(e.cfg).items() if k != "model"} for e in envs]}, model)
     log(f"deploy recipe: {figures['stopped_by']} after {len(figures['rounds'])} rounds, {trainer.episodes} episodes, "
         f"{wall:.1f} s; greedy line reward {greedy:.3f} over {a.eval_episodes} fresh episodes (bar 0.94); "
         f"version {ck['version']}; outputs in {out}/")

@@ -314,20 +314,10 @@ def main(argv=None) -> int:
             "paper": {"episodes_to_threshold": 350, "wall_s": 50 * 60},
         }
         ck = make_checkpoint(actor_cpu, a.algo, model.X, model.to_dict(), cfg, train, critic, algo.optimizer)
-        _atomic(out / "policy.pt", lambda f: torch.save(ck, f))
-        from koi.services.policy.learn.export import export_onnx
-        from koi.services.policy.learn.plots import learning_curve
-
-        _atomic(out / "policy.onnx", lambda f: export_onnx(
-            actor_cpu, f, {"koi_policy": f"{a.algo}/{ck['version']}", "obs_order": "t_a,v,d,alpha,beta"}))
-        learning_curve(stop.history, a.window, a.threshold, out / "learning_curve.png",
-                       f"{a.algo} on the {a.curve}: {stop.episodes} episodes, {wall:.1f} s"
-                       + ("" if complete else " (incomplete)"))
-        doc = {"koi_version": koi.services.__version__, "version": ck["version"], "complete": complete,
-               "train": train, "config": cfg,
-               "env": {k: v for k, v in asdict(env_cfg).items() if k != "model"}, "model_source": model.source,
-               "host": platform.node(), "torch": torch.__version__}
-        _atomic(out / "train.json", lambda f: f.write_bytes(json.dumps(doc, indent=1, default=str).encode()))
+        write_outputs(out, ck, actor_cpu, stop.history, a.window, a.threshold,
+                      f"{a.algo} on the {a.curve}: {stop.episodes} episodes, {wall:.1f} s"
+                      + ("" if complete else " (incomplete)"),
+                      {"env": {k: v for k, v in asdict(env_cfg).items() if k != "model"}}, model)
         return ck
 
     t0 = time.perf_counter()
@@ -440,6 +430,24 @@ def _main_recipe(ap: argparse.ArgumentParser, a, argv) -> int:
 
         push(a, out / "policy.pt", a.name)
     return 0
+
+
+def write_outputs(out: Path, ck: dict, actor_cpu: PolicyNet, history: list[float], window: int, threshold: float,
+                  title: str, extra: dict, model: SurrogateModel) -> dict:
+    """Write policy.pt (the checkpoint ck), policy.onnx, learning_curve.png and train.json (its
+    train and config from ck, then `extra`), each file replaced whole; returns train.json's content."""
+    from koi.services.policy.learn.export import export_onnx
+    from koi.services.policy.learn.plots import learning_curve
+
+    _atomic(out / "policy.pt", lambda f: torch.save(ck, f))
+    _atomic(out / "policy.onnx", lambda f: export_onnx(
+        actor_cpu, f, {"koi_policy": f"{ck['algo']}/{ck['version']}", "obs_order": "t_a,v,d,alpha,beta"}))
+    learning_curve(history, window, threshold, out / "learning_curve.png", title)
+    doc = {"koi_version": koi.services.__version__, "version": ck["version"], "complete": ck["train"]["complete"],
+           "train": ck["train"], "config": ck["config"], **extra, "model_source": model.source,
+           "host": platform.node(), "torch": torch.__version__}
+    _atomic(out / "train.json", lambda f: f.write_bytes(json.dumps(doc, indent=1, default=str).encode()))
+    return doc
 
 
 def _cpu_copy(actor: torch.nn.Module) -> PolicyNet:
