@@ -195,14 +195,17 @@ def parser() -> argparse.ArgumentParser:
                                  "[t_a, v, d, alpha, beta] with reward and termination out.")
     ap.add_argument("--h", type=float, default=0.5, help="control step h, seconds (default 0.5)")
     ap.add_argument("--k-max", type=int, default=K_MAX, help=f"time limit in steps (default {K_MAX})")
-    ap.add_argument("--step-clock", action="store_true",
-                    help="number steps by a clock from the reset instead of the poses' k")
+    ap.add_argument("--clock", choices=("pose", "step"), default="pose",
+                    help="pose: steps numbered by the poses' k (a sim's step poses; default); step: by a clock from "
+                         "the reset, every h seconds, on the latest pose (a camera's poses carry no k)")
+    ap.add_argument("--step-clock", action="store_const", dest="clock", const="step", help="the same as --clock step")
     add_zenoh_flags(ap)
     return ap
 
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    args.step_clock = args.clock == "step"
     if args.h <= 0 or args.k_max <= 0:
         parser().error("--h and --k-max must be positive")
     config = {"h": args.h, "k_max": args.k_max, "step_clock": args.step_clock, "fish": args.fish,

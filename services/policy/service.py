@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import sys
 import threading
 import time
@@ -232,9 +233,10 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi policy", description="The policy service: obs in, action out. "
                                  "`koi policy push PATH` sends a policy to running services.")
     src = ap.add_mutually_exclusive_group()
-    src.add_argument("--policy", choices=POLICIES, default="los", help="classical policy to serve: los, or mpc (the "
-                     "look-ahead reference on the surrogate table; it also subscribes the fish's pose and path) "
-                     "(default: los)")
+    src.add_argument("--policy", default="los", metavar="los|mpc|PATH",
+                     help="policy to serve: los, mpc (the look-ahead reference on the surrogate table; it also "
+                          "subscribes the fish's pose and path), or a learned policy file (policy.pt or policy.onnx, "
+                          "as --checkpoint / --onnx) (default: los)")
     src.add_argument("--checkpoint", metavar="PATH", help="serve this learned policy (policy.pt)")
     src.add_argument("--onnx", metavar="PATH", help="serve this learned policy (policy.onnx)")
     ap.add_argument("--name", help="policy name whose updates this service takes (default: the fish's name)")
@@ -265,6 +267,14 @@ def main(argv=None) -> int:
         model = SurrogateModel.load(args.model) if args.model else SurrogateModel.default()
     except ModelError as exc:
         ap.exit(2, f"koi policy: error: {exc}\n")
+    if args.policy not in POLICIES:  # a file: as --onnx or --checkpoint by its suffix
+        if not os.path.isfile(args.policy):
+            ap.error(f"--policy {args.policy}: give los, mpc, or a learned policy file (policy.pt / policy.onnx); "
+                     "no such file")
+        if args.policy.endswith(".onnx"):
+            args.onnx = args.policy
+        else:
+            args.checkpoint = args.policy
     try:
         if args.checkpoint or args.onnx:
             policy = load_policy_file(args.checkpoint or args.onnx)

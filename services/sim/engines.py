@@ -141,9 +141,10 @@ def add_engine_flags(ap: argparse.ArgumentParser, camera: bool = True) -> None:
     """--engine, --model, --fish-model, and with `camera` the camera model's flags."""
     ap.add_argument("--engine", choices=ENGINES, default="surrogate",
                     help="surrogate (a table) or physics (the physics fish; default surrogate)")
-    ap.add_argument("--model", metavar="FILE", help="surrogate table (surrogate.json format; default: Table 1); "
+    ap.add_argument("--model", metavar="FILE", help="surrogate table (surrogate.json format; default, or empty: Table 1); "
                     "with --engine physics its inputs X^m drive the fish")
-    ap.add_argument("--fish-model", metavar="FILE", help="physics fish model (default: the shipped physics_fish.json)")
+    ap.add_argument("--fish-model", metavar="FILE",
+                    help="physics fish model (default, or empty: the shipped physics_fish.json)")
     if camera:
         d = PHYSICS_DEFAULT
         ap.add_argument("--camera-pos-noise", type=float, default=d.pos_sigma, metavar="M",
@@ -155,7 +156,10 @@ def add_engine_flags(ap: argparse.ArgumentParser, camera: bool = True) -> None:
         ap.add_argument("--camera-drop", type=float, default=d.drop, metavar="P",
                         help=f"physics engine: share of 25 Hz frames lost in real-time mode (default {d.drop})")
         ap.add_argument("--camera-seed", type=int, default=0, help="seed of the camera's noise (default 0)")
-        ap.add_argument("--camera-off", action="store_true", help="physics engine: publish the truth (source sim)")
+        ap.add_argument("--camera", choices=("model", "off"), default="model",
+                        help="physics engine: model (the camera model's poses, source camera-sim; default) or off (the "
+                             "truth, source sim)")
+        ap.add_argument("--camera-off", action="store_const", dest="camera", const="off", help="the same as --camera off")
 
 
 def fish_model_for(engine: str, path: str | None) -> FishModel | None:
@@ -178,7 +182,7 @@ def load_engine(args) -> tuple[SurrogateModel, FishModel | None]:
 def camera_spec(args) -> CameraSpec | None:
     """The camera the flags of `add_engine_flags(camera=True)` ask for: None on the surrogate engine
     or with --camera-off. Raises FishModelError for values out of range."""
-    if args.engine != "physics" or args.camera_off:
+    if args.engine != "physics" or args.camera == "off":
         return None
     spec = CameraSpec(args.camera_pos_noise, args.camera_yaw_noise, args.camera_latency, args.camera_drop)
     problems = spec.check()

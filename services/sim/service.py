@@ -261,8 +261,9 @@ class SimService:
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi sim", description="The simulated fish (surrogate of Table 1, or the "
                                  "physics fish seen by a simulated camera): subscribes reset and action, publishes pose.")
-    ap.add_argument("--lockstep", action="store_true",
-                    help="step on each action instead of every h seconds of wall time")
+    ap.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+                    help="realtime: a step every h seconds of wall time (default); lockstep: a step on each action")
+    ap.add_argument("--lockstep", action="store_const", dest="clock", const="lockstep", help="the same as --clock lockstep")
     ap.add_argument("--radio", action="store_true",
                     help="physics engine, real time: swim by what the fish's firmware applies (koi radio emulate's "
                          "applied) instead of by actions")
@@ -278,6 +279,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    args.lockstep = args.clock == "lockstep"
     try:
         model, fish_model = load_engine(args)
         spec = camera_spec(args)

@@ -107,6 +107,10 @@ def test_serving_a_bad_file_fails_clearly(tmp_path, koi):
     assert p.returncode == 2 and "not a usable ONNX policy" in p.stderr and "Traceback" not in p.stderr
     p = koi("policy", "--checkpoint", str(tmp_path / "missing.pt"))
     assert p.returncode == 2 and "cannot read" in p.stderr
+    p = koi("policy", "--policy", str(tmp_path / "missing.pt"))  # --policy takes los, mpc or a file
+    assert p.returncode == 2 and "give los, mpc, or a learned policy file" in p.stderr and "Traceback" not in p.stderr
+    p = koi("policy", "--policy", str(bad))
+    assert p.returncode == 2 and "not a usable ONNX policy" in p.stderr
 
 
 @pytest.mark.parametrize("fmt", ["pt", "onnx"])
