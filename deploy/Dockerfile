@@ -6,6 +6,9 @@ WORKDIR /koi
 COPY pyproject.toml README.md constraints.txt ./
 COPY proto proto
 COPY services services
+# koi up inside the image reads the lab's processes from the same compose file
+COPY deploy/compose.yaml deploy/router.json5 deploy/
+ENV KOI_COMPOSE_FILE=/koi/deploy/compose.yaml
 # The learning extras, so that the lab can serve a learned policy and take a hot swap. torch comes
 # from PyTorch's CPU wheel index first: PyPI's torch is the multi-GB CUDA build. constraints.txt
 # then pins everything else to the versions the project is tested with.

@@ -11,13 +11,28 @@
 #   docker compose -f deploy/compose.yaml --profile replay up   # + a recording replayed under replay/
 #
 # Always: router, guidance (step clock: the poses come from a camera or a real-time sim), policy,
-# record (./recordings). A task (path + reset) comes from `koi up --compose PROFILE`, which also
-# runs any profile's services as local processes without Docker (`koi.services.up.compose`),
+# record (./recordings). A task (path + reset) comes from `koi task` or `koi up --compose PROFILE`,
 # or from any client with the task identity. Other machines join at tcp/<server>:7447 (7448 TLS).
+#
+# This file is the one declaration of the lab's processes: `koi up` runs its services as local
+# processes without Docker (koi.services.up.compose). `koi up --sim` is the sim profile (the
+# camera profile with --camera tracker) with the variables below set from its flags, open (no
+# identities, no access control) unless --secure; `koi up --compose P` / `--box` run a profile as
+# written, with throwaway secrets.
+#
+# Variables (all optional): KOI_POLICY (los, mpc, or a policy file under /files: /files/policy.pt),
+# KOI_MODEL and KOI_FISH_MODEL (a surrogate table / physics fish model under /files; empty: the
+# shipped ones), KOI_ENGINE (surrogate | physics), KOI_SIM_CLOCK (realtime | lockstep),
+# KOI_SIM_CAMERA (model | off: the physics sim's camera model), KOI_GUIDANCE_CLOCK (step | pose),
+# KOI_CAMERA_SIZE, KOI_FILES (the host folder mounted at /files, default ./files), KOI_LOG,
+# KOI_SECRETS_DIR, KOI_RECORDINGS, KOI_RUNS, KOI_ROUTER_PORT, KOI_ROUTER_TLS_PORT, KOI_EMULATOR_PORT,
+# KOI_CAMERA, KOI_SERIAL, KOI_CALIBRATION, KOI_ALGO, KOI_REPLAY.
+#
 # Expected `docker-compose --profile P config --services` (tests/deploy/test_compose.py):
 #   (none)  router guidance policy record
 #   lab     + tracker radio
 #   sim     + sim
+#   camera  + sim-camera tracker-synthetic
 #   box     + sim-truth tracker-synthetic emulator radio-box
 #   train   + trainer
 #   replay  + replay
@@ -49,14 +64,14 @@ services:
 
   guidance:
     <<: *koi
-    command: ["guidance", "--step-clock", "--identity", "guidance", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    command: ["guidance", "--clock", "${KOI_GUIDANCE_CLOCK:-step}", "--identity", "guidance", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
     healthcheck: {test: ["CMD", "koi", "status", "--require", "guidance", "--identity", "guidance", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
     volumes:
       - ${KOI_SECRETS_DIR:-./secrets}/only/guidance.json:/run/koi/secrets/credentials.json:ro
 
   policy:
     <<: *koi
-    command: ["policy", "--policy", "${KOI_POLICY:-los}", "--identity", "policy",
+    command: ["policy", "--policy", "${KOI_POLICY:-los}", "--model", "${KOI_MODEL:-}", "--identity", "policy",
               "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"]
     healthcheck: {test: ["CMD", "koi", "status", "--require", "policy", "--identity", "policy", "--connect", "tls/router:${KOI_ROUTER_TLS_PORT:-7448}"], interval: 10s, timeout: 5s, retries: 3}
     volumes:
@@ -64,6 +79,7 @@ services:
       - ${KOI_SECRETS_DIR:-./secrets}/tls/ca.pem:/run/koi/secrets/tls/ca.pem:ro
       - ${KOI_SECRETS_DIR:-./secrets}/tls/policy.pem:/run/koi/secrets/tls/policy.pem:ro
       - ${KOI_SECRETS_DIR:-./secrets}/tls/policy.key:/run/koi/secrets/tls/policy.key:ro
+      - ${KOI_FILES:-./files}:/files:ro
 
   record:
     <<: *koi
@@ -105,26 +121,36 @@ services:
   sim:
     <<: *koi
     profiles: [sim]
-    command: ["sim", "--engine", "${KOI_ENGINE:-surrogate}", "--identity", "sim",
-              "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    command: ["sim", "--engine", "${KOI_ENGINE:-surrogate}", "--clock", "${KOI_SIM_CLOCK:-realtime}",
+              "--camera", "${KOI_SIM_CAMERA:-model}", "--model", "${KOI_MODEL:-}", "--fish-model", "${KOI_FISH_MODEL:-}",
+              "--identity", "sim", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
     healthcheck: {test: ["CMD", "koi", "status", "--require", "sim", "--identity", "sim", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
-    volumes:
+    volumes: &sim-volumes
       - ${KOI_SECRETS_DIR:-./secrets}/only/sim.json:/run/koi/secrets/credentials.json:ro
+      - ${KOI_FILES:-./files}:/files:ro
+
+  # --- camera: the simulated fish seen by the synthetic camera and the tracker (no radio) ---------
+  sim-camera:
+    <<: *koi
+    profiles: [camera]
+    command: ["sim", "--engine", "${KOI_ENGINE:-physics}", "--truth", "--model", "${KOI_MODEL:-}",
+              "--fish-model", "${KOI_FISH_MODEL:-}", "--identity", "sim", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    healthcheck: {test: ["CMD", "koi", "status", "--require", "sim", "--identity", "sim", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
+    volumes: *sim-volumes
 
   # --- box: the lab in a box (physics fish -> truth -> synthetic camera + tracker -> ... -> radio ->
   # the firmware emulator over a TCP link -> applied commands -> physics fish) ---------------------
   sim-truth:
     <<: *koi
     profiles: [box]
-    command: ["sim", "--engine", "physics", "--truth", "--radio", "--identity", "sim",
-              "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
+    command: ["sim", "--engine", "physics", "--truth", "--radio", "--model", "${KOI_MODEL:-}",
+              "--fish-model", "${KOI_FISH_MODEL:-}", "--identity", "sim", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
     healthcheck: {test: ["CMD", "koi", "status", "--require", "sim", "--identity", "sim", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}
-    volumes:
-      - ${KOI_SECRETS_DIR:-./secrets}/only/sim.json:/run/koi/secrets/credentials.json:ro
+    volumes: *sim-volumes
 
   tracker-synthetic:
     <<: *koi
-    profiles: [box]
+    profiles: [box, camera]
     command: ["tracker", "--source", "synthetic:${KOI_CAMERA_SIZE:-1280x720}", "--identity", "tracker",
               "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"]
     healthcheck: {test: ["CMD", "koi", "status", "--require", "tracker", "--identity", "tracker", "--connect", "tcp/router:${KOI_ROUTER_PORT:-7447}"], interval: 10s, timeout: 5s, retries: 3}

@@ -8,14 +8,16 @@ with every container path in its arguments and environment rewritten to the sand
 
 Devices and published ports are the host's own when run locally and are left out. `koi up
 --compose PROFILE` runs a profile this way; the deploy tests start every service of a profile
-with it and run an episode through them.
+with it and run an episode through them. `koi up --sim` runs the sim (or camera) profile the same
+way, through two more steps that change no command but their connections: `open_lab` (without
+the lab's security) and `connect_to` (to a router that already runs).
 """
 
 from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import yaml
@@ -147,11 +149,13 @@ def local_services(doc: dict, names: list[str], compose_dir: Path, root: Path) -
         rewrites.sort(key=lambda r: -len(r[0]))
 
         def localize(value: str) -> str:
+            if not value:
+                return value
             for target, local in rewrites:
                 if value == target or value.startswith(target + "/"):
                     return local + value[len(target):]
             for target, local in rewrites:  # a parent directory of a mount
-                if target.startswith(value.rstrip("/") + "/"):
+                if value.startswith("/") and target.startswith(value.rstrip("/") + "/"):
                     return str(sandbox / value.lstrip("/"))
             value = value.replace("0.0.0.0", "127.0.0.1")
             for h in hosts:
@@ -165,4 +169,44 @@ def local_services(doc: dict, names: list[str], compose_dir: Path, root: Path) -
         env = {k: localize(str(v)) for k, v in env_in.items() if v is not None}
         service = SERVICE_OF.get(tuple(argv[:2]), argv[0])
         out.append(LocalService(name, service, argv, env, sandbox))
+    return out
+
+
+def _without(argv: list[str], flag: str, drop=lambda value: True) -> list[str]:
+    """argv without the `flag VALUE` pairs whose value `drop` accepts."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] == flag and i + 1 < len(argv) and drop(argv[i + 1]):
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
+
+
+def open_lab(services: list[LocalService], tcp_port: int, tls_port: int) -> list[LocalService]:
+    """The services without the lab's security, for an open local run: no `--identity` (so no
+    credentials are sent), the router without its access-control `--config` and its TLS
+    listener, a connection to 127.0.0.1:`tls_port` over TLS made to 127.0.0.1:`tcp_port` over TCP
+    instead, and no KOI_SECRETS. Everything else (the commands, their flags) stays as written."""
+    tls, tcp = f"tls/127.0.0.1:{tls_port}", f"tcp/127.0.0.1:{tcp_port}"
+    out = []
+    for svc in services:
+        argv = _without(svc.argv, "--identity")
+        if svc.service == "router":
+            argv = _without(_without(argv, "--config"), "--listen", lambda v: v.startswith("tls/"))
+        argv = [tcp if a == tls else a for a in argv]
+        out.append(replace(svc, argv=argv, env={k: v for k, v in svc.env.items() if k != "KOI_SECRETS"}))
+    return out
+
+
+def connect_to(services: list[LocalService], endpoints: list[str]) -> list[LocalService]:
+    """The services without the router, each connecting to `endpoints` (a router that already
+    runs) instead of the one it names."""
+    out = []
+    for svc in services:
+        if svc.service == "router":
+            continue
+        argv = _without(svc.argv, "--connect") + [x for e in endpoints for x in ("--connect", e)]
+        out.append(replace(svc, argv=argv))
     return out

@@ -1,9 +1,14 @@
 """`koi up --sim`: a Zenoh router and the sim, guidance and policy services as separate OS
 processes, episodes on seeded random curves, and the paper's Table 2 at the end.
 
+The processes and their flags are deploy/compose.yaml's (`koi.services.up.compose` reads it):
+--sim runs its sim profile (the camera profile with --camera tracker) with the profile's
+variables set from koi up's flags, --compose PROFILE and --box run a profile as written.
+
 Writes to --out (default `runs/<timestamp>/`): metrics.json (deterministic: the same seed gives
 the same file), run.json (effective config, versions, seed, timing), one PNG per episode,
-table.txt (the printed table) and logs/ (one log per process).
+table.txt (the printed table), logs/ (one log per process) and compose/ (each process's mounted
+files, as links).
 """
 
 from __future__ import annotations
@@ -87,12 +92,13 @@ def parser() -> argparse.ArgumentParser:
                          "synthetic camera + tracker at 1280x720 -> guidance -> policy -> radio -> firmware "
                          "emulator over TCP -> physics fish, recorded, in real time), then the same episodes on "
                          "koi up --sim --engine physics --realtime --camera-off: both Table 2s and the latency chain")
-    ap.add_argument("--compose-file", metavar="FILE", default="deploy/compose.yaml",
-                    help="with --compose: the compose file (default deploy/compose.yaml)")
+    ap.add_argument("--compose-file", metavar="FILE",
+                    help="the compose file that declares the lab's processes (default: $KOI_COMPOSE_FILE, else the "
+                         "source tree's deploy/compose.yaml)")
     ap.add_argument("--secure", action="store_true",
-                    help="the lab's security: throwaway secrets in DIR/secrets (koi secrets), the router with the lab's "
-                         "access control (deploy/router.json5), every process with its --identity, the policy over mutual "
-                         "TLS")
+                    help="with --sim: the lab's security as the compose file declares it: throwaway secrets in "
+                         "DIR/secrets (koi secrets), the router with the lab's access control (deploy/router.json5), "
+                         "every process with its --identity, the policy over mutual TLS")
     add_zenoh_flags(ap, fish=False)
     for action in ap._actions:  # what the shared flags mean for koi up
         if action.dest == "connect":
@@ -185,25 +191,18 @@ def wait_alive(watch: AliveWatch, children, timeout: float, services=SERVICES) -
         raise UpError(f"services not alive within {timeout:.0f} s: {', '.join(sorted(missing))}")
 
 
-def drive(args, ns, children, out: Path, episodes_plan, services, record_flags=None, service_of=None):
+def drive(args, ns, children, out: Path, episodes_plan, services, service_of=None):
     """Run the episodes through the started services as the task setter (a session with `ns`'s
-    flags): wait for `services` to be alive, start the recorder (--record, with `record_flags`),
-    send each path and reset, collect each episode, restarting a child that dies
-    (`koi.services.up.supervise`: the run in progress ends and the episode runs again). Returns
+    flags): wait for `services` to be alive, send each path and reset, collect each episode,
+    restarting a child that dies (`koi.services.up.supervise`: the run in progress ends and the
+    episode runs again). Returns
     (records, the services' infos, loop seconds, steps); DIR/supervision.json when anything died."""
-    record_flags = record_flags or []
     session = open_session(ns)
     keys = Keys("koi")
     watch = AliveWatch(session, keys.all_tokens)
     sup = Supervisor(children, watch, service_of or {})
     try:
         wait_alive(watch, children, 20.0, services)
-        if args.record:
-            recorder = procs.start("record", "koi.services.record",
-                                   record_flags + ["--out", str(out / "session.mcap"), "--instance", instance_of("record")],
-                                   out / "logs")
-            children.insert(0, recorder)  # stopped first, so its file is finished before the rest go
-            wait_alive(watch, children, 20.0, ("record",))
         driver = Driver(session, keys, "fish1")
         records = []
         t_loop = time.perf_counter()
@@ -263,47 +262,113 @@ def write_outputs(args, out: Path, records, infos, loop_s, n_steps, endpoint, ex
     print(f"\n{n_steps} steps in {loop_s:.2f} s over Zenoh; outputs in {out}/")
 
 
-def run_compose(args, out: Path, episodes_plan) -> int:
-    """`koi up --compose PROFILE`: the profile's services from the compose file as local processes
-    (throwaway secrets in DIR/secrets, free ports, recordings in DIR/recordings), then the episodes
-    through them as the task setter, and the usual outputs."""
-    from koi.services.secrets.make import make
-    from koi.services.up.compose import ComposeError, load, local_services, profile_services, profiles
+DEFAULT_COMPOSE = Path(koi.services.__file__).resolve().parent.parent / "deploy" / "compose.yaml"
+"""The lab's compose file next to the source tree (an install from a checkout); KOI_COMPOSE_FILE
+or --compose-file name another (the image sets KOI_COMPOSE_FILE)."""
 
-    path = Path(args.compose_file)
-    secrets = out / "secrets"
-    env = {"KOI_SECRETS_DIR": str(secrets.resolve()), "KOI_ROUTER_PORT": str(procs.free_port()),
+
+def compose_file(args) -> Path:
+    """--compose-file, else $KOI_COMPOSE_FILE, else the source tree's deploy/compose.yaml, else the
+    working folder's (a missing file is `compose.load`'s error)."""
+    given = args.compose_file or os.environ.get("KOI_COMPOSE_FILE")
+    if given:
+        return Path(given)
+    return DEFAULT_COMPOSE if DEFAULT_COMPOSE.is_file() else Path("deploy/compose.yaml")
+
+
+def compose_env(args, out: Path) -> dict[str, str]:
+    """The compose file's variables for this run: free ports, DIR/secrets, the recordings' folder,
+    and with --sim the sim profile's knobs from koi up's flags (with --compose / --box only those
+    flags that were given)."""
+    env = {"KOI_SECRETS_DIR": str((out / "secrets").resolve()), "KOI_ROUTER_PORT": str(args.port or procs.free_port()),
            "KOI_ROUTER_TLS_PORT": str(procs.free_port()), "KOI_EMULATOR_PORT": str(procs.free_port()),
            "KOI_RECORDINGS": str((out / "recordings").resolve()), "KOI_RUNS": str((out / "runs").resolve()),
-           "KOI_LOG": args.log_level.lower(), **({"KOI_CAMERA_SIZE": args.camera_size} if args.camera_size else {})}
+           "KOI_LOG": args.log_level.lower()}
+    given = {"KOI_MODEL": args.model and str(Path(args.model).resolve()),
+             "KOI_FISH_MODEL": args.fish_model and str(Path(args.fish_model).resolve()),
+             "KOI_POLICY": args.policy if args.policy in ("los", "mpc") else str(Path(args.policy).resolve()),
+             "KOI_CAMERA_SIZE": args.camera_size}
+    if args.sim:
+        tracker = args.camera == "tracker"
+        env.update({"KOI_ENGINE": args.engine, "KOI_MODEL": given["KOI_MODEL"] or "",
+                    "KOI_FISH_MODEL": given["KOI_FISH_MODEL"] or "", "KOI_POLICY": given["KOI_POLICY"],
+                    "KOI_SIM_CLOCK": "realtime" if args.realtime else "lockstep",
+                    "KOI_SIM_CAMERA": "off" if args.camera_off else "model",
+                    "KOI_GUIDANCE_CLOCK": "step" if tracker else "pose",  # the tracker's poses carry no step number
+                    "KOI_CAMERA_SIZE": args.camera_size or "640x360",
+                    "KOI_RECORDINGS": str(out.resolve())})  # --record: DIR/session.mcap
+    else:
+        if args.policy == "los":
+            del given["KOI_POLICY"]
+        env.update({k: v for k, v in given.items() if v})
+        if args.engine != "surrogate":
+            env["KOI_ENGINE"] = args.engine
+    return env
+
+
+def run_lab(args, out: Path, episodes_plan, argv: list[str]) -> int:
+    """The lab's processes as the compose file declares them, started here as local processes
+    (`koi.services.up.compose`), then the episodes through them as the task setter, and the usual
+    outputs. --compose PROFILE / --box: the profile as written, with throwaway secrets in
+    DIR/secrets. --sim: the sim profile (the camera profile with --camera tracker), its recorder
+    only with --record, open (`compose.open_lab`) unless --secure, on a router that runs already
+    with --connect (`compose.connect_to`)."""
+    from koi.services.secrets.make import make
+    from koi.services.up.compose import ComposeError, connect_to, load, local_services, open_lab, profile_services, profiles
+
+    path = compose_file(args)
+    profile = args.compose or ("camera" if args.camera == "tracker" else "sim")
+    secure = bool(args.compose) or args.secure
+    env = compose_env(args, out)
+    port, tls_port = int(env["KOI_ROUTER_PORT"]), int(env["KOI_ROUTER_TLS_PORT"])
+    if not args.connect and procs.port_in_use(port):
+        print(f"koi up: error: port {port} on 127.0.0.1 is in use (choose another with --port, or 0 for a free one)",
+              file=sys.stderr)
+        return 2
     try:
         doc = load(path, dict(os.environ, **env))
-        if args.compose not in profiles(doc):
-            raise ComposeError(f"{path}: no profile {args.compose!r} (it has: {', '.join(profiles(doc))})")
-        make(secrets, force=True)
-        for d in ("recordings", "runs"):
+        if profile not in profiles(doc):
+            raise ComposeError(f"{path}: no profile {profile!r} (it has: {', '.join(profiles(doc))})")
+        names = profile_services(doc, profile)
+        if args.sim and not args.record:
+            names = [n for n in names if n != "record"]
+        if secure:
+            make(out / "secrets", force=True)
+        for d in () if args.sim else ("recordings", "runs"):
             (out / d).mkdir(exist_ok=True)
-        services = local_services(doc, profile_services(doc, args.compose), path.resolve().parent, out / "compose")
+        services = local_services(doc, names, path.resolve().parent, out / "compose")
     except (ComposeError, OSError) as exc:
         print(f"koi up: error: {exc}", file=sys.stderr)
         return 2
-    port = int(env["KOI_ROUTER_PORT"])
-    endpoint = f"tcp/127.0.0.1:{port}"
+    if secure:
+        os.environ["KOI_SECRETS"] = str((out / "secrets").resolve())  # the task setter's own identity
+    else:
+        os.environ.pop("KOI_SECRETS", None)  # an open lab: the router must not ask for passwords
+        services = open_lab(services, port, tls_port)
+    endpoints = list(args.connect) if args.connect else [f"tcp/127.0.0.1:{port}"]
+    if args.connect:
+        services = connect_to(services, endpoints)
+    passed = (["--mode", args.mode] if args.mode else []) + (["--config", args.config] if args.config else [])
+    passed += [x for item in args.cfg for x in ("--cfg", item)]
     children = []
     t_start = time.time()
-    os.environ["KOI_SECRETS"] = str(secrets.resolve())  # the task setter's own identity
     try:
         for svc in services:
-            child = procs.start(svc.name, "koi.services.cli", svc.argv + ["--instance", instance_of(svc.name)], out / "logs",
-                                svc.env)
+            command = svc.argv + passed
+            if svc.service == "router":
+                command += [x for e in args.listen or [] for x in ("--listen", e)]
+                command += ["--instance", args.instance or instance_of("router")]
+            else:
+                command += ["--instance", instance_of(svc.name)]
+            child = procs.start(svc.name, "koi.services.cli", command, out / "logs", svc.env)
             children.append(child)
             for p in svc.listens():  # the next service may connect at once (compose would restart it)
                 procs.wait_port(child, p, 10.0)
         alive = tuple(s.service for s in services if s.service in ALIVE_SERVICES)
-        ns = argparse.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[], identity="task")
-        # the profile records already (its record service, into DIR/recordings): no second recorder
-        records, infos, loop_s, n_steps = drive(argparse.Namespace(**{**vars(args), "record": False}), ns, children, out,
-                                                episodes_plan, alive, service_of={s.name: s.service for s in services})
+        ns = argparse.Namespace(config=args.config, mode="client", connect=endpoints, listen=None, cfg=args.cfg,
+                                identity="task" if secure else None)
+        records, infos, loop_s, n_steps = drive(args, ns, children, out, episodes_plan, alive,
+                                                service_of={s.name: s.service for s in services})
     except UpError as exc:
         print(f"koi up: error: {exc}", file=sys.stderr)
         return 1
@@ -311,10 +376,13 @@ def run_compose(args, out: Path, episodes_plan) -> int:
         return 2
     finally:
         procs.stop_all(children)
-    print(f"compose profile {args.compose}: " + ", ".join(f"{s.name} (koi {' '.join(s.argv[:1])})" for s in services))
-    write_outputs(args, out, records, infos, loop_s, n_steps, endpoint, False, t_start)
+    print(f"compose profile {profile} ({path}{'' if secure else ', open'}): "
+          + ", ".join(f"{s.name} (koi {' '.join(s.argv[:1])})" for s in services))
+    write_outputs(args, out, records, infos, loop_s, n_steps, endpoints[0], bool(args.connect), t_start)
     if args.box:
         return box_report(args, out, records)
+    if args.camera == "tracker" and not args.no_compare:
+        return compare_with_truth(argv, out, records)
     return 0
 
 
@@ -385,104 +453,11 @@ def main(argv=None) -> int:
     if prepared is None:
         return 2
     episodes_plan, out = prepared
-    external = bool(args.connect)
-    if args.compose and (external or args.secure):
+    if args.compose and (args.connect or args.secure):
         ap.error("--compose starts the compose file's own router (with the lab's access control): no --connect or --secure")
-    if args.compose:
-        return run_compose(args, out, episodes_plan)
-    if args.secure and external:
+    if args.secure and args.connect:
         ap.error("--secure starts its own router with the lab's access control: it cannot use --connect")
-    secure = None
-    if args.secure:
-        from koi.services.router.acl import render
-        from koi.services.secrets.make import make
-
-        secure = out / "secrets"
-        try:
-            make(secure, force=True)
-        except OSError as exc:
-            print(f"koi up: error: cannot write the secrets in {secure}: {exc.strerror or exc}", file=sys.stderr)
-            return 2
-        (secure / "router.json5").write_text(render())
-        os.environ["KOI_SECRETS"] = str(secure.resolve())  # the children read their identities from here
-    else:
-        os.environ.pop("KOI_SECRETS", None)  # an open lab: the router must not ask for passwords
-    if external:
-        endpoints = list(args.connect)
-    else:
-        port = args.port or procs.free_port()
-        if procs.port_in_use(port):
-            print(f"koi up: error: port {port} on 127.0.0.1 is in use (choose another with --port, or 0 for a free one)",
-                  file=sys.stderr)
-            return 2
-        endpoints = [f"tcp/127.0.0.1:{port}"]
-    endpoint = endpoints[0]
-    passed = ["--log-level", args.log_level] + (["--config", args.config] if args.config else [])
-    for item in args.cfg:
-        passed += ["--cfg", item]
-    common = [x for e in endpoints for x in ("--connect", e)] + ["--mode", args.mode or "client"] + passed
-    tls_port = procs.free_port() if secure else None
-
-    def flags(identity: str, tls: bool = False) -> list[str]:
-        """The shared flags of one child: as `identity` under --secure (over the TLS listener if `tls`)."""
-        if not secure:
-            return common
-        connect = ["--connect", f"tls/127.0.0.1:{tls_port}"] if tls else common[:2 * len(endpoints)]
-        return connect + common[2 * len(endpoints):] + ["--identity", identity]
-
-    extra = ["--model", args.model] if args.model else []
-
-    def named(name: str) -> list[str]:
-        return ["--instance", instance_of(name)]
-
-    children = []
-    t_start = time.time()
-    try:
-        if not external:
-            listen = [x for e in [endpoint, *(args.listen or [])] for x in ("--listen", e)]
-            if secure:
-                listen += ["--listen", f"tls/127.0.0.1:{tls_port}", "--config", str(secure / "router.json5")]
-            router = procs.start("router", "koi.services.router", listen + ["--instance", args.instance or instance_of("router")] + passed,
-                                 out / "logs")
-            children.append(router)
-            procs.wait_port(router, port, 10.0)
-            if secure:
-                procs.wait_port(router, tls_port, 10.0)
-        tracker = args.camera == "tracker"
-        sim_flags = ([] if args.realtime or tracker else ["--lockstep"]) + ["--engine", args.engine]
-        sim_flags += (["--fish-model", args.fish_model] if args.fish_model else [])
-        sim_flags += ["--truth"] if tracker else (["--camera-off"] if args.camera_off else [])
-        children.append(procs.start("sim", "koi.services.sim", flags("sim") + sim_flags + extra + named("sim"),
-                                    out / "logs"))
-        if tracker:
-            children.append(procs.start("tracker", "koi.services.tracker",
-                                        flags("tracker") + ["--source", f"synthetic:{args.camera_size or '640x360'}"] + named("tracker"),
-                                        out / "logs"))
-        children.append(procs.start("guidance", "koi.services.guidance",
-                                    flags("guidance") + (["--step-clock"] if tracker else []) + named("guidance"),
-                                    out / "logs"))
-        if args.policy in ("los", "mpc"):
-            policy_flags = ["--policy", args.policy]
-        else:
-            policy_flags = ["--onnx" if args.policy.endswith(".onnx") else "--checkpoint", args.policy]
-        children.append(procs.start("policy", "koi.services.policy",
-                                    flags("policy", tls=True) + policy_flags + extra + named("policy"), out / "logs"))
-        ns = argparse.Namespace(config=args.config, mode="client", connect=endpoints, listen=None, cfg=args.cfg,
-                                identity="task" if secure else None)
-        records, infos, loop_s, n_steps = drive(args, ns, children, out, episodes_plan,
-                                                SERVICES + (("tracker",) if tracker else ()), flags("record"))
-    except UpError as exc:
-        print(f"koi up: error: {exc}", file=sys.stderr)
-        return 1
-    except FlagError:
-        return 2
-    finally:
-        procs.stop_all(children)
-
-    write_outputs(args, out, records, infos, loop_s, n_steps, endpoint, external, t_start)
-    if args.camera == "tracker" and not args.no_compare:
-        return compare_with_truth(argv if argv is not None else sys.argv[1:], out, records)
-    return 0
+    return run_lab(args, out, episodes_plan, sys.argv[1:] if argv is None else list(argv))
 
 
 def beside(title: str, records: list[dict], ref: list[dict], left: str, right: str) -> str:

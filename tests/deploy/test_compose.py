@@ -20,6 +20,7 @@ EXPECTED = {
     None: ALWAYS,
     "lab": ALWAYS + ["tracker", "radio"],
     "sim": ALWAYS + ["sim"],
+    "camera": ALWAYS + ["sim-camera", "tracker-synthetic"],
     "box": ALWAYS + ["sim-truth", "tracker-synthetic", "emulator", "radio-box"],
     "train": ALWAYS + ["trainer"],
     "replay": ALWAYS + ["replay"],
@@ -29,7 +30,7 @@ EXPECTED = {
 
 def test_each_profile_starts_the_services_written_down():
     doc = load(COMPOSE, {})
-    assert profiles(doc) == ["lab", "sim", "box", "train", "replay"]
+    assert profiles(doc) == ["lab", "sim", "camera", "box", "train", "replay"]
     for profile, names in EXPECTED.items():
         assert profile_services(doc, profile) == names, profile
     header = COMPOSE.read_text()
@@ -112,7 +113,7 @@ def test_a_profile_started_as_local_processes_runs_an_episode(tmp_path, koi):
     assert r.returncode == 0, r.stderr + r.stdout
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["episodes"][0]["reason"] == "end_of_path" and m["episodes"][0]["e_bar"] < 0.06
-    assert "compose profile sim: router" in r.stdout
+    assert f"compose profile sim ({COMPOSE}): router" in r.stdout
     assert "as identity policy" in (tmp_path / "o" / "logs" / "policy.log").read_text()
     info = koi("info", str(tmp_path / "o" / "recordings" / "session.mcap"), "--json")
     assert json.loads(info.stdout)["messages"].get("koi/fish1/action", 0) >= 15
@@ -151,3 +152,48 @@ def test_the_lab_in_a_box_runs_through_camera_tracker_radio_and_firmware(tmp_pat
     assert info["messages"].get("koi/fish1/applied", 0) >= 15 and "emulator" in " ".join(info["services"])
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["episodes"][0]["reason"] == "end_of_path"
+
+
+def test_an_open_lab_drops_the_security_and_nothing_else(tmp_path):
+    """compose.open_lab: no --identity, the router without its access-control config and TLS
+    listener, TLS connections to the TCP listener, no KOI_SECRETS; every other flag as written.
+    compose.connect_to: no router, every service on the given endpoints."""
+    from koi.services.up.compose import connect_to, open_lab
+
+    env = {"KOI_SECRETS_DIR": str(tmp_path / "s"), "KOI_ROUTER_PORT": "7001", "KOI_ROUTER_TLS_PORT": "7002"}
+    doc = load(COMPOSE, env)
+    secure = local_services(doc, profile_services(doc, "sim"), DEPLOY, tmp_path / "sb")
+    opened = {s.name: s for s in open_lab(secure, 7001, 7002)}
+    assert opened["router"].argv == ["router", "--listen", "tcp/127.0.0.1:7001"]
+    policy = opened["policy"].argv
+    assert "--identity" not in policy and policy[policy.index("--connect") + 1] == "tcp/127.0.0.1:7001"
+    assert policy[:3] == ["policy", "--policy", "los"] and "KOI_SECRETS" not in opened["policy"].env
+    assert opened["sim"].argv == ["sim", "--engine", "surrogate", "--clock", "realtime", "--camera", "model", "--model",
+                                  "", "--fish-model", "", "--connect", "tcp/127.0.0.1:7001"]
+    secure_sim = next(s for s in secure if s.name == "sim").argv
+    assert secure_sim[-4:] == ["--identity", "sim", "--connect", "tcp/127.0.0.1:7001"]
+    moved = connect_to(list(opened.values()), ["tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447"])
+    assert [s.name for s in moved] == ["guidance", "policy", "record", "sim"]
+    for svc in moved:
+        assert [svc.argv[i + 1] for i, a in enumerate(svc.argv) if a == "--connect"] == ["tcp/10.0.0.1:7447",
+                                                                                        "tcp/10.0.0.2:7447"]
+
+
+def test_koi_up_sim_runs_the_processes_the_compose_file_declares(tmp_path, koi):
+    """koi up --sim takes its processes and flags from the compose file: a copy whose guidance
+    has a 5-step time limit ends the episode at step 5 by the time limit, and the guidance log
+    names the flag koi up never passes by itself."""
+    doc = yaml.safe_load(COMPOSE.read_text())
+    doc["services"]["guidance"]["command"] += ["--k-max", "5"]
+    copy = tmp_path / "deploy" / "compose.yaml"
+    copy.parent.mkdir()
+    copy.write_text(yaml.safe_dump(doc, sort_keys=False))
+    (copy.parent / "router.json5").write_text((DEPLOY / "router.json5").read_text())
+    r = koi("up", "--sim", "--episodes", "1", "--curve", "line", "--out", str(tmp_path / "o"), "--no-plots",
+            "--compose-file", str(copy), timeout=120)
+    assert r.returncode == 0, r.stderr + r.stdout
+    ep = json.loads((tmp_path / "o" / "metrics.json").read_text())["episodes"][0]
+    assert ep["reason"] == "time_limit" and len(ep["steps"]) - 1 == 5
+    assert f"compose profile sim ({copy}, open): router (koi router), guidance" in r.stdout
+    run = json.loads((tmp_path / "o" / "run.json").read_text())
+    assert run["services"]["guidance"]["config"]["k_max"] == 5
