@@ -17,6 +17,8 @@ import serial
 from koi.services.radio.frames import Deframer
 
 BACKOFF = (0.1, 2.0)
+NETWORK = ("socket://", "rfc2217://")
+"""URLs whose far end may come up after this end (another container): the first open waits for it."""
 
 
 class PortError(RuntimeError):
@@ -25,18 +27,34 @@ class PortError(RuntimeError):
 
 class Port:
     def __init__(self, url: str, baud: int, on_chunk: Callable[[bytes | None, float], None] = lambda c, t: None,
-                 on_state: Callable[[str, str], None] = lambda state, why: None):
+                 on_state: Callable[[str, str], None] = lambda state, why: None, start_wait: float = 0.0):
         """Open the port (PortError if that fails) and start reading; `on_chunk` and `on_state`
-        may be set later (a service opens the port before its bus session, to fail early)."""
+        may be set later (a service opens the port before its bus session, to fail early).
+        `start_wait`: seconds a network URL (socket://, rfc2217://) is retried, with the backoff,
+        before the first open fails (its far end may start later); a device opens at once or fails."""
         self.url, self.baud = url, baud
         self.on_chunk, self.on_state = on_chunk, on_state
         self._lock = threading.Lock()
         self._stop = threading.Event()
-        self.ser = self._open()  # the first open must work: a wrong URL is an error, not a retry
+        self.ser = self._first_open(start_wait if url.startswith(NETWORK) else 0.0)
         self.up = True
         self.bytes_out = 0
         self._thread = threading.Thread(target=self._read_loop, daemon=True, name="radio-port")
         self._thread.start()
+
+    def _first_open(self, wait: float):
+        """The first open must work (a wrong device is an error, not a retry), but a network far end
+        gets `wait` seconds to come up."""
+        deadline = time.monotonic() + wait
+        delay = BACKOFF[0]
+        while True:
+            try:
+                return self._open()
+            except PortError as exc:
+                if time.monotonic() + delay > deadline:
+                    raise PortError(f"{exc} (retried for {wait:g} s)" if wait > 0 else str(exc)) from None
+                time.sleep(delay)
+                delay = min(delay * 2, BACKOFF[1])
 
     def _open(self):
         if self.url.startswith("listen://"):

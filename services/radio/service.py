@@ -105,6 +105,9 @@ def parser() -> argparse.ArgumentParser:
     add_port_flags(ap)
     ap.add_argument("--failsafe-s", type=float, default=1.0, metavar="S",
                     help="trip after this long without a valid action while armed, s")
+    ap.add_argument("--port-wait", type=float, default=10.0, metavar="S",
+                    help="socket:// and rfc2217:// ports: keep trying to connect for S seconds at start, since the far "
+                         "end (the emulator's container) may start later (default 10; 0: fail at once)")
     ap.add_argument("--failsafe-mode", choices=tuple(MODES), default="stop",
                     help="what the trip commands: stop (amplitudes to 0) or straight (swim with u = 0)")
     add_zenoh_flags(ap)
@@ -134,11 +137,13 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     if not args.failsafe_s > 0:
         parser().error("--failsafe-s must be a positive number of seconds")
+    if not args.port_wait >= 0:
+        parser().error("--port-wait must be 0 or a positive number of seconds")
     key = load_key_flag(args.key, "radio")
     config = {"port": args.port, "baud": args.baud, "signed": key is not None, "failsafe_s": args.failsafe_s,
               "failsafe_mode": args.failsafe_mode, "fish": args.fish, "prefix": args.prefix}
     try:
-        port = Port(args.port, args.baud)
+        port = Port(args.port, args.baud, start_wait=args.port_wait)
     except PortError as exc:
         print(f"koi radio: error: {exc}", file=sys.stderr)
         return 2
