@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from array_api_compat import array_namespace
+from koi.services.arrays import array_namespace
 
 
 def wrap_angle(a):

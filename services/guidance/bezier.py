@@ -6,15 +6,18 @@ batched: control points P shaped [..., n+1, 2], parameters w shaped [...]. Posit
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
-from array_api_compat import array_namespace, device
+from array_api_compat import device
+
+from koi.services.arrays import SCALAR, array_namespace
 
 
 SMALL = 4096
 """Below this many basis values the basis is computed with one elementwise power (fewest array
-operations: a one-fish observation is bound by per-operation overhead); above it by repeated
+operations: a batch of a few fish is bound by per-operation overhead); above it by repeated
 products (an elementwise pow with an array exponent is several times slower per element)."""
 
 
@@ -26,15 +29,33 @@ def _powers(w, n: int, xp) -> list:
     return out
 
 
+_CONSTANTS: dict = {}
+
+
+def _constants(n: int, w, xp):
+    """(C(n, i), i) for i = 0..n in w's dtype and on its device, made once per kind of array."""
+    key = (n, w.dtype, None if xp is np else str(device(w)))
+    c = _CONSTANTS.get(key)
+    if c is None:
+        dev = device(w)
+        c = _CONSTANTS[key] = (xp.asarray(_binomials(n), dtype=w.dtype, device=dev),
+                               xp.arange(n + 1, dtype=w.dtype, device=dev))
+    return c
+
+
 def _bernstein(w, n: int, xp):
     """Bernstein basis b_{i,n}(w), shaped [..., n+1]."""
-    coeff = xp.asarray([math.comb(n, j) for j in range(n + 1)], dtype=w.dtype, device=device(w))
+    coeff, i = _constants(n, w, xp)
     if math.prod(w.shape) * (n + 1) < SMALL:
-        i = xp.arange(n + 1, dtype=w.dtype, device=device(w))
         w_ = w[..., None]
         return coeff * w_**i * (1.0 - w_) ** (n - i)
     a, b = _powers(w, n, xp), _powers(1.0 - w, n, xp)
-    return coeff * xp.stack([a[i] * b[n - i] for i in range(n + 1)], axis=-1)
+    return coeff * xp.stack([a[j] * b[n - j] for j in range(n + 1)], axis=-1)
+
+
+@functools.cache
+def _binomials(m: int) -> tuple[int, ...]:
+    return tuple(math.comb(m, i) for i in range(m + 1))
 
 
 def evaluate(P, w, derivatives: int = 0):
@@ -58,6 +79,47 @@ def evaluate(P, w, derivatives: int = 0):
         else:
             out.append(xp.zeros_like(out[0]))
     return tuple(out)
+
+
+def evaluate_floats(Px, Py, w: float, derivatives: int = 0):
+    """`evaluate` for one curve and one w on plain floats, as (x, y) pairs: the same basis,
+    derivative control points and sums, term by term (for one fish a float costs a fraction of a
+    size-1 array's numpy call; the tests hold both to 1e-12). Px, Py: the control points'
+    coordinates (n+1 floats each)."""
+    n = len(Px) - 1
+    u = 1.0 - w
+    a, b = [1.0], [1.0]
+    for _ in range(n):
+        a.append(a[-1] * w)
+        b.append(b[-1] * u)
+
+    def curve(cx, cy):
+        m = len(cx) - 1
+        sx = sy = 0.0
+        for i, c in enumerate(_binomials(m)):
+            bi = c * a[i] * b[m - i]
+            sx += bi * cx[i]
+            sy += bi * cy[i]
+        return sx, sy
+
+    out = [curve(Px, Py)]
+    if derivatives >= 1:
+        out.append(curve([n * (Px[i + 1] - Px[i]) for i in range(n)], [n * (Py[i + 1] - Py[i]) for i in range(n)])
+                   if n >= 1 else (0.0, 0.0))
+    if derivatives >= 2:
+        c = n * (n - 1)
+        out.append(curve([c * (Px[i + 2] - 2.0 * Px[i + 1] + Px[i]) for i in range(n - 1)],
+                         [c * (Py[i + 2] - 2.0 * Py[i + 1] + Py[i]) for i in range(n - 1)]) if n >= 2 else (0.0, 0.0))
+    return tuple(out)
+
+
+def evaluate_xy(P, w, derivatives: int, xp):
+    """`evaluate` as (x, y) pairs, for code written once for arrays and floats: P an array
+    [..., n+1, 2] of namespace xp, or with xp = `koi.services.arrays.SCALAR` a pair (Px, Py) of
+    coordinate lists and w a float."""
+    if xp is SCALAR:
+        return evaluate_floats(P[0], P[1], w, derivatives)
+    return tuple((B[..., 0], B[..., 1]) for B in evaluate(P, w, derivatives))
 
 
 def elevate(P: np.ndarray, degree: int) -> np.ndarray:

@@ -19,9 +19,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from array_api_compat import array_namespace
+import numpy as np
 
-from koi.services.guidance.bezier import evaluate
+from koi.services.arrays import SCALAR, array_namespace
+from koi.services.guidance.bezier import evaluate_xy
 from koi.services.guidance.path import PathTable
 from koi.services.angles import wrap_angle
 
@@ -67,6 +68,8 @@ def _row(a, rows):
 def _gather(a, idx, rows, xp):
     """a[rows[n], idx[n, j]] for [N, J] indices (a: [paths, S])."""
     if rows is None:
+        if a.shape[0] == 1:  # one path (guidance's table): plain indexing, cheaper than take_along_axis
+            return a[0][idx]
         return xp.take_along_axis(a, idx, axis=1)
     return a[rows[:, None], idx]
 
@@ -120,20 +123,36 @@ def _refine(table: PathTable, x, y, idx, rows, xp) -> Projection:
     lo = _gather(table.w, xp.clip(i - 1, 0, None), rows, xp)[:, 0]
     hi = _gather(table.w, xp.minimum(i + 1, last), rows, xp)[:, 0]
     w = _gather(table.w, i, rows, xp)[:, 0]
-    P = _row(table.P, rows)
-    p = xp.stack([x, y], axis=-1)
+    w, px, py, tx, ty = _per_fish(_foot, _row(table.P, rows), (x, y, w, lo, hi), xp)
+    return Projection(px, py, w, tx, ty, i[:, 0], w >= 1.0)
+
+
+def _per_fish(fn, P, arrays, xp, *constants):
+    """fn(P, *arrays, *constants, xp) on the batch (arrays [N], P [N or 1, n+1, 2]), or for one
+    fish in numpy on plain floats (xp = SCALAR, P as coordinate lists): the same lines either
+    way, the float path several times faster at size 1. Returns fn's outputs as arrays [N]."""
+    if xp is np and arrays[0].shape[0] == 1 and P.shape[0] == 1:
+        dtype = arrays[0].dtype
+        out = fn((P[0, :, 0].tolist(), P[0, :, 1].tolist()), *(float(a[0]) for a in arrays), *constants, SCALAR)
+        return tuple(np.asarray([o], dtype=dtype) for o in out)
+    return fn(P, *arrays, *constants, xp)
+
+
+def _foot(P, x, y, w, lo, hi, xp):
+    """P on the curve: Newton's method on (B(w) - p) . B'(w) = 0 from w, kept inside [lo, hi].
+    Returns (w, px, py, tx, ty): the parameter, the point and the unit tangent there."""
     for _ in range(NEWTON_ITERS):
-        B, dB, ddB = evaluate(P, w, 2)
-        r = B - p
-        f = xp.sum(r * dB, axis=-1)
-        fp = xp.sum(dB * dB, axis=-1) + xp.sum(r * ddB, axis=-1)
+        (bx, by), (dx, dy), (ddx, ddy) = evaluate_xy(P, w, 2, xp)
+        rx, ry = bx - x, by - y
+        f = rx * dx + ry * dy
+        fp = (dx * dx + dy * dy) + (rx * ddx + ry * ddy)
         ok = fp > 1e-12
         w = xp.where(ok, w - f / xp.where(ok, fp, xp.ones_like(fp)), w)
         w = xp.minimum(xp.maximum(w, lo), hi)
-    B, dB = evaluate(P, w, 1)
-    speed = xp.sqrt(xp.sum(dB * dB, axis=-1))
+    (bx, by), (dx, dy) = evaluate_xy(P, w, 1, xp)
+    speed = xp.sqrt(dx * dx + dy * dy)
     speed = xp.where(speed > 1e-12, speed, xp.ones_like(speed))
-    return Projection(B[:, 0], B[:, 1], w, dB[:, 0] / speed, dB[:, 1] / speed, i[:, 0], w >= 1.0)
+    return w, bx, by, dx / speed, dy / speed
 
 
 def signed_distance(x, y, proj: Projection):
@@ -168,31 +187,37 @@ def lookahead(table: PathTable, x, y, proj: Projection, rows=None, radius: float
     hi = _gather(table.w, j, rows, xp)[:, 0]
     lo = xp.maximum(_gather(table.w, xp.clip(j - LOOKAHEAD_STRIDE, 0, None), rows, xp)[:, 0], proj.w)
     lo = xp.minimum(lo, hi)
-    # safeguarded Newton on g(w) = |B(w) - p|^2 - radius^2 inside the bracket [lo, hi]
-    P = _row(table.P, rows)
-    p = xp.stack([x, y], axis=-1)
-    (Blo,), (Bhi,) = evaluate(P, lo), evaluate(P, hi)
-    g_lo = xp.sqrt(xp.sum((Blo - p) ** 2, axis=-1)) - radius
-    g_hi = xp.sqrt(xp.sum((Bhi - p) ** 2, axis=-1)) - radius
+    bqx, bqy = _per_fish(_crossing, _row(table.P, rows), (x, y, lo, hi), xp, radius)
+    end_x = _gather(table.px, idx[:, -1:], rows, xp)[:, 0]
+    end_y = _gather(table.py, idx[:, -1:], rows, xp)[:, 0]
+    qx, qy = xp.where(found, bqx, end_x), xp.where(found, bqy, end_y)
+    P_out = (proj.px - x) ** 2 + (proj.py - y) ** 2 >= radius * radius
+    return xp.where(P_out, proj.px, qx), xp.where(P_out, proj.py, qy)
+
+
+def _crossing(P, x, y, lo, hi, radius, xp):
+    """Where the curve leaves the circle of `radius` round p inside the bracket [lo, hi]: a
+    safeguarded Newton on g(w) = |B(w) - p|^2 - radius^2 from the secant's guess; lo itself when
+    the bracket starts outside the circle. Returns the point (qx, qy)."""
+    (lx, ly), = evaluate_xy(P, lo, 0, xp)
+    (hx, hy), = evaluate_xy(P, hi, 0, xp)
+    g_lo = xp.sqrt((lx - x) ** 2 + (ly - y) ** 2) - radius
+    g_hi = xp.sqrt((hx - x) ** 2 + (hy - y) ** 2) - radius
     span_g = g_hi - g_lo
     ok = span_g > 1e-15
     frac = xp.where(ok, -g_lo / xp.where(ok, span_g, xp.ones_like(span_g)), xp.ones_like(span_g))
     w = lo + xp.clip(frac, 0.0, 1.0) * (hi - lo)
     for _ in range(ROOT_ITERS):
-        B, dB = evaluate(P, w, 1)
-        r = B - p
-        g = xp.sum(r * r, axis=-1) - radius * radius
-        dg = 2.0 * xp.sum(r * dB, axis=-1)
+        (bx, by), (dx, dy) = evaluate_xy(P, w, 1, xp)
+        rx, ry = bx - x, by - y
+        g = (rx * rx + ry * ry) - radius * radius
+        dg = 2.0 * (rx * dx + ry * dy)
         ok = xp.abs(dg) > 1e-15
         w = xp.where(ok, w - g / xp.where(ok, dg, xp.ones_like(dg)), w)
         w = xp.minimum(xp.maximum(w, lo), hi)
-    w = xp.where(g_lo >= 0, lo, w)  # the bracket starts outside the circle
-    (Bq,) = evaluate(P, w)
-    end_x = _gather(table.px, idx[:, -1:], rows, xp)[:, 0]
-    end_y = _gather(table.py, idx[:, -1:], rows, xp)[:, 0]
-    qx, qy = xp.where(found, Bq[:, 0], end_x), xp.where(found, Bq[:, 1], end_y)
-    P_out = (proj.px - x) ** 2 + (proj.py - y) ** 2 >= radius * radius
-    return xp.where(P_out, proj.px, qx), xp.where(P_out, proj.py, qy)
+    w = xp.where(g_lo >= 0, lo, w)
+    (qx, qy), = evaluate_xy(P, w, 0, xp)
+    return qx, qy
 
 
 def _lookahead_line(table: PathTable, x, y, proj: Projection, rows, radius: float, xp):

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from array_api_compat import array_namespace
+from koi.services.arrays import array_namespace
 
 from koi.services.guidance import geometry
 from koi.services.guidance.geometry import R_E

@@ -26,7 +26,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from array_api_compat import array_namespace, device
+from array_api_compat import device
+
+from koi.services.arrays import array_namespace
 
 from koi.services.angles import wrap_angle
 from koi.services.guidance import path as path_mod

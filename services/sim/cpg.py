@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from array_api_compat import array_namespace
+from koi.services.arrays import array_namespace
 
 
 @dataclass(frozen=True)

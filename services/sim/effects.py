@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from array_api_compat import array_namespace
+from koi.services.arrays import array_namespace
 
 from koi.services.guidance.curves import TANK
 from koi.services.sim.surrogate import arc_pose, step_increments

@@ -72,7 +72,7 @@ import dataclasses
 import math
 
 import numpy as np
-from array_api_compat import array_namespace
+from koi.services.arrays import array_namespace
 
 from koi.services.sim import cpg
 from koi.services.sim.fishmodel import FishModel

@@ -21,7 +21,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from array_api_compat import array_namespace
+from koi.services.arrays import array_namespace
 
 from koi.services.jsonfile import read_json
 

@@ -151,3 +151,28 @@ def test_line_closed_form_agrees_with_the_sampled_search():
     np.testing.assert_allclose(A.alpha, B.alpha, atol=1e-9)
     np.testing.assert_allclose(A.beta, B.beta, atol=1e-7)
     np.testing.assert_array_equal(A.done, B.done)
+
+
+def test_one_fish_on_floats_gives_the_batchs_numbers():
+    """The one-fish fast path (the Newton refinements on plain floats) and the batched arrays give
+    the same observation to 1e-9, pose by pose, on curves of several degrees, windowed and whole."""
+    rng = np.random.default_rng(21)
+    curves = [random_curve(rng, d) for d in (6, 8, 10, 6)]
+    table = path.build(curves)
+    n = 64
+    rows = rng.integers(0, len(curves), n)
+    w = rng.uniform(0, 1, n)
+    pts = np.stack([evaluate(curves[r], np.array([wi]))[0][0] for r, wi in zip(rows, w)]) + rng.uniform(-0.3, 0.3, (n, 2))
+    yaw = rng.uniform(-3, 3, n)
+    k = rng.integers(0, 4, n)
+    prev = pts - rng.uniform(-0.1, 0.1, (n, 2))
+    i0 = geometry.locate(table, pts[:, 0], pts[:, 1], rows).i
+    batch = task.observe(table, pts[:, 0], pts[:, 1], yaw, k, prev[:, 0], prev[:, 1], i0, rows=rows)
+    for f in range(n):
+        one = path.build([curves[rows[f]]])
+        s = task.observe(one, pts[f:f + 1, 0], pts[f:f + 1, 1], yaw[f:f + 1], k[f:f + 1], prev[f:f + 1, 0],
+                         prev[f:f + 1, 1], i0[f:f + 1])
+        np.testing.assert_allclose(s.vector()[0], batch.vector()[f], rtol=0, atol=1e-9)
+        assert s.proj.i[0] == batch.proj.i[f] and s.done[0] == batch.done[f]
+        np.testing.assert_allclose([s.proj.px[0], s.proj.py[0], s.proj.w[0]],
+                                   [batch.proj.px[f], batch.proj.py[f], batch.proj.w[f]], rtol=0, atol=1e-9)

@@ -77,12 +77,3 @@ def test_mpc_with_the_models_effects_uses_them():
     blind = run_episode(biased, P, start, MPCPolicy(base))
     assert knows["e_bar"] < blind["e_bar"]
 
-
-@pytest.mark.parametrize("size", [101, 5001])
-def test_bernstein_by_products_equals_the_power_form(size):
-    """Small batches take the power form, large ones the products: the same basis to 1e-15."""
-    w = np.linspace(0.0, 1.0, size)
-    for n in (1, 2, 6, 10):
-        i = np.arange(n + 1)
-        ref = np.array([math.comb(n, j) for j in i]) * w[:, None] ** i * (1 - w[:, None]) ** (n - i)
-        np.testing.assert_allclose(bezier._bernstein(w, n, np), ref, rtol=0, atol=1e-15)

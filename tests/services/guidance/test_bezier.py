@@ -1,0 +1,51 @@
+"""The one Bezier evaluation (eq. 3) on numpy batches, torch and plain floats: the definition's
+power form, its derivatives, and the same numbers whichever namespace runs it."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from koi.services.guidance.bezier import evaluate, evaluate_floats
+
+
+def power_form(P, w):
+    n = P.shape[0] - 1
+    i = np.arange(n + 1)
+    basis = np.array([math.comb(n, j) for j in i]) * w[:, None] ** i * (1 - w[:, None]) ** (n - i)
+    return basis @ P
+
+
+@pytest.mark.parametrize("n", [1, 2, 6, 10, 31])
+@pytest.mark.parametrize("size", [101, 5001])  # the basis by one power and by repeated products
+def test_evaluate_is_the_definition_with_its_derivatives(n, size):
+    rng = np.random.default_rng(n)
+    P = rng.uniform(0, 3, (n + 1, 2))
+    w = np.linspace(0.0, 1.0, size)
+    B, dB, ddB = evaluate(P, w, 2)
+    np.testing.assert_allclose(B, power_form(P, w), rtol=0, atol=1e-12)
+    eps = 1e-6  # central differences of the definition
+    num = (power_form(P, w[1:-1] + eps) - power_form(P, w[1:-1] - eps)) / (2 * eps)
+    np.testing.assert_allclose(dB[1:-1], num, rtol=1e-6, atol=1e-6 * n)
+    num2 = (evaluate(P, w[1:-1] + eps, 1)[1] - evaluate(P, w[1:-1] - eps, 1)[1]) / (2 * eps)
+    np.testing.assert_allclose(ddB[1:-1], num2, rtol=1e-5, atol=1e-5 * n * n)
+
+
+def test_floats_torch_and_numpy_batches_give_the_same_numbers():
+    rng = np.random.default_rng(3)
+    P = rng.uniform(0, 3, (4, 9, 2))  # 4 curves of degree 8
+    w = rng.uniform(0, 1, 4)
+    ref = evaluate(P, w, 2)
+    got_t = evaluate(torch.from_numpy(P), torch.from_numpy(w), 2)
+    for r, t in zip(ref, got_t):
+        np.testing.assert_allclose(t.numpy(), r, rtol=0, atol=1e-12)
+    for f in range(4):  # one fish on plain floats, as guidance's one-fish path runs it
+        out = evaluate_floats(P[f, :, 0].tolist(), P[f, :, 1].tolist(), float(w[f]), 2)
+        for (bx, by), r in zip(out, ref):
+            assert isinstance(bx, float)
+            np.testing.assert_allclose([bx, by], r[f], rtol=0, atol=1e-12)
+    # a line's derivatives keep the batch's shape
+    line = np.array([[0.0, 0.0], [1.0, 2.0]])
+    B, dB, ddB = evaluate(line, np.linspace(0, 1, 5), 2)
+    assert B.shape == dB.shape == ddB.shape == (5, 2) and np.all(ddB == 0) and np.allclose(dB, [1.0, 2.0])
