@@ -1,8 +1,9 @@
 """Benchmark of the lockstep loop over Zenoh: steps per second, and the latency from a pose being
 published (its `stamp`, set by the sim) to the action for it arriving (at this client).
 
-Starts a router and the sim, guidance and policy services as processes on loopback, exactly as
-`koi up --sim` does, and drives --episodes seeded episodes (curve kind --curve). Then, in the same
+Starts the processes of `koi up --sim` (the compose file's sim profile, open, without a recorder:
+`koi.services.up.main.plan_lab` / `start_lab`) on loopback and drives --episodes seeded episodes
+(curve kind --curve). Then, in the same
 run, the bare topology (bench/bare_relay.py: a router and three processes relaying msgpack maps,
 no work) for as many steps, and prints Koi's rate as a share of the bare rate and the two p99s.
 Medians and percentiles over all steps of one run.
@@ -13,7 +14,6 @@ Medians and percentiles over all steps of one run.
 from __future__ import annotations
 
 import argparse
-import argparse as _ap
 import os
 import platform
 import sys
@@ -32,7 +32,8 @@ from koi.services.runtime.flags import zenoh_config  # noqa: E402
 from koi.services.up import procs  # noqa: E402
 from koi.services.up.driver import Driver  # noqa: E402
 from koi.services.runtime.bus import AliveWatch  # noqa: E402
-from koi.services.up.main import wait_alive  # noqa: E402
+from koi.services.up.main import parser as up_parser  # noqa: E402
+from koi.services.up.main import plan_lab, start_lab, wait_alive  # noqa: E402
 
 
 def main() -> int:
@@ -42,17 +43,15 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", default="los", help="policy service's --policy (default los)")
     a = ap.parse_args()
-    port = procs.free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    logs = Path(tempfile.mkdtemp(prefix="koi-bench-"))
-    children = [procs.start("router", "koi.services.router", ["--listen", endpoint], logs)]
+    out = Path(tempfile.mkdtemp(prefix="koi-bench-"))
+    logs = out / "logs"
+    logs.mkdir()
+    up_args = up_parser().parse_args(["--sim", "--policy", a.policy, "--out", str(out)])
+    children = []
     try:
-        procs.wait_port(children[0], port, 10)
-        common = ["--connect", endpoint]
-        children.append(procs.start("sim", "koi.services.sim", common + ["--lockstep"], logs))
-        children.append(procs.start("guidance", "koi.services.guidance", common, logs))
-        children.append(procs.start("policy", "koi.services.policy", common + ["--policy", a.policy], logs))
-        s = zenoh.open(zenoh_config(_ap.Namespace(config=None, mode="client", connect=[endpoint], listen=None, cfg=[])))
+        lab = plan_lab(up_args, out)
+        ns = start_lab(up_args, lab, logs, children)
+        s = zenoh.open(zenoh_config(ns))
         keys = Keys()
         watch = AliveWatch(s, keys.all_tokens)
         wait_alive(watch, children, 20)

@@ -20,6 +20,7 @@ import platform
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
@@ -306,13 +307,22 @@ def compose_env(args, out: Path) -> dict[str, str]:
     return env
 
 
-def run_lab(args, out: Path, episodes_plan, argv: list[str]) -> int:
-    """The lab's processes as the compose file declares them, started here as local processes
-    (`koi.services.up.compose`), then the episodes through them as the task setter, and the usual
-    outputs. --compose PROFILE / --box: the profile as written, with throwaway secrets in
-    DIR/secrets. --sim: the sim profile (the camera profile with --camera tracker), its recorder
-    only with --record, open (`compose.open_lab`) unless --secure, on a router that runs already
-    with --connect (`compose.connect_to`)."""
+@dataclass
+class Lab:
+    """The lab's processes for one `koi up`, as the compose file declares them: the profile's
+    services (`compose.LocalService`, after `open_lab` / `connect_to`), where the task setter
+    connects, and whether it runs with the lab's security."""
+
+    path: Path
+    profile: str
+    services: list
+    endpoints: list[str]
+    secrets: Path | None  # the throwaway secrets (DIR/secrets) when the lab runs with its security
+
+
+def plan_lab(args, out: Path) -> Lab:
+    """The compose file's processes for koi up's flags (see run_lab); secrets written to
+    DIR/secrets when secure. Raises UpError (a port in use) or compose.ComposeError / OSError."""
     from koi.services.secrets.make import make
     from koi.services.up.compose import ComposeError, connect_to, load, local_services, open_lab, profile_services, profiles
 
@@ -322,53 +332,73 @@ def run_lab(args, out: Path, episodes_plan, argv: list[str]) -> int:
     env = compose_env(args, out)
     port, tls_port = int(env["KOI_ROUTER_PORT"]), int(env["KOI_ROUTER_TLS_PORT"])
     if not args.connect and procs.port_in_use(port):
-        print(f"koi up: error: port {port} on 127.0.0.1 is in use (choose another with --port, or 0 for a free one)",
-              file=sys.stderr)
-        return 2
-    try:
-        doc = load(path, dict(os.environ, **env))
-        if profile not in profiles(doc):
-            raise ComposeError(f"{path}: no profile {profile!r} (it has: {', '.join(profiles(doc))})")
-        names = profile_services(doc, profile)
-        if args.sim and not args.record:
-            names = [n for n in names if n != "record"]
-        if secure:
-            make(out / "secrets", force=True)
-        for d in () if args.sim else ("recordings", "runs"):
-            (out / d).mkdir(exist_ok=True)
-        services = local_services(doc, names, path.resolve().parent, out / "compose")
-    except (ComposeError, OSError) as exc:
-        print(f"koi up: error: {exc}", file=sys.stderr)
-        return 2
+        raise UpError(f"port {port} on 127.0.0.1 is in use (choose another with --port, or 0 for a free one)")
+    doc = load(path, dict(os.environ, **env))
+    if profile not in profiles(doc):
+        raise ComposeError(f"{path}: no profile {profile!r} (it has: {', '.join(profiles(doc))})")
+    names = profile_services(doc, profile)
+    if args.sim and not args.record:
+        names = [n for n in names if n != "record"]
     if secure:
-        os.environ["KOI_SECRETS"] = str((out / "secrets").resolve())  # the task setter's own identity
-    else:
-        os.environ.pop("KOI_SECRETS", None)  # an open lab: the router must not ask for passwords
+        make(out / "secrets", force=True)
+    for d in () if args.sim else ("recordings", "runs"):
+        (out / d).mkdir(exist_ok=True)
+    services = local_services(doc, names, path.resolve().parent, out / "compose")
+    if not secure:
         services = open_lab(services, port, tls_port)
     endpoints = list(args.connect) if args.connect else [f"tcp/127.0.0.1:{port}"]
     if args.connect:
         services = connect_to(services, endpoints)
+    return Lab(path, profile, services, endpoints, (out / "secrets").resolve() if secure else None)
+
+
+def start_lab(args, lab: Lab, log_dir: Path, children: list) -> argparse.Namespace:
+    """Start the lab's processes (appended to `children` as they start, so the caller can stop
+    them whatever happens), each with koi up's shared flags and `--instance up-<service>`, waiting
+    for each one's listening port; the task setter's identity in the environment. Returns the
+    task setter's session flags."""
+    if lab.secrets:
+        os.environ["KOI_SECRETS"] = str(lab.secrets)  # the task setter's own identity
+    else:
+        os.environ.pop("KOI_SECRETS", None)  # an open lab: the router must not ask for passwords
     passed = (["--mode", args.mode] if args.mode else []) + (["--config", args.config] if args.config else [])
     passed += [x for item in args.cfg for x in ("--cfg", item)]
+    for svc in lab.services:
+        command = svc.argv + passed
+        if svc.service == "router":
+            command += [x for e in args.listen or [] for x in ("--listen", e)]
+            command += ["--instance", args.instance or instance_of("router")]
+        else:
+            command += ["--instance", instance_of(svc.name)]
+        child = procs.start(svc.name, "koi.services.cli", command, log_dir, svc.env)
+        children.append(child)
+        for p in svc.listens():  # the next service may connect at once (compose would restart it)
+            procs.wait_port(child, p, 10.0)
+    return argparse.Namespace(config=args.config, mode="client", connect=lab.endpoints, listen=None, cfg=args.cfg,
+                              identity="task" if lab.secrets else None)
+
+
+def run_lab(args, out: Path, episodes_plan, argv: list[str]) -> int:
+    """The lab's processes as the compose file declares them, started here as local processes
+    (`koi.services.up.compose`), then the episodes through them as the task setter, and the usual
+    outputs. --compose PROFILE / --box: the profile as written, with throwaway secrets in
+    DIR/secrets. --sim: the sim profile (the camera profile with --camera tracker), its recorder
+    only with --record, open (`compose.open_lab`) unless --secure, on a router that runs already
+    with --connect (`compose.connect_to`)."""
+    from koi.services.up.compose import ComposeError
+
+    try:
+        lab = plan_lab(args, out)
+    except (UpError, ComposeError, OSError) as exc:
+        print(f"koi up: error: {exc}", file=sys.stderr)
+        return 2
     children = []
     t_start = time.time()
     try:
-        for svc in services:
-            command = svc.argv + passed
-            if svc.service == "router":
-                command += [x for e in args.listen or [] for x in ("--listen", e)]
-                command += ["--instance", args.instance or instance_of("router")]
-            else:
-                command += ["--instance", instance_of(svc.name)]
-            child = procs.start(svc.name, "koi.services.cli", command, out / "logs", svc.env)
-            children.append(child)
-            for p in svc.listens():  # the next service may connect at once (compose would restart it)
-                procs.wait_port(child, p, 10.0)
-        alive = tuple(s.service for s in services if s.service in ALIVE_SERVICES)
-        ns = argparse.Namespace(config=args.config, mode="client", connect=endpoints, listen=None, cfg=args.cfg,
-                                identity="task" if secure else None)
+        ns = start_lab(args, lab, out / "logs", children)
+        alive = tuple(s.service for s in lab.services if s.service in ALIVE_SERVICES)
         records, infos, loop_s, n_steps = drive(args, ns, children, out, episodes_plan, alive,
-                                                service_of={s.name: s.service for s in services})
+                                                service_of={s.name: s.service for s in lab.services})
     except UpError as exc:
         print(f"koi up: error: {exc}", file=sys.stderr)
         return 1
@@ -376,9 +406,9 @@ def run_lab(args, out: Path, episodes_plan, argv: list[str]) -> int:
         return 2
     finally:
         procs.stop_all(children)
-    print(f"compose profile {profile} ({path}{'' if secure else ', open'}): "
-          + ", ".join(f"{s.name} (koi {' '.join(s.argv[:1])})" for s in services))
-    write_outputs(args, out, records, infos, loop_s, n_steps, endpoints[0], bool(args.connect), t_start)
+    print(f"compose profile {lab.profile} ({lab.path}{'' if lab.secrets else ', open'}): "
+          + ", ".join(f"{s.name} (koi {' '.join(s.argv[:1])})" for s in lab.services))
+    write_outputs(args, out, records, infos, loop_s, n_steps, lab.endpoints[0], bool(args.connect), t_start)
     if args.box:
         return box_report(args, out, records)
     if args.camera == "tracker" and not args.no_compare:
