@@ -241,3 +241,15 @@ def test_up_through_the_synthetic_camera_and_the_tracker(tmp_path, koi):
     assert {m.decode().source for m in rec.messages(["**/truth"])} == {"sim"}
     sim = json.loads((out / "run.json").read_text())["services"]["sim"]
     assert sim["counters"].get("ignored.action", 0) == 0, sim["counters"]
+
+
+def test_up_on_a_router_that_runs_already(bus, tmp_path, koi):
+    """koi up --sim --connect: the compose file's processes without its router, each connecting
+    to the given one; the episode runs there and run.json says the router was not started."""
+    p = koi("up", "--sim", "--connect", bus.endpoint, "--episodes", "1", "--curve", "line", "--out", str(tmp_path / "o"),
+            "--no-plots")
+    assert p.returncode == 0, p.stderr + p.stdout
+    assert "router" not in [f.stem for f in (tmp_path / "o" / "logs").iterdir()]
+    run = json.loads((tmp_path / "o" / "run.json").read_text())
+    assert run["router"] == bus.endpoint and run["router_started"] is False
+    assert json.loads((tmp_path / "o" / "metrics.json").read_text())["episodes"][0]["reason"] == "end_of_path"
