@@ -21,9 +21,13 @@ Rejoining: a guidance that starts asks the task setter's queryable `<prefix>/<fi
 answers, guidance takes its path and rejoins the run in progress (the next pose of that run is its
 next observation; with `--step-clock` the clock goes on from the run's reset stamp).
 
-Stalls: guidance subscribes to actions; when the last obs (not `done`) has had no action for
-RESEND_S seconds (a policy that restarted mid-run, say), it is sent again, every RESEND_S seconds
-until one comes (`resent.obs`); the stall is logged once.
+Stalls (lockstep): when a step's action does not come (a policy that restarted mid-run, say), the
+lockstep sim sends the step's pose again every 0.5 s; guidance answers such a repeated pose (the
+same run and seq as the pose of its last obs) with that obs again (`resent.obs`), so the policy
+gets another chance; the stall is logged once, and its end when the next step's pose comes.
+Guidance does not listen to actions: each message a Python service receives costs it about
+0.25 ms of CPU, and the sim's re-sent pose already says that the action is missing. With a
+real-time pose source nothing waits on an action: the next step's obs follows h seconds later.
 """
 
 from __future__ import annotations
@@ -39,8 +43,6 @@ from koi.services.runtime import Node, add_zenoh_flags
 from koi.services.helpfmt import HelpFormatter
 
 
-RESEND_S = 0.5
-"""Seconds without an action for the last obs before it is sent again."""
 RUN_STALE_S = 5.0
 """A run without a pose for this long no longer blocks a new path (its fish was taken out, say)."""
 
@@ -64,12 +66,8 @@ class GuidanceService:
         self.clock_k = -1
         self.latest_pose = None
         node.subscribe("reset", self.on_reset)
-        node.subscribe("action", self.on_action)
         self.last_obs: Obs | None = None
-        self.obs_sent_at = 0.0
-        self.answered: tuple[int, int] | None = None
         self.stalled = False
-        node.every(0.1, self.on_watch)
         if step_clock:
             node.every(0.01, self.on_tick)
         self.ask_task()
@@ -131,10 +129,12 @@ class GuidanceService:
         if self.follower is None:
             self.node.counters["nopath.pose"] += 1
             return
-        if k == 0 and not self.step_clock and self.last_pose_key == (run, pose.seq) and self.last == (run, 0):
-            # the same pose 0 again (the lockstep sim re-sends the pose its step waits on): not a new start
-            self.node.counters["ignored.pose"] += 1
+        if not self.step_clock and self.last_pose_key == (run, pose.seq) and self.last == (run, k):
+            self.resend(run, k)  # the same pose again: the lockstep sim's step waits for its action
             return
+        if self.stalled and self.last is not None and self.last[0] == run and k > self.last[1]:
+            self.stalled = False
+            self.node.log.info("run %d: pose %d came, going on", run, k)
         self.last_pose_key = (run, pose.seq)
         if k == 0:  # pose 0 starts the run afresh, also a run number seen before
             self.ended.discard(run)
@@ -153,26 +153,22 @@ class GuidanceService:
         obs = Obs(self.node.fish, run, k, time.time(), o.t_a, o.v, o.d, o.alpha, o.beta, o.reward, o.done, o.reason,
                   self.path_id, seq=self.seq)
         self.node.publish("obs", obs)
-        self.last_obs, self.obs_sent_at = obs, time.monotonic()
+        self.last_obs = obs
 
     # --- stalls ---------------------------------------------------------------------------------
-    def on_action(self, msg, _key) -> None:
-        self.answered = (msg.run, msg.k)
-        if self.stalled and self.last_obs is not None and self.answered == (self.last_obs.run, self.last_obs.k):
-            self.stalled = False
-            self.node.log.info("run %d: action %d came, going on", msg.run, msg.k)
-
-    def on_watch(self, _now: float) -> None:
+    def resend(self, run: int, k: int) -> None:
+        """The pose of the last obs came again (the lockstep sim's re-send: no action came for it):
+        send that obs again, unless it ended the run."""
         o = self.last_obs
-        if o is None or o.done or self.answered == (o.run, o.k) or time.monotonic() - self.obs_sent_at < RESEND_S:
+        if o is None or o.done or (o.run, o.k) != (run, k):
+            self.node.counters["ignored.pose"] += 1
             return
         if not self.stalled:
             self.stalled = True
-            self.node.log.warning("run %d: no action for obs %d for %.1f s; sending it again every %.1f s",
-                                  o.run, o.k, RESEND_S, RESEND_S)
+            self.node.log.warning("run %d: no action for obs %d (the sim sent its pose again); sending the obs again "
+                                  "each time", run, k)
         self.node.counters["resent.obs"] += 1
         self.node.publish("obs", o)
-        self.obs_sent_at = time.monotonic()
 
     # --- step clock ---------------------------------------------------------------------------
     def on_reset(self, msg, _key) -> None:
