@@ -4,13 +4,13 @@ the array API and run on numpy (one fish, the services) or torch (thousands, tra
 `array_namespace(*arrays)` is numpy itself when every argument is a numpy array: numpy 2
 implements the array API functions this code uses in its main namespace, and calling them
 directly skips array_api_compat's wrappers and checks, which cost more than the arithmetic on one
-fish's arrays (a guidance observation: 0.9 ms with the wrappers). Anything else (torch tensors,
-a mix) gets array_api_compat's namespace, as before.
+fish's arrays. Anything else (torch tensors, a mix) gets array_api_compat's namespace.
 
 `SCALAR` is the same few functions on plain Python floats, for code written with operators and
-these functions only (the Bezier evaluation and the Newton refinements of guidance's geometry):
-for one fish a float costs a fraction of a size-1 array's numpy call, and the equations stay
-written once.
+these functions only (the Newton refinements of guidance's geometry, with
+`bezier.evaluate_floats`): for one fish a float costs a fraction of a size-1 array's numpy call,
+and the equations stay written once. Both together took a guidance observation from 0.9 ms to
+0.2 ms.
 """
 
 from __future__ import annotations

@@ -311,7 +311,7 @@ def compose_env(args, out: Path) -> dict[str, str]:
 class Lab:
     """The lab's processes for one `koi up`, as the compose file declares them: the profile's
     services (`compose.LocalService`, after `open_lab` / `connect_to`), where the task setter
-    connects, and whether it runs with the lab's security."""
+    connects, and the secrets when it runs with the lab's security."""
 
     path: Path
     profile: str
