@@ -361,15 +361,14 @@ def start_lab(args, lab: Lab, log_dir: Path, children: list) -> argparse.Namespa
         os.environ["KOI_SECRETS"] = str(lab.secrets)  # the task setter's own identity
     else:
         os.environ.pop("KOI_SECRETS", None)  # an open lab: the router must not ask for passwords
-    passed = (["--mode", args.mode] if args.mode else []) + (["--config", args.config] if args.config else [])
-    passed += [x for item in args.cfg for x in ("--cfg", item)]
+    passed = (["--config", args.config] if args.config else []) + [x for item in args.cfg for x in ("--cfg", item)]
     for svc in lab.services:
         command = svc.argv + passed
         if svc.service == "router":
             command += [x for e in args.listen or [] for x in ("--listen", e)]
             command += ["--instance", args.instance or instance_of("router")]
-        else:
-            command += ["--instance", instance_of(svc.name)]
+        else:  # --mode is the services' (the router is a router)
+            command += (["--mode", args.mode] if args.mode else []) + ["--instance", instance_of(svc.name)]
         child = procs.start(svc.name, "koi.services.cli", command, log_dir, svc.env)
         children.append(child)
         for p in svc.listens():  # the next service may connect at once (compose would restart it)
