@@ -148,6 +148,10 @@ def zenoh_config(args) -> zenoh.Config:
         _insert_identity(conf, identity)
     mode = session_mode(args, file_conf)
     args.mode = mode
+    if mode == "router" and not (path and _file_sets_multicast(path)):
+        # zenoh.open waits scouting/delay (0.5 s) for scouted peers; with multicast off a router
+        # has none to wait for (a `koi up` then has its router up 0.5 s sooner)
+        conf.insert_json5("scouting/delay", "0")
     try:
         conf.insert_json5("mode", json.dumps(mode))
         connect = args.connect or ([DEFAULT_ROUTER] if mode == "client" and not path else None)

@@ -113,3 +113,14 @@ def test_log_lines_carry_an_iso_date_with_milliseconds():
     line = fmt.format(rec)
     assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z koi-x INFO hello", line), line
     assert line.startswith("2025-12-14T01:40:21.123Z")
+
+
+def test_a_router_without_multicast_does_not_wait_to_scout(tmp_path, monkeypatch):
+    """zenoh.open waits scouting/delay for scouted peers: 0 for a router with multicast off (Koi's
+    default); zenoh's own when a file turns multicast on; a client keeps zenoh's."""
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    assert conf_value(flags.zenoh_config(parse([], mode="router")), "scouting/delay") == 0
+    assert conf_value(flags.zenoh_config(parse([])), "scouting/delay") != 0
+    file = tmp_path / "multicast.json5"
+    file.write_text('{mode: "router", scouting: {multicast: {enabled: true}}}')
+    assert conf_value(flags.zenoh_config(parse(["-c", str(file)], mode="router")), "scouting/delay") != 0
