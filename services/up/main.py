@@ -54,7 +54,9 @@ ALIVE_SERVICES = ("sim", "guidance", "policy", "record", "tracker", "radio", "em
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(formatter_class=HelpFormatter, prog="koi up", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sim", action="store_true", help="everything in simulation (the surrogate fish, or --engine physics)")
+    ap.add_argument("--sim", action="store_true",
+                    help="everything in simulation (the surrogate fish, or --engine physics): the compose file's sim "
+                         "profile (camera with --camera tracker) as local processes, its variables set from these flags")
     ap.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
     ap.add_argument("--curve", choices=CURVE_KINDS, default="paper",
                     help="curve of each episode; paper = degrees 6, 10, 8 in turn as in Table 2 (default)")
