@@ -198,8 +198,8 @@ def drive(args, ns, children, out: Path, episodes_plan, services, service_of=Non
     """Run the episodes through the started services as the task setter (a session with `ns`'s
     flags): wait for `services` to be alive, send each path and reset, collect each episode,
     restarting a child that dies (`koi.services.up.supervise`: the run in progress ends and the
-    episode runs again). Returns
-    (records, the services' infos, loop seconds, steps); DIR/supervision.json when anything died."""
+    episode runs again). Returns (records, the services' infos, loop seconds, steps);
+    DIR/supervision.json when anything died."""
     session = open_session(ns)
     keys = Keys("koi")
     watch = AliveWatch(session, keys.all_tokens)

@@ -44,7 +44,6 @@ def main(argv=None) -> int:
         ap.error("--episodes must be at least 1")
     if not args.timeout > 0:
         ap.error("--timeout must be a positive number of seconds")
-    args.record, args.box, args.camera, args.no_compare = False, False, "model", True
     prepared = plan_and_folder(args, "koi task", f"runs/task-{datetime.now().strftime('%Y%m%d-%H%M%S')}")
     if prepared is None:
         return 2
