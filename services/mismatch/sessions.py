@@ -60,12 +60,17 @@ class SessionSpec:
     prefix: str = "koi"
 
 
+CHUNK_BYTES = 64 << 10  # uncompressed bytes per chunk of a generated session
+
+
 def generate(spec: SessionSpec, out: Path) -> dict:
     """Write one session to `out` (.mcap) and return a summary (runs, steps, frames, duration)."""
     rng = np.random.default_rng([spec.seed, 11])
     keys = Keys(spec.prefix)
     key = lambda topic: keys.fish(spec.fish, topic)  # noqa: E731
-    sink = McapSink(Path(out), keys)
+    # chunks cut by size only (the recorder's half-second wall-clock cut would make the file's
+    # layout, and what a truncated copy keeps, depend on how fast this machine writes)
+    sink = McapSink(Path(out), keys, chunk_seconds=math.inf, chunk_bytes=CHUNK_BYTES)
     sink.metadata(SESSION_METADATA, {"prefix": spec.prefix, "generator": "koi.services.mismatch.sessions",
                                      "engine": spec.engine, "seed": spec.seed})
     table = spec.model
