@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from koi.services.policy.learn.env import EnvConfig, FishEnv  # noqa: E402
+from koi.services.policy.learn.train import DEFAULTS  # noqa: E402
 
 
 def sync(device: str) -> None:
@@ -97,7 +98,7 @@ def main() -> int:
             if t["reached"]:
                 walls.append(t["wall_s"])
                 eps.append(t["episodes_to_threshold"])
-        rows.append(("PPO to the bar (0.94), median", 256,
+        rows.append(("PPO to the bar (0.94), median", DEFAULTS["ppo"]["envs"],
                      f"{statistics.median(walls):.1f} s, {statistics.median(eps):.0f} episodes ({len(walls)}/{a.seeds} "
                      f"reached)" if walls else f"0/{a.seeds} reached the bar in 300 s"))
         print(rows[-1], flush=True)

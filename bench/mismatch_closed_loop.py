@@ -3,12 +3,15 @@ the fish that has the effect than one trained on the uncorrected table?
 
 For each seed: a 20-run session (LOS, the lab's layout) is generated on the surrogate with a
 concealed effect (default: an actuator bias of 0.05 rad per step and a current of 2.5 cm/s);
-`koi mismatch` turns it into corrected.json; two A2C policies are trained for the same wall time
-on Bezier curves, one with `--model` Table 1 (uncorrected) and one with `--model corrected.json`;
+`koi mismatch` turns it into corrected.json; two policies are trained the same way, one with
+`--model` Table 1 (uncorrected) and one with `--model corrected.json`: by default with
+`koi train --recipe deploy` (each to its own stop rule; its MPC teacher plans with the model it is
+given, effects included), or with `--trainer a2c` by A2C on Bezier curves for `--train-seconds`;
 both are evaluated by `koi eval` (Table 2: curves of degree 6, 10, 8, 5 starts each) on the truth
 (Table 1 with the effect on). Prints Table 2 side by side per seed and the mean e_bar ratio.
 
-    python bench/mismatch_closed_loop.py --seeds 0 1 2 --train-seconds 240 --out runs/mismatch-closed-loop
+    python bench/mismatch_closed_loop.py --seeds 0 1 2 [--trainer deploy|a2c] [--train-seconds 240]
+        [--out runs/mismatch-closed-loop]
 """
 
 from __future__ import annotations
@@ -32,17 +35,18 @@ def koi(*args, **kw) -> subprocess.CompletedProcess:
 
 
 def learned(summary: dict) -> dict:
-    """The learned policy's row of a koi eval summary (the one that is not LOS)."""
-    return next(v for k, v in summary.items() if k != "los")
+    """The learned policy's row of a koi eval summary (the one that is neither LOS nor the MPC)."""
+    return next(v for k, v in summary.items() if k not in ("los", "mpc"))
 
 
 def side_by_side(rows: list[dict]) -> str:
-    lines = ["| seed | effects found | uncorrected policy e_bar / e_max / k_o (m, m, steps) | corrected policy | LOS |",
-             "| --- | --- | --- | --- | --- |"]
+    lines = ["| seed | effects found | uncorrected policy e_bar / e_max / k_o (m, m, steps) | corrected policy | LOS | MPC (truth) |",
+             "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         u, c = learned(r["uncorrected"]), learned(r["corrected"])
         lines.append(f"| {r['seed']} | {', '.join(r['found'])} | {u['e_bar']:.3f} / {u['e_max']:.3f} / {u['k_o']:.1f} | "
-                     f"{c['e_bar']:.3f} / {c['e_max']:.3f} / {c['k_o']:.1f} | {r['uncorrected']['los']['e_bar']:.3f} |")
+                     f"{c['e_bar']:.3f} / {c['e_max']:.3f} / {c['k_o']:.1f} | {r['uncorrected']['los']['e_bar']:.3f} | "
+                     f"{r['uncorrected'].get('mpc', {}).get('e_bar', float('nan')):.3f} |")
     ratio = [learned(r["corrected"])["e_bar"] / learned(r["uncorrected"])["e_bar"] for r in rows]
     lines.append(f"\ne_bar corrected / uncorrected: mean {np.mean(ratio):.2f} (per seed {', '.join(f'{x:.2f}' for x in ratio)})")
     return "\n".join(lines)
@@ -51,7 +55,9 @@ def side_by_side(rows: list[dict]) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--train-seconds", type=float, default=240.0)
+    ap.add_argument("--trainer", choices=("deploy", "a2c"), default="deploy",
+                    help="deploy: koi train --recipe deploy (its own stop rule); a2c: A2C on Bezier curves")
+    ap.add_argument("--train-seconds", type=float, default=240.0, help="--trainer a2c: wall time per policy, s")
     ap.add_argument("--truth", default=json.dumps(TRUTH), help="the concealed effects block (JSON)")
     ap.add_argument("--out", default="runs/mismatch-closed-loop")
     ap.add_argument("--table", metavar="closed_loop.json", help="only print the table of an earlier run")
@@ -78,8 +84,12 @@ def main(argv=None) -> int:
         corrected = found["corrected_model"]
         procs = {}
         for label, model in (("uncorrected", None), ("corrected", corrected)):
-            args = [sys.executable, "-m", "koi.services.cli", "train", "--curve", "bezier", "--seed", str(seed),
-                    "--max-seconds", str(a.train_seconds), "--threshold", "1", "--no-progress", "--out", str(d / label)]
+            args = [sys.executable, "-m", "koi.services.cli", "train", "--seed", str(seed), "--no-progress",
+                    "--out", str(d / label)]
+            if a.trainer == "deploy":
+                args += ["--recipe", "deploy"]
+            else:
+                args += ["--curve", "bezier", "--max-seconds", str(a.train_seconds), "--threshold", "1"]
             if model:
                 args += ["--model", model]
             procs[label] = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

@@ -24,7 +24,7 @@ from koi.services.policy.learn.env import FishEnv
 
 @dataclass
 class A2CConfig:
-    gamma: float = 0.99
+    gamma: float = 0.9  # the paper gives none; see train.DEFAULTS
     lr: float = 3e-3
     rollout: int = 8
     entropy_coef: float = 0.01

@@ -56,8 +56,8 @@ class RslEnv(VecEnv):
         return self._td(obs), r.float(), done.long(), {"time_outs": info["time_out"], "log": {}}
 
 
-def ppo_config(hidden=(20,), lr: float = 3e-3, steps_per_env: int = 16, entropy_coef: float = 0.01,
-               gamma: float = 0.99) -> dict:
+def ppo_config(hidden=(20,), lr: float = 5e-3, steps_per_env: int = 16, entropy_coef: float = 0.01,
+               gamma: float = 0.9) -> dict:
     """The rsl-rl train_cfg Koi uses for PPO."""
     net = {"class_name": "MLPModel", "hidden_dims": list(hidden), "activation": "tanh", "obs_normalization": False}
     return {
@@ -76,8 +76,8 @@ def ppo_config(hidden=(20,), lr: float = 3e-3, steps_per_env: int = 16, entropy_
 class PPO:
     """rsl-rl's runner with Koi's env, stepped one iteration at a time."""
 
-    def __init__(self, env: FishEnv, on_finished, hidden=(20,), lr: float = 3e-3, steps_per_env: int = 16,
-                 entropy_coef: float = 0.01, gamma: float = 0.99, device: str = "cpu"):
+    def __init__(self, env: FishEnv, on_finished, hidden=(20,), lr: float = 5e-3, steps_per_env: int = 16,
+                 entropy_coef: float = 0.01, gamma: float = 0.9, device: str = "cpu"):
         self.venv = RslEnv(env, on_finished)
         self.cfg = ppo_config(hidden, lr, steps_per_env, entropy_coef, gamma)
         self.hidden = tuple(hidden)

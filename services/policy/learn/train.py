@@ -47,9 +47,11 @@ from koi.services.runtime.flags import add_zenoh_flags
 from koi.services.sim.surrogate import ModelError, SurrogateModel
 from koi.services.helpfmt import HelpFormatter
 
-DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue
-    "a2c": {"envs": 256, "lr": 1e-2, "rollout": 2, "entropy": 0.01},
-    "ppo": {"envs": 256, "lr": 3e-3, "rollout": 16, "entropy": 0.01},
+DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue (README "Measured")
+    # gamma: the paper gives none (NOTES.md took 0.99); 0.9 reaches the bar in a fifth of the
+    # episodes with one fish and a quarter of the time with 256, and generalises better to curves
+    "a2c": {"envs": 256, "lr": 1e-2, "rollout": 2, "entropy": 0.01, "gamma": 0.9},
+    "ppo": {"envs": 128, "lr": 5e-3, "rollout": 16, "entropy": 0.01, "gamma": 0.9},
 }
 
 
@@ -87,7 +89,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--teacher-horizon", type=POSITIVE_INT, help="--recipe deploy: the MPC teacher's look-ahead, "
                     "steps (default 3)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the fish and the networks (default 0)")
-    ap.add_argument("--envs", type=POSITIVE_INT, help="fish stepped together (default: 256)")
+    ap.add_argument("--envs", type=POSITIVE_INT, help="fish stepped together (default: a2c 256, ppo 128)")
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
     ap.add_argument("--curve", choices=CURVES, default="line", help="train on the line (default) or on curves")
     ap.add_argument("--model", metavar="FILE", help="surrogate table (default: Table 1)")
@@ -101,12 +103,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--window", type=POSITIVE_INT, default=50, help="episodes in the stop rule's mean (default 50)")
     ap.add_argument("--max-seconds", type=POSITIVE, default=600.0, help="give up after this much wall time, s (default 600)")
     ap.add_argument("--max-episodes", type=COUNT, default=0, help="give up after this many episodes (default 0: no limit)")
-    ap.add_argument("--lr", type=POSITIVE, help="learning rate (default: a2c 1e-2, ppo 3e-3); with ppo it is the "
+    ap.add_argument("--lr", type=POSITIVE, help="learning rate (default: a2c 1e-2, ppo 5e-3); with ppo it is the "
                     "starting rate: rsl-rl's adaptive schedule then raises or lowers it to keep the KL near 0.01")
     ap.add_argument("--rollout", type=POSITIVE_INT, help="steps per fish per update (default: a2c 2, ppo 16)")
     ap.add_argument("--entropy", type=NON_NEGATIVE, help="entropy bonus coefficient (default 0.01)")
-    ap.add_argument("--gamma", type=_number(float, 0.0, 1.0, lo_open=True, what="must be in (0, 1]"), default=0.99,
-                    help="discount (the paper gives none; default 0.99)")
+    ap.add_argument("--gamma", type=_number(float, 0.0, 1.0, lo_open=True, what="must be in (0, 1]"),
+                    help="discount (the paper gives none; default 0.9)")
     ap.add_argument("--hidden", type=POSITIVE_INT, nargs="+", default=[20],
                     help="hidden layer sizes (default: 20, the paper's)")
     ap.add_argument("--obs-noise", type=float, nargs=4, default=[0.0, 0.0, 0.0, 0.0], metavar=("V", "D", "ALPHA", "BETA"),
@@ -188,7 +190,7 @@ def main(argv=None) -> int:
     if a.teacher_horizon is not None:
         ap.error("--teacher-horizon belongs to --recipe deploy")
     d = DEFAULTS[a.algo]
-    for name in ("envs", "lr", "rollout", "entropy"):
+    for name in ("envs", "lr", "rollout", "entropy", "gamma"):
         if getattr(a, name) is None:
             setattr(a, name, d[name])
     try:
