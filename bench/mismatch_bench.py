@@ -208,6 +208,9 @@ def _one(job) -> dict:
         return res
     res["found"] = [e["name"] for e in doc["effects"]]
     res["seconds"] = doc["seconds"]
+    # the first round's evidence for the local effects (their bar is the one tuned on these)
+    res["first_round"] = [{k: e[k] for k in ("name", "variant", "z", "share", "size")} for e in doc.get("selection", [])
+                          if e["round"] == 1 and e["name"] in ("wall_effect", "pump_current")]
     hit = [e for e in doc["effects"] if e["name"] == name]
     res["named"] = bool(hit)
     if hit:

@@ -56,11 +56,14 @@ MIN_SIZE = {
     "table_misfit": 0.04,  # |speed_factor - 1|, or a turn changed by 0.02 rad per step
 }
 Z_MIN_LARGE = 2.5
-SHARE_LARGE = 0.10
-LOCAL_EFFECTS = ("wall_effect", "pump_current")
+SHARE_LARGE = {"wall_effect": 0.01, "pump_current": 0.10}
+LOCAL_EFFECTS = tuple(SHARE_LARGE)
 """A second bar for the effects that act in one part of the tank only (few steps see them, so
-their z is small however strong they are): a large share of the held-out loss (>= 10 %) with
-z >= 2.5. On effect-free sessions their share stays under 3 %."""
+their z is small however strong they are): z >= 2.5 with at least SHARE_LARGE of the held-out
+loss. wall_effect: on the tuning seeds' effect-free sessions (0-19) its share was at most 0.1 %
+(its z up to 2.5), on half-magnitude wall sessions 1.2-8 % (a bar of 10 % named 4 of those 20, 1 %
+names 16). pump_current keeps 10 %: a lower bar let a small jet join a uniform current on
+physics-fish sessions (share 1.2 %), and its half-magnitude sessions pass 10 % already."""
 SCREEN_Z = 1.0
 """A candidate whose z was below this in one round is not fitted again in the next (speed: an
 effect that explained nothing beside the chosen ones does not start to after one more joins)."""
@@ -212,7 +215,7 @@ class Analysis:
                 size = size_of(cand, prune(block, self.table), self.table)
                 if DEBUG:
                     print(f"  {cand.name}/{cand.variant}: z {z:.1f} share {share:.3f} size {size:.3f}")
-                local = cand.name in LOCAL_EFFECTS and z >= Z_MIN_LARGE and share >= SHARE_LARGE
+                local = cand.name in LOCAL_EFFECTS and z >= Z_MIN_LARGE and share >= SHARE_LARGE[cand.name]
                 passes = ((z >= Z_MIN and share >= SHARE_MIN) or local) and size >= MIN_SIZE[cand.name]
                 seen[key(cand)] = z
                 self.log.append({"round": rnd + 1, "name": cand.name, "variant": cand.variant or None, "z": round(z, 3),
