@@ -48,7 +48,7 @@ from koi.services.sim.surrogate import ModelError, SurrogateModel
 from koi.services.helpfmt import HelpFormatter
 
 DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue (README "Measured")
-    # gamma: the paper gives none (NOTES.md took 0.99); 0.9 reaches the bar in a fifth of the
+    # gamma: the paper gives none (NOTES.md took 0.99); 0.9 reaches the bar in a quarter of the
     # episodes with one fish and a quarter of the time with 256, and generalises better to curves
     "a2c": {"envs": 256, "lr": 1e-2, "rollout": 2, "entropy": 0.01, "gamma": 0.9},
     "ppo": {"envs": 128, "lr": 5e-3, "rollout": 16, "entropy": 0.01, "gamma": 0.9},
