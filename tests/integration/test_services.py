@@ -185,6 +185,7 @@ def test_step_clock_guidance_numbers_steps_itself(bus):
     sub = s.declare_subscriber(KEYS.fish("fish1", "obs"), lambda smp: obs.append((time.time(), decode("obs", smp.payload.to_bytes()))))
     s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "line", [[0.3, 1.0], [2.7, 1.0]])))
     assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "line")
+    t_reset = time.time()
     s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 2, 0.5, 0.9, 0.0)))
     time.sleep(1.8)
     sub.undeclare()
@@ -194,9 +195,10 @@ def test_step_clock_guidance_numbers_steps_itself(bus):
     obs = sorted(firsts.values(), key=lambda item: item[1].seq)
     ks = [o.k for _, o in obs]
     assert ks[:3] == [0, 1, 2] and all(o.run == 2 for _, o in obs)
-    gaps = [b[0] - a[0] for a, b in zip(obs, obs[1:])]
-    # obs 0 comes with the first pose after the reset; from then on the clock ticks every h from the reset
-    assert 0.0 < gaps[0] <= 0.6 and all(abs(g - 0.5) < 0.1 for g in gaps[1:]), gaps
+    # obs 0 comes with the first pose after the reset; from then on the clock ticks every h from
+    # the reset: obs k arrives k h after it, late by no more than a delivery on a busy machine
+    late = [t - t_reset - o.k * 0.5 for t, o in obs]
+    assert len(late) >= 3 and 0.0 < late[0] <= 0.6 and all(-0.05 < x < 0.25 for x in late[1:]), late
     assert obs[0][1].d == pytest.approx(0.1, abs=1e-9) and obs[1][1].v > 0.0
 
 
