@@ -24,7 +24,9 @@ from koi.services.policy.learn.env import FishEnv
 
 @dataclass
 class A2CConfig:
-    gamma: float = 0.9  # the paper gives none; see train.DEFAULTS
+    """A2C's settings; koi train sets gamma, lr, rollout and entropy_coef from its DEFAULTS and flags."""
+
+    gamma: float = 0.9  # the paper gives none
     lr: float = 3e-3
     rollout: int = 8
     entropy_coef: float = 0.01

@@ -56,9 +56,9 @@ class RslEnv(VecEnv):
         return self._td(obs), r.float(), done.long(), {"time_outs": info["time_out"], "log": {}}
 
 
-def ppo_config(hidden=(20,), lr: float = 5e-3, steps_per_env: int = 16, entropy_coef: float = 0.01,
-               gamma: float = 0.9) -> dict:
-    """The rsl-rl train_cfg Koi uses for PPO."""
+def ppo_config(hidden, lr: float, steps_per_env: int, entropy_coef: float, gamma: float) -> dict:
+    """The rsl-rl train_cfg Koi uses for PPO (the values: `PPO`'s, which koi train sets from its
+    DEFAULTS and flags)."""
     net = {"class_name": "MLPModel", "hidden_dims": list(hidden), "activation": "tanh", "obs_normalization": False}
     return {
         "num_steps_per_env": steps_per_env, "save_interval": 10**9, "check_for_nan": True,
