@@ -206,7 +206,7 @@ def main(argv=None) -> int:
         parser().error("--h and --k-max must be positive")
     config = {"h": args.h, "k_max": args.k_max, "step_clock": args.step_clock, "fish": args.fish,
               "prefix": args.prefix}
-    node = Node("guidance", args, config)
+    node = Node("guidance", args, config, inline=True)
     svc = GuidanceService(node, args.h, args.k_max, args.step_clock)
     node.state = svc.state
     return node.run()

@@ -292,7 +292,7 @@ def main(argv=None) -> int:
                          "Delta": policy.cfg.Delta}
     if isinstance(policy, LOSPolicy):
         config["gains"] = {"Delta": policy.gains.Delta, "K": policy.gains.K, "sigma": policy.gains.sigma}
-    node = Node("policy", args, config)
+    node = Node("policy", args, config, inline=True)
     svc = PolicyService(node, policy, model, name)
     node.state = svc.state
     return node.run()

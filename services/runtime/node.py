@@ -5,12 +5,20 @@ service seen alive is one that receives.
 
 Zenoh delivers samples on its own threads; the node decodes them there (a bad payload, or one whose
 `fish` (or a policy update's `name`) is not the one its key names, is counted as `dropped.<type>`
-and dropped, with a rate-limited log line) and queues the message. A handler that raises is
-counted in `errors`, logged with its traceback the first time and then every 100th time. A
-message that cannot be encoded (a non-finite real) is not sent: `refused.<type>`. Losing and
-regaining the router is logged once each. All handlers, timers included, run one
-at a time on the node's loop, so service code needs no locks. SIGINT and SIGTERM stop the loop;
-the node then undeclares everything and closes the session.
+and dropped, with a rate-limited log line) and queues the message for the node's loop. A handler
+that raises is counted in `errors`, logged with its traceback the first time and then every 100th
+time. A message that cannot be encoded (a non-finite real) is not sent: `refused.<type>`. Losing
+and regaining the router is logged once each. All handlers, timers included, run one at a time,
+so service code needs no locks. SIGINT and SIGTERM stop the loop; the node then undeclares
+everything and closes the session.
+
+`inline=True` (the control loop's services: sim, guidance, policy) runs a decoded message's
+handler at once on the Zenoh thread that delivered it, under the lock the loop holds for each of
+its own events, instead of queueing it: one thread hand-off less per message (about 50 us of a
+lockstep step's three hops each, on a 2-core machine). A message delivered while a handler of the
+same thread runs (a session's own publication, delivered locally) is queued, never nested. Only
+for services whose handlers are short: a handler holds the Zenoh thread, and with it the
+delivery of what comes after.
 """
 
 from __future__ import annotations
@@ -45,8 +53,12 @@ otherwise wait for the next message)."""
 class Node:
     """One running service instance. `config` is its effective configuration (for info)."""
 
-    def __init__(self, service: str, args, config: dict | None = None, state: Callable[[], dict] | None = None):
+    def __init__(self, service: str, args, config: dict | None = None, state: Callable[[], dict] | None = None,
+                 inline: bool = False):
         self.service = service
+        self.inline = inline
+        self._lock = threading.Lock()  # held while a handler runs: one at a time
+        self._running_in: int | None = None  # the thread whose handler holds the lock
         self.args = args
         self.keys = Keys(args.prefix)
         self.fish = getattr(args, "fish", None)
@@ -59,6 +71,7 @@ class Node:
         self._stopped = threading.Event()
         self._signalled = False
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._routes: dict[tuple, tuple] = {}  # (topic, key argument) -> (key, tx counter, publisher)
         self._declared: list[Any] = []
         self._timers: list[threading.Thread] = []
         self._at_close: list[Callable[[], None]] = []
@@ -107,8 +120,10 @@ class Node:
             except DecodeError as exc:
                 self.count_and_log(f"dropped.{topic}", "dropped bad %s on %s: %s", topic, key_expr, exc)
                 return
-            self.counters[f"rx.{topic}"] += 1
-            self._events.put((handler, (msg, key_expr)))
+            self.counters[rx] += 1
+            self._deliver(handler, (msg, key_expr))
+
+        rx = f"rx.{topic}"
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
@@ -126,17 +141,21 @@ class Node:
     def publish(self, topic: str, msg: Any, key: str | None = None) -> None:
         """Publish a message on `key` (default: this fish's key for the topic), reliably and
         blocking under congestion (nothing is dropped), without batching delay, as msgpack."""
-        key = key or self.keys.fish(self.fish, topic)
+        route = self._routes.get((topic, key))
+        if route is None:  # first message of this topic on this key: its key, counter name, publisher
+            full = key or self.keys.fish(self.fish, topic)
+            pub = self._publishers.get(full)
+            if pub is None:
+                pub = self._publishers[full] = declare_publisher(self.session, full)
+            route = self._routes[(topic, key)] = (full, f"tx.{topic}", pub)
+        key, counter, pub = route
         try:
             payload = encode(msg)
         except EncodeError as exc:
             self.count_and_log(f"refused.{topic}", "did not send %s on %s: %s", topic, key, exc)
             return
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self._publishers[key] = declare_publisher(self.session, key)
         pub.put(payload)
-        self.counters[f"tx.{topic}"] += 1
+        self.counters[counter] += 1
 
     def ask_task(self, handler: Callable[[Any], None], timeout: float = 2.0) -> None:
         """Query this fish's task setter (`<prefix>/<fish>/task`) and call handler(task) on the loop
@@ -159,6 +178,27 @@ class Node:
             self.log.warning("could not ask %s for the task: %s", key, exc)
 
     # --- loop -------------------------------------------------------------------------------
+    def _deliver(self, handler: Callable, args: tuple) -> None:
+        """Run a message's handler now on this thread (inline) or queue it for the loop."""
+        if not self.inline or self._running_in == threading.get_ident():
+            self._events.put((handler, args))
+            return
+        with self._lock:
+            if self._stopped.is_set():
+                return
+            self._run_handler(handler, args)
+
+    def _run_handler(self, fn: Callable, fargs: tuple) -> None:
+        """fn(*fargs) with the lock held by the caller; an exception is counted and logged."""
+        self._running_in = threading.get_ident()
+        try:
+            fn(*fargs)
+        except Exception as exc:
+            self.count_and_log("errors", "handler %s failed: %s: %s", getattr(fn, "__name__", fn),
+                               type(exc).__name__, exc, exc_info=self.counters["errors"] == 0)
+        finally:
+            self._running_in = None
+
     def call_soon(self, fn: Callable, *args) -> None:
         """Run fn(*args) on the loop."""
         self._events.put((fn, args))
@@ -233,17 +273,15 @@ class Node:
                 if item is _STOP:
                     break
                 fn, fargs = item
-                try:
-                    fn(*fargs)
-                except Exception as exc:
-                    self.count_and_log("errors", "handler %s failed: %s: %s", getattr(fn, "__name__", fn),
-                                       type(exc).__name__, exc, exc_info=self.counters["errors"] == 0)
+                with self._lock:
+                    self._run_handler(fn, fargs)
         finally:
             self.close()
         return status
 
     def close(self) -> None:
-        self._stopped.set()
+        with self._lock:  # an inline handler running now finishes first; none starts after this
+            self._stopped.set()
         for d in reversed(self._declared):
             try:
                 d.undeclare()

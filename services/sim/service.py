@@ -307,7 +307,7 @@ def main(argv=None) -> int:
     if fish_model is not None:
         config.update(fish_model=args.fish_model or "embedded", fish_model_name=fish_model.name,
                       effects=fish_model.effects.on(), camera=spec.__dict__ if spec else None)
-    node = Node("sim", args, config)
+    node = Node("sim", args, config, inline=True)
     camera = Camera(spec, args.camera_seed) if spec else None
     svc = SimService(node, model, args.lockstep, args.engine, fish_model, camera, args.failsafe_s, args.radio,
                      args.truth)

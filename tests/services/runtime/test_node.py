@@ -25,3 +25,77 @@ def test_handler_errors_are_counted_and_rate_limited(caplog):
     lines = [r for r in caplog.records if "bad_handler failed" in r.getMessage()]
     assert len(lines) == 1 + 2000 // 100  # the first, then every 100th
     assert lines[0].exc_info and not any(r.exc_info for r in lines[1:])  # one traceback
+
+
+def test_inline_handlers_run_one_at_a_time_and_never_nest(bus):
+    """inline=True: messages are handled on Zenoh's thread, never while a timer's handler (on the
+    loop) runs; a message the handler's own publication delivers to its own subscription is handled
+    once, after the handler, without a deadlock (were it delivered on the publishing thread, the
+    node would queue it for the loop rather than nest it); a bad payload is still counted and dropped."""
+    import threading
+    import time
+
+    from koi.proto import Obs, encode
+
+    ap = argparse.ArgumentParser()
+    add_zenoh_flags(ap)
+    args = ap.parse_args(["--mode", "client", "--connect", bus.endpoint, "--instance", "t"])
+    node = Node("test", args, inline=True)
+    key = node.keys.fish("fish1", "obs")
+    state = {"busy": False, "overlaps": 0, "depth": 0, "max_depth": 0, "msg_threads": set(), "timer_runs": 0, "msgs": 0,
+             "echoes": 0}
+    loop_thread = []
+
+    def enter():
+        if state["busy"]:
+            state["overlaps"] += 1
+        state["busy"] = True
+        state["depth"] += 1
+        state["max_depth"] = max(state["max_depth"], state["depth"])
+
+    def leave():
+        state["depth"] -= 1
+        state["busy"] = False
+
+    def on_obs(msg, _key):
+        enter()
+        state["msg_threads"].add(threading.get_ident())
+        state["msgs"] += 1
+        if msg.path_id == "echo":
+            state["echoes"] += 1
+        elif msg.k % 10 == 0:  # publish to our own key from inside the handler: delivered after it
+            node.publish("obs", Obs("fish1", 0, msg.k, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, False, None, "echo"), key=key)
+        time.sleep(0.0005)
+        leave()
+
+    def on_timer(_t):
+        if not loop_thread:
+            loop_thread.append(threading.get_ident())
+        enter()
+        state["timer_runs"] += 1
+        time.sleep(0.0005)
+        leave()
+
+    node.subscribe("obs", on_obs, key=key)
+    node.every(0.001, on_timer)
+    runner = threading.Thread(target=node.run)
+    runner.start()
+    try:
+        client = bus.client()
+        pub = client.declare_publisher(key)
+        time.sleep(0.5)
+        for k in range(200):
+            pub.put(encode(Obs("fish1", 0, k, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, False, None, "p")))
+            time.sleep(0.001)
+        pub.put(b"\xc1 not msgpack")
+        deadline = time.monotonic() + 5
+        while (state["msgs"] < 200 + 20 or node.counters["dropped.obs"] < 1) and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        node.stop()
+        runner.join(5)
+    assert state["msgs"] == 220 and state["echoes"] == 20
+    assert state["overlaps"] == 0 and state["max_depth"] == 1
+    assert state["timer_runs"] > 20
+    assert node.counters["dropped.obs"] == 1 and node.counters["errors"] == 0
+    assert state["msg_threads"] - set(loop_thread)  # messages were handled off the loop thread
