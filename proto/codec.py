@@ -85,17 +85,31 @@ def encode(msg: Any) -> bytes:
         name = _NAME_OF[type(msg)]
     except KeyError:
         raise TypeError(f"not a proto message: {type(msg).__name__}") from None
-    body = {"schema": SCHEMA_VERSION}
+    return msgpack.packb(_ENCODERS[name](msg), use_bin_type=True)
+
+
+def _encoder(name: str):
+    """The function msg -> msgpack map of message type `name`, generated from its field specs:
+    reals made float and checked finite, integers made int, lists of reals checked; in field order.
+    Generated straight-line code, because a service encodes every message it sends."""
+    lines = ["def encode_body(msg):", "    body = {'schema': SCHEMA_VERSION}"]
     for spec in _SPECS[name]:
-        value = getattr(msg, spec.name)
-        if spec.base is float and value is not None:
-            value = float(value)
-        elif spec.base is int and value is not None and not isinstance(value, bool):
-            value = int(value)
-        if spec.base is float or spec.base is list or typing.get_origin(spec.base) is list:
-            _finite(f"{name}.{spec.name}", value)
-        body[spec.name] = value
-    return msgpack.packb(body, use_bin_type=True)
+        where = f"{name}.{spec.name}"
+        lines.append(f"    v = msg.{spec.name}")
+        if spec.base is float:
+            lines += ["    if v is not None:",
+                      "        v = float(v)",
+                      "        if not isfinite(v):",
+                      f"            raise EncodeError(f'{where}: {{v}} is not a finite real (the wire carries finite reals only)')"]
+        elif spec.base is int:
+            lines.append("    if type(v) is not int and v is not None and not isinstance(v, bool): v = int(v)")
+        if spec.base is list or typing.get_origin(spec.base) is list:
+            lines.append(f"    _finite({where!r}, v)")
+        lines.append(f"    body[{spec.name!r}] = v")
+    lines.append("    return body")
+    scope = {"SCHEMA_VERSION": SCHEMA_VERSION, "isfinite": math.isfinite, "EncodeError": EncodeError, "_finite": _finite}
+    exec("\n".join(lines), scope)
+    return scope["encode_body"]
 
 
 def _check_value(type_name: str, spec: _FieldSpec, value: Any) -> Any:
@@ -202,16 +216,44 @@ def decode(type_name: str, payload: bytes) -> Any:
         raise DecodeError(f"{type_name}.schema: missing or not an integer")
     if schema != SCHEMA_VERSION:
         raise DecodeError(f"{type_name}.schema: version {schema} is not supported (expected {SCHEMA_VERSION})")
-    values = {}
-    for spec in _SPECS[type_name]:
-        if spec.name not in body:
-            if spec.required:
-                raise DecodeError(f"{type_name}.{spec.name}: missing")
-            continue
-        values[spec.name] = _check_value(type_name, spec, body[spec.name])
-    msg = MESSAGE_TYPES[type_name](**values)
+    msg = _DECODERS[type_name](body)
     _check_semantics(type_name, msg)
     return msg
+
+
+_FAST_CHECK = {float: "type(v) is float and isfinite(v)", int: "type(v) is int", str: "type(v) is str",
+               bool: "type(v) is bool"}
+
+
+def _decoder(name: str):
+    """The function msgpack map -> message of type `name`, generated from its field specs: each
+    field in order, missing -> DecodeError if required (else the dataclass default); a value of
+    exactly the field's type passes at once, anything else goes through `_check_value` (which
+    converts an integer real, lets a nullable nil through, or raises naming the field). Generated
+    straight-line code, because a service decodes every message it receives."""
+    lines = ["def decode_body(body):", "    values = {}"]
+    for i, spec in enumerate(_SPECS[name]):
+        lines.append(f"    v = body.get({spec.name!r}, _MISSING)")
+        if spec.required:
+            lines.append(f"    if v is _MISSING: raise DecodeError({f'{name}.{spec.name}: missing'!r})")
+            pad = "    "
+        else:
+            lines.append("    if v is not _MISSING:")
+            pad = "        "
+        fast = _FAST_CHECK.get(spec.base)
+        check = f"v = _check_value({name!r}, _S[{i}], v)"
+        lines.append(f"{pad}if not ({fast}): {check}" if fast else f"{pad}{check}")
+        lines.append(f"{pad}values[{spec.name!r}] = v")
+    lines.append("    return _cls(**values)")
+    scope = {"_MISSING": _MISSING, "DecodeError": DecodeError, "_check_value": _check_value, "_S": _SPECS[name],
+             "_cls": MESSAGE_TYPES[name], "isfinite": math.isfinite}
+    exec("\n".join(lines), scope)
+    return scope["decode_body"]
+
+
+_MISSING = object()
+_ENCODERS = {name: _encoder(name) for name in MESSAGE_TYPES}
+_DECODERS = {name: _decoder(name) for name in MESSAGE_TYPES}
 
 
 def decode_any(payload: bytes) -> dict:
