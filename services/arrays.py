@@ -1,16 +1,19 @@
 """The array namespace of Koi's pure math (guidance, the sim's step, the MPC), written once against
-the array API and run on numpy (one fish, the services) or torch (thousands, training).
+the array API and run on plain floats (one fish: the services), numpy (batches in analysis, the
+MPC) or torch (thousands of fish, training).
 
 `array_namespace(*arrays)` is numpy itself when every argument is a numpy array: numpy 2
 implements the array API functions this code uses in its main namespace, and calling them
 directly skips array_api_compat's wrappers and checks, which cost more than the arithmetic on one
-fish's arrays. Anything else (torch tensors, a mix) gets array_api_compat's namespace.
+fish's arrays. Plain Python numbers get `SCALAR`; anything else (torch tensors, a mix) gets
+array_api_compat's namespace.
 
 `SCALAR` is the same few functions on plain Python floats, for code written with operators and
-these functions only (the Newton refinements of guidance's geometry, with
-`bezier.evaluate_floats`): for one fish a float costs a fraction of a size-1 array's numpy call,
-and the equations stay written once. Both together took a guidance observation from 0.9 ms to
-0.2 ms.
+these functions only (guidance's observation of one fish, with `bezier.evaluate_floats`; the
+surrogate step and its effects): for one fish a float costs a fraction of a size-1 array's numpy call,
+and the equations stay written once. numpy's main namespace took a guidance observation from
+0.9 ms to 0.2 ms; plain floats throughout (`task.observe` and the sim's `effects.advance` given
+floats, as `Follower` and `SurrogateFish` do) to 0.07 ms, and a surrogate step from 35 us to 4 us.
 """
 
 from __future__ import annotations
@@ -22,11 +25,25 @@ from array_api_compat import array_namespace as _compat_namespace
 
 
 def array_namespace(*arrays):
-    """numpy for numpy arrays, else array_api_compat's namespace for the arrays."""
+    """numpy for numpy arrays, SCALAR for plain Python floats (and ints, bools), else
+    array_api_compat's namespace for the arrays."""
     for a in arrays:
         if type(a) is not np.ndarray:
+            break
+    else:
+        return np
+    for a in arrays:
+        if type(a) not in _PLAIN:
             return _compat_namespace(*arrays)
-    return np
+    return SCALAR
+
+
+_PLAIN = (float, int, bool)
+
+
+def dtype_of(a):
+    """a's dtype, or `float` for a plain Python number (SCALAR's astype takes it)."""
+    return float if type(a) in _PLAIN else a.dtype
 
 
 class _Scalars:
@@ -56,8 +73,34 @@ class _Scalars:
             x = hi
         return x
 
+    @staticmethod
+    def zeros_like(_x):
+        return 0.0
+
+    @staticmethod
+    def astype(x, dtype):
+        return dtype(x)
+
+    @staticmethod
+    def stack(values, axis=-1):
+        return list(values)
+
+    @staticmethod
+    def argmin(values, axis=-1):
+        return values.index(min(values))  # the first of equal minima, as numpy's
+
+    @staticmethod
+    def min(values, axis=-1):
+        return min(values)
+
     sqrt = staticmethod(math.sqrt)
+    sin = staticmethod(math.sin)
+    cos = staticmethod(math.cos)
+    exp = staticmethod(math.exp)
+    atan2 = staticmethod(math.atan2)
     abs = staticmethod(abs)
+    round = staticmethod(round)  # half to even, as numpy's
+    int64 = int
 
 
 SCALAR = _Scalars()

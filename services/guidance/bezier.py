@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import functools
 import math
+from itertools import accumulate, repeat
+from operator import mul
 
 import numpy as np
 from array_api_compat import device
@@ -81,43 +83,56 @@ def evaluate(P, w, derivatives: int = 0):
     return tuple(out)
 
 
+class FloatCurve:
+    """One curve's control points as plain floats, with what `evaluate_floats` needs made once: the
+    control points of B, B' and B'' (eq. 3's derivatives), each multiplied by its binomial
+    coefficient, as complex numbers x + iy. Px, Py: the control points' coordinates (n+1 floats
+    each)."""
+
+    __slots__ = ("Px", "Py", "n", "levels")
+
+    def __init__(self, Px, Py):
+        self.Px, self.Py = [float(v) for v in Px], [float(v) for v in Py]
+        n = self.n = len(self.Px) - 1
+        levels, cx, cy = [], self.Px, self.Py
+        for d in range(3):  # B, B', B'': degree n - d, with the factor n (n-1) ... of the derivative
+            m = n - d
+            if m < 0:
+                break
+            c = _binomials(m)  # x + iy: one complex sum does both coordinates (a real times a complex is exact per part)
+            levels.append([complex(c[i] * cx[i], c[i] * cy[i]) for i in range(m + 1)])
+            cx = [m * (cx[i + 1] - cx[i]) for i in range(m)]
+            cy = [m * (cy[i + 1] - cy[i]) for i in range(m)]
+        self.levels = levels
+
+
 def evaluate_floats(Px, Py, w: float, derivatives: int = 0):
     """`evaluate` for one curve and one w on plain floats, as (x, y) pairs: the same basis,
-    derivative control points and sums, term by term (for one fish a float costs a fraction of a
-    size-1 array's numpy call; the tests hold both to 1e-12). Px, Py: the control points'
-    coordinates (n+1 floats each)."""
-    n = len(Px) - 1
-    u = 1.0 - w
-    a, b = [1.0], [1.0]
-    for _ in range(n):
-        a.append(a[-1] * w)
-        b.append(b[-1] * u)
-
-    def curve(cx, cy):
-        m = len(cx) - 1
-        sx = sy = 0.0
-        for i, c in enumerate(_binomials(m)):
-            bi = c * a[i] * b[m - i]
-            sx += bi * cx[i]
-            sy += bi * cy[i]
-        return sx, sy
-
-    out = [curve(Px, Py)]
-    if derivatives >= 1:
-        out.append(curve([n * (Px[i + 1] - Px[i]) for i in range(n)], [n * (Py[i + 1] - Py[i]) for i in range(n)])
-                   if n >= 1 else (0.0, 0.0))
-    if derivatives >= 2:
-        c = n * (n - 1)
-        out.append(curve([c * (Px[i + 2] - 2.0 * Px[i + 1] + Px[i]) for i in range(n - 1)],
-                         [c * (Py[i + 2] - 2.0 * Py[i + 1] + Py[i]) for i in range(n - 1)]) if n >= 2 else (0.0, 0.0))
+    derivative control points and sums (for one fish a float costs a fraction of a size-1 array's
+    numpy call; the tests hold both to 1e-12). Px, Py: the control points' coordinates (n+1 floats
+    each), or Px a `FloatCurve` (made once per curve) and Py None."""
+    curve = Px if isinstance(Px, FloatCurve) else FloatCurve(Px, Py)
+    n, levels = curve.n, curve.levels
+    a = list(accumulate(repeat(w, n), mul, initial=1.0))  # w^0 .. w^n
+    b = list(accumulate(repeat(1.0 - w, n), mul, initial=1.0))  # (1-w)^0 .. (1-w)^n
+    out = []
+    for d in range(derivatives + 1):
+        if d >= len(levels):
+            out.append((0.0, 0.0))
+            continue
+        m = n - d
+        z = sum(map(mul, map(mul, a[:m + 1], b[m::-1]), levels[d]))  # sum_i b_{i,m}(w) / C(m, i) * C(m, i) Q_i
+        out.append((z.real, z.imag))
     return tuple(out)
 
 
 def evaluate_xy(P, w, derivatives: int, xp):
     """`evaluate` as (x, y) pairs, for code written once for arrays and floats: P an array
     [..., n+1, 2] of namespace xp, or with xp = `koi.services.arrays.SCALAR` a pair (Px, Py) of
-    coordinate lists and w a float."""
+    coordinate lists (or a `FloatCurve`) and w a float."""
     if xp is SCALAR:
+        if isinstance(P, FloatCurve):
+            return evaluate_floats(P, None, w, derivatives)
         return evaluate_floats(P[0], P[1], w, derivatives)
     return tuple((B[..., 0], B[..., 1]) for B in evaluate(P, w, derivatives))
 

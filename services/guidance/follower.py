@@ -11,7 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from koi.services.guidance import path as path_mod
-from koi.services.guidance.task import K_MAX, REASON_NAMES, observe
+from koi.services.guidance.geometry import FIELDS, Projection
+from koi.services.guidance.task import K_MAX, REASON_NAMES, StepObs, observe
 
 
 @dataclass
@@ -54,11 +55,22 @@ class Follower:
             raise ValueError(f"pose k={k} of run {run} is not after k={last[0]}")
         first = last is None
         xp_, yp_, ip_ = (last[1], last[2], last[3]) if last is not None else (x, y, 0)
-        o = observe(self.table, np.array([x]), np.array([y]), np.array([yaw]), np.array([k]),
-                    np.array([xp_]), np.array([yp_]), np.array([ip_], dtype=np.int64), self.h,
-                    self.k_max, self.end_counts, first=np.array([first]))
-        v = float(o.v[0]) / n_steps  # 0 on the first pose seen: nothing to measure from
-        self._last = (k, x, y, int(o.proj.i[0]))
-        code = int(o.done[0])
-        return StepResult(k, int(o.t_a[0]), v, float(o.d[0]), float(o.alpha[0]), float(o.beta[0]),
-                          float(o.reward[0]), code != 0, REASON_NAMES[code], bool(o.proj.at_end[0]))
+        x, y, yaw = float(x), float(y), float(yaw)
+        try:  # one fish on plain floats: task.observe's float path
+            o = observe(self.table, x, y, yaw, k, float(xp_), float(yp_), int(ip_), self.h, self.k_max,
+                        self.end_counts, first=first)
+        except (ArithmeticError, ValueError):
+            # a pose so far out that a float operation raises (an overflow, a domain error): the same
+            # code on size-1 arrays, whose IEEE arithmetic gives inf / nan instead (refused downstream)
+            with np.errstate(all="ignore"):
+                a = observe(self.table, np.array([x]), np.array([y]), np.array([yaw]), np.array([k]), np.array([xp_]),
+                            np.array([yp_]), np.array([ip_], dtype=np.int64), self.h, self.k_max, self.end_counts,
+                            first=np.array([first]))
+            o = StepObs(*(int(f[0]) if f.dtype.kind in "iub" else float(f[0]) for f in (a.t_a, a.v, a.d, a.alpha, a.beta,
+                                                                                          a.reward, a.done)),
+                        proj=Projection(*(f[0].item() for f in (getattr(a.proj, n) for n in FIELDS))))
+        v = o.v / n_steps  # 0 on the first pose seen: nothing to measure from
+        self._last = (k, x, y, int(o.proj.i))
+        code = int(o.done)
+        return StepResult(k, int(o.t_a), v, o.d, o.alpha, o.beta, o.reward, code != 0, REASON_NAMES[code],
+                          bool(o.proj.at_end))

@@ -74,6 +74,12 @@ def _gather(a, idx, rows, xp):
     return a[rows[:, None], idx]
 
 
+def namespace_of(x, table: PathTable):
+    """SCALAR for one fish given as plain floats (path 0 of the table, `PathTable.row0`), else the
+    namespace of the fish's arrays and the table's."""
+    return SCALAR if type(x) is float else array_namespace(x, table.px)
+
+
 def is_line(table: PathTable) -> bool:
     """Whether every path of the table is a straight segment (degree 1): closed forms apply."""
     return table.P.shape[-2] == 2
@@ -81,11 +87,15 @@ def is_line(table: PathTable) -> bool:
 
 def project(table: PathTable, x, y, i_prev, rows=None, back: float = WINDOW_BACK, ahead: float = WINDOW_AHEAD) -> Projection:
     """Project points (x, y) [N] (m) on their paths, searching samples from `back` metres behind
-    to `ahead` metres past sample i_prev [N]. `locate` searches the whole path."""
-    xp = array_namespace(x, table.px)
+    to `ahead` metres past sample i_prev [N]. `locate` searches the whole path. One fish as floats
+    (x, y, and i_prev an int) gives a Projection of plain numbers."""
+    xp = namespace_of(x, table)
     if is_line(table):
         return _project_line(table, x, y, rows, xp)
     nb, na = int(round(back / table.ds)), int(round(ahead / table.ds))
+    if xp is SCALAR:
+        last = table.row0.last
+        return _refine_one(table.row0, x, y, min(max(i_prev - nb, 0), last), min(i_prev + na, last))
     offsets = xp.arange(-nb, na + 1, dtype=xp.int64)
     last = _row(table.n_valid, rows)[:, None] - 1
     idx = xp.minimum(xp.clip(i_prev[:, None] + offsets[None, :], 0, None), last)
@@ -94,20 +104,31 @@ def project(table: PathTable, x, y, i_prev, rows=None, back: float = WINDOW_BACK
 
 def locate(table: PathTable, x, y, rows=None) -> Projection:
     """Project on the whole path (used for the first pose of a run)."""
-    xp = array_namespace(x, table.px)
+    xp = namespace_of(x, table)
     if is_line(table):
         return _project_line(table, x, y, rows, xp)
+    if xp is SCALAR:
+        return _refine_one(table.row0, x, y, 0, table.row0.last)
     idx = xp.arange(table.n_samples, dtype=xp.int64)[None, :]
     last = _row(table.n_valid, rows)[:, None] - 1
     idx = xp.minimum(xp.broadcast_to(idx, (x.shape[0], table.n_samples)), last)
     return _refine(table, x, y, idx, rows, xp)
 
 
-def _project_line(table: PathTable, x, y, rows, xp) -> Projection:
+def _line(table: PathTable, rows, xp):
+    """(ax, ay, tx, ty, L) of each fish's straight path: its start (m), unit direction and length (m)."""
+    if xp is SCALAR:
+        P, L = table.row0.P, table.row0.length
+        Px, Py = P.Px, P.Py
+        return Px[0], Py[0], (Px[1] - Px[0]) / L, (Py[1] - Py[0]) / L, L
     P = _row(table.P, rows)
     ax, ay = P[:, 0, 0], P[:, 0, 1]
     L = _row(table.length, rows)
-    tx, ty = (P[:, 1, 0] - ax) / L, (P[:, 1, 1] - ay) / L
+    return ax, ay, (P[:, 1, 0] - ax) / L, (P[:, 1, 1] - ay) / L, L
+
+
+def _project_line(table: PathTable, x, y, rows, xp) -> Projection:
+    ax, ay, tx, ty, L = _line(table, rows, xp)
     s = xp.clip((x - ax) * tx + (y - ay) * ty, 0.0, None)
     s = xp.minimum(s, L)
     i = xp.astype(xp.round(s / table.ds), xp.int64)
@@ -127,14 +148,27 @@ def _refine(table: PathTable, x, y, idx, rows, xp) -> Projection:
     return Projection(px, py, w, tx, ty, i[:, 0], w >= 1.0)
 
 
+def _refine_one(row, x: float, y: float, lo: int, hi: int) -> Projection:
+    """`_refine` for one fish on floats: the nearest of the samples lo..hi (the window, a slice of
+    the path's samples), then the same Newton refinement."""
+    dist2 = (row.px[lo:hi + 1] - x) ** 2 + (row.py[lo:hi + 1] - y) ** 2
+    i = lo + int(dist2.argmin())
+    wl = row.w_list
+    w, px, py, tx, ty = _foot(row.P, x, y, wl[i], wl[max(i - 1, 0)], wl[min(i + 1, row.last)], SCALAR)
+    return Projection(px, py, w, tx, ty, i, w >= 1.0)
+
+
 def _per_fish(fn, P, arrays, xp, *constants):
     """fn(P, *arrays, *constants, xp) on the batch (arrays [N], P [N or 1, n+1, 2]), or for one
     fish in numpy on plain floats (xp = SCALAR, P as coordinate lists): the same lines either
     way, the float path several times faster at size 1. Returns fn's outputs as arrays [N]."""
     if xp is np and arrays[0].shape[0] == 1 and P.shape[0] == 1:
         dtype = arrays[0].dtype
-        out = fn((P[0, :, 0].tolist(), P[0, :, 1].tolist()), *(float(a[0]) for a in arrays), *constants, SCALAR)
-        return tuple(np.asarray([o], dtype=dtype) for o in out)
+        try:
+            out = fn((P[0, :, 0].tolist(), P[0, :, 1].tolist()), *(float(a[0]) for a in arrays), *constants, SCALAR)
+            return tuple(np.asarray([o], dtype=dtype) for o in out)
+        except (ArithmeticError, ValueError):
+            pass  # a float overflow or domain error (a point far out): the arrays give inf / nan instead
     return fn(P, *arrays, *constants, xp)
 
 
@@ -172,10 +206,12 @@ def path_angle(proj: Projection):
 def lookahead(table: PathTable, x, y, proj: Projection, rows=None, radius: float = R_E, span: float = LOOKAHEAD_SPAN):
     """q = (qx, qy) in m: the first point after P along the path at distance `radius` from p (see
     the module docstring for the cases where the circle does not cross the path ahead)."""
-    xp = array_namespace(x, table.px)
+    xp = namespace_of(x, table)
     if is_line(table):
         return _lookahead_line(table, x, y, proj, rows, radius, xp)
     n = int(round(span / (table.ds * LOOKAHEAD_STRIDE)))
+    if xp is SCALAR:
+        return _lookahead_one(table.row0, x, y, proj, radius, n)
     last = _row(table.n_valid, rows)[:, None] - 1
     steps = xp.arange(1, n + 1, dtype=xp.int64)[None, :] * LOOKAHEAD_STRIDE
     idx = xp.minimum(proj.i[:, None] + steps, last)
@@ -220,10 +256,31 @@ def _crossing(P, x, y, lo, hi, radius, xp):
     return qx, qy
 
 
+def _lookahead_one(row, x: float, y: float, proj: Projection, radius: float, n: int):
+    """`lookahead` for one fish on floats: the same samples tested in the same order (every
+    LOOKAHEAD_STRIDE-th after P, up to n of them, clamped to the end), stopping at the first outside
+    the circle, then the same crossing."""
+    r2 = radius * radius
+    ex, ey = proj.px - x, proj.py - y
+    if ex * ex + ey * ey >= r2:  # P itself is outside the circle: q = P
+        return proj.px, proj.py
+    pxl, pyl, last = row.px_list, row.py_list, row.last
+    for j in range(1, n + 1):
+        ij = min(proj.i + j * LOOKAHEAD_STRIDE, last)
+        cx, cy = pxl[ij] - x, pyl[ij] - y
+        if cx * cx + cy * cy >= r2:
+            wl = row.w_list
+            hi = wl[ij]
+            lo = min(max(wl[max(ij - LOOKAHEAD_STRIDE, 0)], proj.w), hi)
+            return _crossing(row.P, x, y, lo, hi, radius, SCALAR)
+        if ij == last:
+            break
+    end = min(proj.i + n * LOOKAHEAD_STRIDE, last)  # no sample outside: the search's last sample
+    return pxl[end], pyl[end]
+
+
 def _lookahead_line(table: PathTable, x, y, proj: Projection, rows, radius: float, xp):
-    P = _row(table.P, rows)
-    ax, ay = P[:, 0, 0], P[:, 0, 1]
-    L = _row(table.length, rows)
+    ax, ay, _, _, L = _line(table, rows, xp)
     s = (x - ax) * proj.tx + (y - ay) * proj.ty  # unclamped arc position of p's foot
     h = (x - ax) * proj.ty - (y - ay) * proj.tx  # distance to the infinite line
     s_P = proj.w * L

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
-from koi.services.guidance.bezier import elevate, evaluate
+from koi.services.guidance.bezier import FloatCurve, elevate, evaluate
 
 DS = 0.01
 """Spacing of the path samples along the arc, metres. The sample polygon sags by at most
@@ -32,6 +33,14 @@ class PathTable:
     n_valid: object
     length: object
     ds: float = DS
+
+    @cached_property
+    def row0(self) -> "PathRow":
+        """Path 0 in plain Python numbers (made once per table), for one fish on floats."""
+        n = int(self.n_valid[0])
+        px, py, w = (np.asarray(a[0][:n], dtype=np.float64) for a in (self.px, self.py, self.w))
+        return PathRow(FloatCurve(np.asarray(self.P[0, :, 0]).tolist(), np.asarray(self.P[0, :, 1]).tolist()), px, py,
+                       px.tolist(), py.tolist(), w.tolist(), n - 1, float(self.length[0]))
 
     @property
     def n_paths(self) -> int:
@@ -55,6 +64,23 @@ class PathTable:
             n_valid=xp.asarray(self.n_valid, dtype=xp.int64, **kw),
             length=xp.asarray(self.length, dtype=real, **kw),
         )
+
+
+@dataclass(frozen=True)
+class PathRow:
+    """One path of a PathTable for one fish's observation on plain floats: P the control points as a
+    `bezier.FloatCurve`, the valid samples as numpy arrays (px, py: window searches) and as
+    lists (px_list, py_list, w_list: single samples), `last` the index of the last valid sample,
+    `length` the arc length (m)."""
+
+    P: FloatCurve
+    px: np.ndarray
+    py: np.ndarray
+    px_list: list
+    py_list: list
+    w_list: list
+    last: int
+    length: float
 
 
 def arc_length_table(P: np.ndarray, n_fine: int) -> tuple[np.ndarray, np.ndarray]:

@@ -75,7 +75,7 @@ def observe(table: PathTable, x, y, yaw, k, x_prev, y_prev, i_prev, h: float = 0
     path instead of the window (default: where k == 0), an array or one bool for all. rows: the path of each fish in the table
     (default: fish n follows path n).
     """
-    xp = array_namespace(x, table.px)
+    xp = geometry.namespace_of(x, table)
     if first is None:
         first = k == 0
     if isinstance(first, bool):  # one answer for every fish: no data-dependent branch (compilable)

@@ -19,8 +19,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 from koi.services.angles import wrap_angle
 from koi.services.sim.surrogate import SurrogateModel
 
@@ -45,6 +43,7 @@ class LOSPolicy:
         self.model = model or SurrogateModel.default()
         self.name = f"los/{self.version}"
         self.y_int = 0.0
+        self._turns = [self.model.A[:, t_a].tolist() for t_a in (0, 1)]  # A[m][t_a] as floats, by t_a
 
     def reset(self) -> None:
         self.y_int = 0.0
@@ -54,5 +53,6 @@ class LOSPolicy:
         shifted = d + g.sigma * self.y_int
         alpha_d = math.atan2(shifted, g.Delta)
         self.y_int += self.model.h * g.Delta * d / (g.Delta**2 + shifted**2)
-        turn = g.K * float(wrap_angle(np.float64(alpha_d - alpha)))
-        return int(np.argmin(np.abs(self.model.A[:, int(t_a)] - turn)))
+        turn = g.K * wrap_angle(float(alpha_d - alpha))
+        turns = self._turns[int(t_a)]
+        return min(range(len(turns)), key=lambda m: abs(turns[m] - turn))  # the first of equal misses

@@ -16,8 +16,9 @@ each value holds the effect's parameters (SI units, tank frame, heading counter-
 | `actuator_bias` | `rad_per_step` (rad per step) | every step turns this much more |
 | `table_misfit` | `speed_factor`, `actions` [{`m`, `turn_factor`}] | every arc is scaled by speed_factor, action m's turn by its turn_factor |
 
-`advance` applies them to a batch in any array namespace (numpy for the sim, `koi mismatch` and
-analysis; torch for the batched trainer): one implementation of the corrected step.
+`advance` applies them to a batch in any array namespace (numpy for `koi mismatch` and analysis;
+torch for the batched trainer) or to one fish on plain floats (the sim's `SurrogateFish`): one
+implementation of the corrected step.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from koi.services.arrays import array_namespace
+from koi.services.arrays import array_namespace, dtype_of
 
 from koi.services.guidance.curves import TANK
 from koi.services.sim.surrogate import arc_pose, step_increments
@@ -192,7 +193,7 @@ def increments(k, m, D, A, ramp_base: float, eff: Effects, x, y, t_session, turn
     """Arc length (m) and turn (rad) of step k under action m with the effects that act on the step's
     own motion (all but the delay and the drift), for a fish at (x, y) at session time t_session (s)
     whose previous step turned turn_prev (rad). m < 0 means no command: no motion."""
-    xp = array_namespace(k, D)
+    xp = array_namespace(k, m)  # SCALAR for one fish's plain numbers
     m_safe = xp.where(m < 0, 0 * m + 3, m)
     s, a = step_increments(k, m_safe, D, A, ramp_base)
     on = eff.on
@@ -202,7 +203,7 @@ def increments(k, m, D, A, ramp_base: float, eff: Effects, x, y, t_session, turn
         for entry in tm["actions"]:
             a = xp.where(m_safe == entry["m"], a * entry["turn_factor"], a)
     if "speed_dependent_turning" in on:
-        r = 1.0 - ramp_base ** (-(xp.astype(k, s.dtype) + 1.0))
+        r = 1.0 - ramp_base ** (-(xp.astype(k, dtype_of(s)) + 1.0))
         a = a * r ** on["speed_dependent_turning"]["gain"]
     if "battery_fade" in on:
         b = on["battery_fade"]

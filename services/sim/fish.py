@@ -40,11 +40,17 @@ class SurrogateFish:
 
     def _advance(self, m: int, tau: float):
         mod = self.model
-        st = StepState(np.array([self.k]), np.array([self.m_prev]), np.array([self.turn_prev]),
-                       np.array([self.t_session]))
-        x, y, yaw, turn = advance(np.array([self.x]), np.array([self.y]), np.array([self.yaw]), np.array([m]), st,
-                                  mod.D, mod.A, mod.ramp_base, mod.h, mod.effects, tau)
-        return float(x[0]), float(y[0]), float(yaw[0]), float(turn[0])
+        st = StepState(self.k, self.m_prev, float(self.turn_prev), float(self.t_session))
+        try:  # plain floats: one fish
+            out = advance(float(self.x), float(self.y), float(self.yaw), int(m), st, mod.D, mod.A, mod.ramp_base,
+                          mod.h, mod.effects, float(tau))
+        except (ArithmeticError, ValueError):  # a float overflow or domain error: size-1 arrays give inf / nan
+            st = StepState(*(np.array([v]) for v in (st.k, st.m_prev, st.turn_prev, st.t_session)))
+            with np.errstate(all="ignore"):
+                out = advance(np.array([self.x]), np.array([self.y]), np.array([self.yaw]), np.array([m]), st, mod.D,
+                              mod.A, mod.ramp_base, mod.h, mod.effects, tau)
+            out = tuple(v[0] for v in out)
+        return tuple(float(v) for v in out)
 
     def pose_along(self, m: int, tau: float) -> tuple[float, float, float]:
         """The pose a fraction tau in [0, 1] through the current step under action m."""

@@ -21,7 +21,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from koi.services.arrays import array_namespace
+from koi.services.arrays import SCALAR, array_namespace, dtype_of
 
 from koi.services.jsonfile import read_json
 
@@ -184,16 +184,18 @@ def step_increments(k, m, D, A, ramp_base: float):
     k, m: integer arrays [N] (or any shape, with shared tables); D, A: [7, 2] tables shared by all
     fish, or [N, 7, 2] with one table per fish (domain randomisation), in the same namespace.
     """
-    xp = array_namespace(k, m, D)
+    xp = array_namespace(k, m)  # SCALAR for one fish's plain ints (D, A numpy [7, 2] then)
     idx = m * 2 + k % 2
-    if D.ndim == 3:
+    if xp is SCALAR:
+        D_km, A_km = float(D[idx // 2, idx % 2]), float(A[idx // 2, idx % 2])
+    elif D.ndim == 3:
         n = D.shape[0]
         D_km = xp.take_along_axis(xp.reshape(D, (n, -1)), idx[:, None], axis=1)[:, 0]
         A_km = xp.take_along_axis(xp.reshape(A, (n, -1)), idx[:, None], axis=1)[:, 0]
     else:
         D_km = xp.reshape(xp.take(xp.reshape(D, (-1,)), xp.reshape(idx, (-1,))), idx.shape)
         A_km = xp.reshape(xp.take(xp.reshape(A, (-1,)), xp.reshape(idx, (-1,))), idx.shape)
-    scale = 1.0 - ramp_base ** (-(xp.astype(k, D.dtype) + 1.0))
+    scale = 1.0 - ramp_base ** (-(xp.astype(k, dtype_of(D_km)) + 1.0))
     return scale * D_km, A_km
 
 

@@ -176,3 +176,34 @@ def test_one_fish_on_floats_gives_the_batchs_numbers():
         assert s.proj.i[0] == batch.proj.i[f] and s.done[0] == batch.done[f]
         np.testing.assert_allclose([s.proj.px[0], s.proj.py[0], s.proj.w[0]],
                                    [batch.proj.px[f], batch.proj.py[f], batch.proj.w[f]], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("degree", [1, 3, 6, 10])
+def test_one_fish_as_plain_floats_gives_the_batchs_numbers(degree):
+    """Guidance's one-fish path (task.observe given floats: every step on Python numbers, the
+    window and look-ahead searches over the path's sample lists) equals the numpy batch to 1e-9,
+    sample index and termination included: on lines and curves, near and far (P outside the
+    look-ahead circle), before the start and past the end (no crossing ahead), windowed and whole."""
+    rng = np.random.default_rng(40 + degree)
+    curves = [random_curve(rng, degree) if degree > 1 else np.array([[0.4, 0.5], [2.6, 1.5]]) for _ in range(3)]
+    for c in curves:
+        table = path.build([c])
+        n = 80
+        w = rng.uniform(-0.1, 1.1, n)
+        base = np.stack([evaluate(c, np.array([min(max(wi, 0.0), 1.0)]))[0][0] for wi in w])
+        pts = base + rng.uniform(-0.8, 0.8, (n, 2))
+        yaw = rng.uniform(-3, 3, n)
+        k = rng.integers(0, 4, n)
+        prev = pts - rng.uniform(-0.1, 0.1, (n, 2))
+        i0 = geometry.locate(table, base[:, 0], base[:, 1]).i
+        for first in (True, False):
+            batch = task.observe(table, pts[:, 0], pts[:, 1], yaw, k, prev[:, 0], prev[:, 1], i0, first=first)
+            for f in range(n):
+                s = task.observe(table, float(pts[f, 0]), float(pts[f, 1]), float(yaw[f]), int(k[f]), float(prev[f, 0]),
+                                 float(prev[f, 1]), int(i0[f]), first=first)
+                got = [s.t_a, s.v, s.d, s.alpha, s.beta, s.reward, s.proj.px, s.proj.py, s.proj.w]
+                assert all(type(v) in (int, float) for v in got)
+                want = [batch.t_a[f], batch.v[f], batch.d[f], batch.alpha[f], batch.beta[f], batch.reward[f],
+                        batch.proj.px[f], batch.proj.py[f], batch.proj.w[f]]
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+                assert s.proj.i == batch.proj.i[f] and s.done == batch.done[f] and s.proj.at_end == batch.proj.at_end[f]

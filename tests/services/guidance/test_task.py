@@ -1,5 +1,7 @@
 """Reward, termination and the indexing rules at their boundaries (NOTES.md)."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -61,3 +63,13 @@ def test_metrics_of_table_2():
     assert metrics.e_max(d) == pytest.approx(0.2)
     assert metrics.k_o(d) == 2  # |d| > 0.1 strictly
     assert metrics.summary(d) == {"e_bar": pytest.approx(0.094), "e_max": 0.2, "k_o": 2}
+
+
+def test_a_pose_too_far_for_floats_gives_non_finite_numbers_not_an_exception():
+    """The follower's float path raises on an overflow (Python floats do, numpy does not): such a
+    pose takes the same code on size-1 arrays and gives inf / nan, which the codec then refuses."""
+    f = Follower(np.array([[0.5, 0.5], [1.5, 1.2], [2.5, 0.6]]))
+    f.observe(0, 0, 1.0, 0.8, 0.0)
+    o = f.observe(0, 1, 1e308, -1e308, 0.0)
+    assert not all(math.isfinite(v) for v in (o.v, o.d, o.alpha, o.beta, o.reward))
+    assert isinstance(o.d, float) and isinstance(o.t_a, int)

@@ -109,6 +109,32 @@ def test_numpy_and_torch_agree():
         np.testing.assert_allclose(a, b.numpy(), atol=1e-12)
 
 
+@pytest.mark.parametrize("shape", ["jet", "cell"])
+def test_one_fish_on_floats_gives_the_batchs_numbers(shape):
+    """The sim's one-fish path (plain floats through the same `advance`) equals the numpy batch to
+    1e-12 with every effect on, near the walls and away from them, mid-step and at its end."""
+    eff = Effects.from_dict({"current": {"vx": 0.01, "vy": -0.005}, "actuation_delay": {"lag_s": 0.08},
+                             "yaw_inertia": {"carry": 0.2}, "turn_speed_loss": {"loss_per_rad": 0.3},
+                             "speed_dependent_turning": {"gain": 0.5},
+                             "wall_effect": {"slowdown": 0.3, "push_speed": 0.02, "band_m": 0.3},
+                             "battery_fade": {"fraction_lost": 0.1}, "actuator_bias": {"rad_per_step": 0.02},
+                             "table_misfit": {"speed_factor": 0.9, "actions": [{"m": 2, "turn_factor": 0.5}]},
+                             "pump_current": {"peak_speed": 0.03, "shape": shape, "region": [0, 3, 0, 0.5]}})
+    rng = np.random.default_rng(3)
+    n = 60
+    args = dict(x=rng.uniform(0, 3, n), y=rng.uniform(0, 2, n), yaw=rng.uniform(-3, 3, n), m=rng.integers(0, 7, n),
+                k=rng.integers(0, 30, n), mp=rng.integers(-1, 7, n), tp=rng.normal(0, 0.2, n), t=rng.uniform(0, 600, n))
+    for tau in (0.3, 1.0):
+        batch = advance(args["x"], args["y"], args["yaw"], args["m"], StepState(args["k"], args["mp"], args["tp"], args["t"]),
+                        T.D, T.A, T.ramp_base, T.h, eff, tau)
+        for f in range(n):
+            one = advance(float(args["x"][f]), float(args["y"][f]), float(args["yaw"][f]), int(args["m"][f]),
+                          StepState(int(args["k"][f]), int(args["mp"][f]), float(args["tp"][f]), float(args["t"][f])),
+                          T.D, T.A, T.ramp_base, T.h, eff, tau)
+            assert all(type(v) is float for v in one)
+            np.testing.assert_allclose(one, [b[f] for b in batch], rtol=0, atol=1e-12)
+
+
 def test_loader_schema_2_round_trip_and_rejections(tmp_path):
     body = T.with_effects({"current": {"vx": 0.01}}).to_dict()
     assert body["schema"] == 2 and body["effects"]["current"] == {"vx": 0.01, "vy": 0.0}
