@@ -4,7 +4,7 @@ processes; pose -> obs -> action -> pose ...), with Koi's publisher settings (re
 express). What the loop would cost if the services were free: the transport's own limit.
 
     python bench/bare_relay.py ROLE ENDPOINT      # ROLE: sim | guidance | policy
-    python bench/bare_relay.py drive ENDPOINT --steps N --runs R   # the bench's side, prints JSON
+    python bench/bare_relay.py drive ENDPOINT --steps N --runs R [--listen]   # the bench's side, prints JSON
 
 The sim relay answers action k with pose k+1 (and a `go` with pose 0) until the run's K steps.
 """
@@ -73,22 +73,39 @@ def relay(role: str, endpoint: str) -> None:
         s.close()
 
 
-def drive(endpoint: str, steps: int, runs: int) -> dict:
-    """Run `runs` lockstep runs of `steps` steps; step rate and pose stamp -> action latency."""
+def drive(endpoint: str, steps: int, runs: int, listen: bool = False) -> dict:
+    """Run `runs` lockstep runs of `steps` steps; step rate and pose stamp -> action latency.
+
+    listen=True: the driving client also hears every pose and obs, as Koi's driver (koi up's, the
+    loop benchmark's) does: each decoded on Zenoh's thread and handed to the main thread, which
+    files it by run and step. Without it the client hears the actions only."""
+    import queue
+
     s = session(endpoint)
     go = declare_publisher(s, f"{PREFIX}/go")
     lat, done = [], threading.Event()
     state = {"run": -1}
+    inbox: queue.Queue = queue.Queue()
+    filed: dict = {}
 
     def on_action(sample) -> None:
         msg = msgpack.unpackb(sample.payload.to_bytes())
+        if listen:
+            inbox.put(("action", msg, time.time()))
         if msg["run"] != state["run"]:
             return
         lat.append(time.time() - msg["stamp"])
         if msg["k"] + 1 >= msg["K"]:
             done.set()
 
-    sub = s.declare_subscriber(f"{PREFIX}/action", on_action)
+    def on_other(topic: str):
+        def cb(sample) -> None:
+            inbox.put((topic, msgpack.unpackb(sample.payload.to_bytes()), time.time()))
+        return cb
+
+    subs = [s.declare_subscriber(f"{PREFIX}/action", on_action)]
+    if listen:
+        subs += [s.declare_subscriber(f"{PREFIX}/{t}", on_other(t)) for t in ("pose", "obs")]
     time.sleep(0.5)
     total = 0.0
     for r in range(runs):
@@ -96,10 +113,19 @@ def drive(endpoint: str, steps: int, runs: int) -> dict:
         done.clear()
         t = time.perf_counter()
         go.put(msgpack.packb({"run": r, "K": steps}))
-        if not done.wait(30):
+        deadline = time.monotonic() + 30
+        if not listen and not done.wait(30):
             raise RuntimeError(f"bare run {r} stalled")
+        while not done.is_set():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"bare run {r} stalled")
+            try:
+                topic, msg, t_rx = inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            filed.setdefault((topic, msg["run"]), {})[msg["k"]] = (msg, t_rx)
         total += time.perf_counter() - t
-    del sub
+    del subs
     s.close()
     return {"steps": steps * runs, "seconds": total, "latency_s": lat}
 
@@ -110,9 +136,10 @@ def main() -> int:
     ap.add_argument("endpoint")
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--listen", action="store_true", help="drive: also hear every pose and obs, as Koi's driver does")
     a = ap.parse_args()
     if a.role == "drive":
-        print(json.dumps(drive(a.endpoint, a.steps, a.runs)))
+        print(json.dumps(drive(a.endpoint, a.steps, a.runs, a.listen)))
         return 0
     relay(a.role, a.endpoint)
     return 0

@@ -5,10 +5,12 @@ Starts the processes of `koi up --sim` (the compose file's sim profile, open, wi
 `koi.services.up.main.plan_lab` / `start_lab`) on loopback and drives --episodes seeded episodes
 (curve kind --curve). Then, in the same
 run, the bare topology (bench/bare_relay.py: a router and three processes relaying msgpack maps,
-no work) for as many steps, and prints Koi's rate as a share of the bare rate and the two p99s.
+no work) for as many steps, twice: with a client that hears only the actions, and with one that
+also hears every pose and obs as Koi's driver does (the like-for-like figure: both clients then
+take the same messages); and prints Koi's rate as a share of each bare rate, and the p99s.
 Medians and percentiles over all steps of one run.
 
-    python bench/loop_bench.py [--episodes 30] [--curve paper] [--policy los|mpc]
+    python bench/loop_bench.py [--episodes 30] [--rounds 3] [--curve paper] [--policy los|mpc]
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import sys
 import tempfile
 import time
@@ -39,6 +42,9 @@ from koi.services.up.main import plan_lab, start_lab, wait_alive  # noqa: E402
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="Koi's episodes are run in this many rounds, each followed by the two bare runs of as many "
+                         "steps (the lab stays up, idle, meanwhile); rates and ratios are medians over the rounds")
     ap.add_argument("--curve", default="paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", default="los", help="policy service's --policy (default los)")
@@ -48,6 +54,9 @@ def main() -> int:
     logs.mkdir()
     up_args = up_parser().parse_args(["--sim", "--policy", a.policy, "--out", str(out)])
     children = []
+    rounds = max(1, min(a.rounds, a.episodes))
+    latencies, step_times, n_steps = [], [], 0
+    koi_rates, bare_rates, bare_lat = [], {False: [], True: []}, {False: [], True: []}
     try:
         lab = plan_lab(up_args, out)
         ns = start_lab(up_args, lab, logs, children)
@@ -58,41 +67,56 @@ def main() -> int:
         watch.close()
         driver = Driver(s, keys, "fish1")
         plan = [episode_curve(a.curve, a.seed, i) for i in range(a.episodes)]
-        latencies, step_times, n_steps, loop_s = [], [], 0, 0.0
-        for i, (P, start) in enumerate(plan):
-            driver.send_path(f"b{i}", P)
-            t0 = time.perf_counter()
-            log = driver.run_episode(i, start, 15.0)
-            loop_s += time.perf_counter() - t0
-            K = log.done.k
-            n_steps += K
-            for k in range(K):
-                latencies.append(log.received["action"][k] - log.poses[k].stamp)
-                step_times.append(log.poses[k + 1].stamp - log.poses[k].stamp)
+        for r in range(rounds):
+            round_steps, loop_s = 0, 0.0
+            for i in range(r, a.episodes, rounds):
+                P, start = plan[i]
+                driver.send_path(f"b{i}", P)
+                t0 = time.perf_counter()
+                log = driver.run_episode(i, start, 15.0)
+                loop_s += time.perf_counter() - t0
+                K = log.done.k
+                round_steps += K
+                for k in range(K):
+                    latencies.append(log.received["action"][k] - log.poses[k].stamp)
+                    step_times.append(log.poses[k + 1].stamp - log.poses[k].stamp)
+            n_steps += round_steps
+            koi_rates.append(round_steps / loop_s)
+            for listen in (False, True):
+                bare = bare_topology(max(1, round_steps // 100), logs, listen)
+                bare_rates[listen].append(bare["steps"] / bare["seconds"])
+                bare_lat[listen] += bare["latency_s"]
         driver.close()
         s.close()
     finally:
         procs.stop_all(children)
     lat = np.array(latencies) * 1e3
     st = np.array(step_times) * 1e3
+    med = statistics.median
     print(f"machine: {platform.node()} {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"zenoh {zenoh.__version__ if hasattr(zenoh, '__version__') else '1.x'}")
-    print(f"episodes: {a.episodes} ({a.curve}), steps: {n_steps}")
-    print(f"lockstep loop: {n_steps / loop_s:.0f} steps/s (episode time only, path set-up excluded)")
+    print(f"episodes: {a.episodes} ({a.curve}) in {rounds} rounds, steps: {n_steps}")
+    print(f"lockstep loop: {med(koi_rates):.0f} steps/s, median of the rounds ({', '.join(f'{r:.0f}' for r in koi_rates)}; "
+          "episode time only, path set-up excluded)")
     print(f"pose published -> action received: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
           f"max {lat.max():.2f} ms")
     print(f"pose k -> pose k+1 (one full step round): p50 {np.percentile(st, 50):.2f} ms, p99 {np.percentile(st, 99):.2f} ms")
-    bare = bare_topology(max(1, n_steps // 100), logs)
-    bare_rate = bare["steps"] / bare["seconds"]
-    blat = np.array(bare["latency_s"]) * 1e3
-    print(f"bare topology (router + 3 relay processes, msgpack maps, no work): {bare_rate:.0f} steps/s; pose -> action "
-          f"p50 {np.percentile(blat, 50):.2f} ms, p99 {np.percentile(blat, 99):.2f} ms")
-    print(f"Koi / bare: rate {n_steps / loop_s / bare_rate:.2f}, p99 {np.percentile(lat, 99) / np.percentile(blat, 99):.2f} x")
+    for listen, who in ((False, "the client hears the actions only"),
+                        (True, "the client also hears every pose and obs, as Koi's driver does")):
+        rates = bare_rates[listen]
+        blat = np.array(bare_lat[listen]) * 1e3
+        ratios = [k / b for k, b in zip(koi_rates, rates)]
+        print(f"bare topology (router + 3 relay processes, msgpack maps, no work; {who}): {med(rates):.0f} steps/s "
+              f"({', '.join(f'{r:.0f}' for r in rates)}); pose -> action p50 {np.percentile(blat, 50):.2f} ms, "
+              f"p99 {np.percentile(blat, 99):.2f} ms")
+        print(f"  Koi / bare: rate {med(ratios):.2f} (median of the rounds' ratios: {', '.join(f'{q:.2f}' for q in ratios)}), "
+              f"p99 {np.percentile(lat, 99) / np.percentile(blat, 99):.2f} x")
     return 0
 
 
-def bare_topology(runs: int, logs: Path) -> dict:
-    """Run bench/bare_relay.py's topology for `runs` runs of 100 steps; its drive() figures."""
+def bare_topology(runs: int, logs: Path, listen: bool = False) -> dict:
+    """Run bench/bare_relay.py's topology for `runs` runs of 100 steps; its drive() figures (listen:
+    the client also hears poses and obs, see bare_relay.drive)."""
     import subprocess
 
     here = Path(__file__).resolve().parent
@@ -111,7 +135,7 @@ def bare_topology(runs: int, logs: Path) -> dict:
             relays.append(p)
             if p.stdout.readline().strip() != "ready":
                 raise RuntimeError(f"bare {role} relay did not start (see {logs})")
-        return bare_relay.drive(endpoint, 100, runs)
+        return bare_relay.drive(endpoint, 100, runs, listen)
     finally:
         for p in relays:
             p.kill()
