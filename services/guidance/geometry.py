@@ -12,7 +12,10 @@
 - All angles wrapped to (-pi, pi].
 
 Array-namespace code, batched over N fish. Fish n follows path `rows[n]` of the PathTable
-(default: path n), so many fish can share a few paths without copying their samples.
+(default: path n), so many fish can share a few paths without copying their samples. One fish
+given as plain floats (guidance's `Follower`) runs the same equations on `SCALAR`, on path 0;
+only the sample searches have a form of their own there (`_refine_one`, `_lookahead_one`: the
+same samples in the same order, held to the batch's numbers by the tests).
 """
 
 from __future__ import annotations
