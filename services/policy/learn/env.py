@@ -33,7 +33,7 @@ import array_api_compat.torch as xt
 import numpy as np
 import torch
 
-from koi.services.guidance import path, task
+from koi.services.guidance import geometry, path, task
 from koi.services.guidance.bezier import evaluate
 from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
 from koi.services.guidance.geometry import R_E
@@ -118,9 +118,13 @@ class FishEnv:
         self.ep_return = z()
         self.obs_raw = torch.zeros(self.n, 5, dtype=self.dtype, device=self.device)
         self.total_steps = 0
-        self._advance = self._advance_eager
+        self._advance, self._start_obs = self._advance_eager, self._start_obs_eager
         if cfg.compile:
             self._advance = torch.compile(self._advance_eager, dynamic=False)
+            if geometry.is_line(self.table):
+                # the fish reset at a step are a different number each time: one graph for any
+                # number (on curves the sample searches branch on the batch size and would recompile)
+                self._start_obs = torch.compile(self._start_obs_eager, dynamic=True)
         self.reset()
 
     # --- set-up ---------------------------------------------------------------------------------
@@ -180,10 +184,9 @@ class FishEnv:
             if cfg.randomize_split > 0:  # the beat's turn split differently between its halves (t_a 0 and 1)
                 split = cfg.randomize_split * (2 * torch.rand(n, 1, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
                 self.A[ids] = self.A[ids] + torch.stack([split, -split], dim=-1)
-        o = task.observe(self.table, x, y, yaw, self.k[ids], x, y, self.i_prev[ids], self.h, self.cfg.k_max,
-                         self.end_counts, first=torch.ones(n, dtype=torch.bool, device=self.device), rows=rows)
-        self.i_prev[ids] = o.proj.i
-        self.obs_raw[ids] = o.vector()
+        i, vec = self._start_obs(x, y, yaw, self.k[ids], self.i_prev[ids], rows)
+        self.i_prev[ids] = i
+        self.obs_raw[ids] = vec
         return self.observations()
 
     def observations(self):
@@ -207,6 +210,12 @@ class FishEnv:
         o = task.observe(self.table, x, y, yaw, k, x0, y0, i_prev, self.h, self.cfg.k_max, self.end_counts,
                          first=False, rows=rows)
         return x, y, yaw, k, o.proj.i, o.vector(), o.reward, o.done, turn
+
+    def _start_obs_eager(self, x, y, yaw, k, i_prev, rows):
+        """The observation of the start poses of the fish being reset (pure; shaped by how many)."""
+        o = task.observe(self.table, x, y, yaw, k, x, y, i_prev, self.h, self.cfg.k_max, self.end_counts,
+                         first=True, rows=rows)  # every one searches its whole path; a bool: no graph break
+        return o.proj.i, o.vector()
 
     def step(self, m):
         """Apply action indices m [N] (0..6). Returns (obs [N, 5], reward [N], done [N] bool, info)

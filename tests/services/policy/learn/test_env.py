@@ -216,3 +216,21 @@ def test_koi_train_on_the_physics_fish(tmp_path):
     doc = json.loads((out / "train.json").read_text())
     assert doc["config"]["engine"] == "physics" and doc["train"]["env_steps"] > 0
     assert (out / "policy.onnx").exists()
+
+
+def test_compiled_env_gives_the_eager_numbers_through_resets():
+    """compile=True (the step in one graph, the reset fish's observation in one graph for any
+    number of them) gives the eager env's observations, rewards and ends, step by step, while runs
+    end and restart (random actions on the line: many go off the path), and draws the same starts."""
+    n, steps = 48, 30
+    envs = [FishEnv(EnvConfig(n_envs=n, curve="line", dtype="float64", seed=3, compile=c)) for c in (False, True)]
+    gen = torch.Generator().manual_seed(1)
+    resets = 0
+    for _ in range(steps):
+        m = torch.randint(0, 7, (n,), generator=gen)
+        (oa, ra, da, _), (ob, rb, db, _) = envs[0].step(m), envs[1].step(m)
+        torch.testing.assert_close(ob, oa, rtol=0, atol=1e-9)
+        torch.testing.assert_close(rb, ra, rtol=0, atol=1e-9)
+        assert torch.equal(da, db)
+        resets += int(da.sum())
+    assert resets > 10  # the reset path ran, with several different numbers of fish
