@@ -68,7 +68,7 @@ class EnvConfig:
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"  # float32 for training speed; float64 reproduces the services bit for bit
-    compile: bool = False  # torch.compile the step (fuses its elementwise work; costs a compile at start)
+    compile: bool = False  # torch.compile the step, and on the line the reset fish's observation (fuses their elementwise work; costs a compile at start)
     model: SurrogateModel = field(default_factory=SurrogateModel.default)
 
 
