@@ -152,33 +152,58 @@ def _check_value(type_name: str, spec: _FieldSpec, value: Any) -> Any:
     raise AssertionError(f"unsupported field type {spec.base}")  # pragma: no cover
 
 
-def _check_semantics(type_name: str, msg: Any) -> None:
-    if type_name == "pose" and msg.source not in POSE_SOURCES:
+def _pose_semantics(msg) -> None:
+    if msg.source not in POSE_SOURCES:
         raise DecodeError(f"pose.source: {msg.source!r} is not one of {', '.join(POSE_SOURCES)}")
-    if type_name == "pose" and msg.joints is not None:
+    if msg.joints is not None:
         j = msg.joints
         if len(j) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in j):
             raise DecodeError("pose.joints: must be three finite numbers (rad)")
         msg.joints = [float(v) for v in j]
-    if type_name == "pose" and msg.quality is not None and not 0.0 <= msg.quality <= 1.0:
+    if msg.quality is not None and not 0.0 <= msg.quality <= 1.0:
         raise DecodeError(f"pose.quality: must be in [0, 1], got {msg.quality}")
-    if type_name == "obs":
-        if msg.t_a not in (0, 1):
-            raise DecodeError(f"obs.t_a: must be 0 or 1, got {msg.t_a}")
-        if msg.reason is not None and msg.reason not in REASONS:
-            raise DecodeError(f"obs.reason: {msg.reason!r} is not one of {', '.join(REASONS)}")
-    if type_name == "action" and not 0 <= msg.m < N_ACTIONS:
+
+
+def _obs_semantics(msg) -> None:
+    if msg.t_a not in (0, 1):
+        raise DecodeError(f"obs.t_a: must be 0 or 1, got {msg.t_a}")
+    if msg.reason is not None and msg.reason not in REASONS:
+        raise DecodeError(f"obs.reason: {msg.reason!r} is not one of {', '.join(REASONS)}")
+
+
+def _action_semantics(msg) -> None:
+    if not 0 <= msg.m < N_ACTIONS:
         raise DecodeError(f"action.m: must be in 0..{N_ACTIONS - 1}, got {msg.m}")
-    if type_name in ("path", "task"):
-        msg.control_points = _control_points(msg, type_name)
-    if type_name == "telemetry":
-        for name, allowed in (("state", FISH_STATES), ("link", LINK_STATES), ("gateway", GATEWAY_STATES)):
-            if getattr(msg, name) not in allowed:
-                raise DecodeError(f"telemetry.{name}: {getattr(msg, name)!r} is not one of {', '.join(allowed)}")
-    if type_name == "applied" and msg.mode not in MODES:
+
+
+def _telemetry_semantics(msg) -> None:
+    for name, allowed in (("state", FISH_STATES), ("link", LINK_STATES), ("gateway", GATEWAY_STATES)):
+        if getattr(msg, name) not in allowed:
+            raise DecodeError(f"telemetry.{name}: {getattr(msg, name)!r} is not one of {', '.join(allowed)}")
+
+
+def _applied_semantics(msg) -> None:
+    if msg.mode not in MODES:
         raise DecodeError(f"applied.mode: must be 0, 1 or 2, got {msg.mode}")
-    if type_name == "policy" and msg.format not in POLICY_FORMATS:
+
+
+def _policy_semantics(msg) -> None:
+    if msg.format not in POLICY_FORMATS:
         raise DecodeError(f"policy.format: {msg.format!r} is not one of {', '.join(POLICY_FORMATS)}")
+
+
+def _path_semantics(msg) -> None:
+    msg.control_points = _control_points(msg, "path")
+
+
+def _task_semantics(msg) -> None:
+    msg.control_points = _control_points(msg, "task")
+
+
+_SEMANTICS = {"pose": _pose_semantics, "obs": _obs_semantics, "action": _action_semantics,
+              "path": _path_semantics, "task": _task_semantics, "telemetry": _telemetry_semantics,
+              "applied": _applied_semantics, "policy": _policy_semantics}
+"""The checks beyond the field types, by message type: values outside their documented sets."""
 
 
 def _control_points(msg, type_name: str = "path") -> list[list[float]]:
@@ -217,7 +242,9 @@ def decode(type_name: str, payload: bytes) -> Any:
     if schema != SCHEMA_VERSION:
         raise DecodeError(f"{type_name}.schema: version {schema} is not supported (expected {SCHEMA_VERSION})")
     msg = _DECODERS[type_name](body)
-    _check_semantics(type_name, msg)
+    semantics = _SEMANTICS.get(type_name)
+    if semantics is not None:
+        semantics(msg)
     return msg
 
 

@@ -111,11 +111,12 @@ class Node:
         """Call handler(msg, key) on the loop for each valid `topic` message on `key` (default: this
         fish's key for the topic). Invalid payloads are counted as `dropped.<topic>` and logged."""
         key = key or self.keys.fish(self.fish, topic)
+        fixed = not any(c in key for c in "*$")  # a key without wildcards: every sample comes on it
 
         def on_sample(sample: zenoh.Sample) -> None:
-            key_expr = str(sample.key_expr)
+            key_expr = key if fixed else str(sample.key_expr)
             try:
-                msg = decode(topic_type(topic), sample.payload.to_bytes())
+                msg = decode(type_name, sample.payload.to_bytes())
                 _check_owner(topic, msg, key_expr)
             except DecodeError as exc:
                 self.count_and_log(f"dropped.{topic}", "dropped bad %s on %s: %s", topic, key_expr, exc)
@@ -123,7 +124,7 @@ class Node:
             self.counters[rx] += 1
             self._deliver(handler, (msg, key_expr))
 
-        rx = f"rx.{topic}"
+        rx, type_name = f"rx.{topic}", topic_type(topic)
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
