@@ -68,7 +68,9 @@ class EnvConfig:
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"  # float32 for training speed; float64 reproduces the services bit for bit
-    compile: bool = False  # torch.compile the step, and on the line the reset fish's observation (fuses their elementwise work; costs a compile at start)
+    # torch.compile the step, and on the line the reset fish's start observation (fuses their
+    # elementwise work; costs a compile at start)
+    compile: bool = False
     model: SurrogateModel = field(default_factory=SurrogateModel.default)
 
 
