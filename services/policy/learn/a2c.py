@@ -24,12 +24,13 @@ from koi.services.policy.learn.env import FishEnv
 
 @dataclass
 class A2CConfig:
-    """A2C's settings; koi train sets gamma, lr, rollout and entropy_coef from its DEFAULTS and flags."""
+    """A2C's settings: the discount, learning rate, steps per fish per update and entropy bonus come
+    from koi train (its DEFAULTS and flags: the one place they are chosen)."""
 
-    gamma: float = 0.9  # the paper gives none
-    lr: float = 3e-3
-    rollout: int = 8
-    entropy_coef: float = 0.01
+    gamma: float
+    lr: float
+    rollout: int
+    entropy_coef: float
     value_coef: float = 0.5
     max_grad_norm: float = 1.0
 

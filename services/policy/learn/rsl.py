@@ -57,8 +57,7 @@ class RslEnv(VecEnv):
 
 
 def ppo_config(hidden, lr: float, steps_per_env: int, entropy_coef: float, gamma: float) -> dict:
-    """The rsl-rl train_cfg Koi uses for PPO (the values: `PPO`'s, which koi train sets from its
-    DEFAULTS and flags)."""
+    """The rsl-rl train_cfg Koi uses for PPO (the values: `PPO`'s, from koi train)."""
     net = {"class_name": "MLPModel", "hidden_dims": list(hidden), "activation": "tanh", "obs_normalization": False}
     return {
         "num_steps_per_env": steps_per_env, "save_interval": 10**9, "check_for_nan": True,
@@ -76,8 +75,9 @@ def ppo_config(hidden, lr: float, steps_per_env: int, entropy_coef: float, gamma
 class PPO:
     """rsl-rl's runner with Koi's env, stepped one iteration at a time."""
 
-    def __init__(self, env: FishEnv, on_finished, hidden=(20,), lr: float = 5e-3, steps_per_env: int = 16,
-                 entropy_coef: float = 0.01, gamma: float = 0.9, device: str = "cpu"):
+    def __init__(self, env: FishEnv, on_finished, hidden, lr: float, steps_per_env: int, entropy_coef: float,
+                 gamma: float, device: str = "cpu"):
+        """The hyperparameters come from koi train (its DEFAULTS and flags: the one place they are chosen)."""
         self.venv = RslEnv(env, on_finished)
         self.cfg = ppo_config(hidden, lr, steps_per_env, entropy_coef, gamma)
         self.hidden = tuple(hidden)
