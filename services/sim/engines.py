@@ -59,6 +59,18 @@ class PhysicsSingleFish:
         self._start, self._m = self.fish.snapshot(), None
         self._set_pose()
 
+    @property
+    def t_session(self) -> float:
+        """The session clock the battery fade reads, s. It runs while the fish swims; the sim
+        service and the session generator set it at each reset (as for the surrogate fish), so
+        the time between runs counts too."""
+        return float(self.fish.t_session[0])
+
+    @t_session.setter
+    def t_session(self, t: float) -> None:
+        self.fish.t_session[:] = t
+        self._start, self._m = self.fish.snapshot(), None
+
     def stop(self) -> None:
         """The CPG's amplitudes go to 0 from now on (the fish coasts to rest); a reset swims again."""
         self.fish.amplitude[:] = 0.0

@@ -79,3 +79,23 @@ def test_physics_single_fish_replans_a_step_from_its_start():
     b.step(0)
     assert (a.x, a.y, a.yaw, a.k) == pytest.approx((b.x, b.y, b.yaw, b.k), abs=1e-12)
     assert a.k == 2 and a.t == 1.0
+
+
+def test_physics_single_fish_battery_reads_the_session_clock_it_is_given():
+    """The session generator and the sim service set t_session at each reset (the time between runs
+    counts): a fish set late in the session swims with the faded battery from its first step, and a
+    step re-planned from its start keeps that clock."""
+    from koi.services.sim.fishmodel import Battery
+
+    table = SurrogateModel.default()
+    model = FishModel.default().with_effects(battery=Battery(amplitude_drop=0.3, frequency_drop=0.0, over_s=100.0))
+    early, late = make_fish("physics", table, model), make_fish("physics", table, model)
+    for f, t in ((early, 0.0), (late, 100.0)):
+        f.reset(0, 0.0, 0.0, 0.0)
+        f.t_session = t
+        assert f.t_session == t
+        for _ in range(8):
+            f.pose_along(3, 0.5)  # a frame mid-step, then the step from its start
+            f.step(3)
+    assert late.t_session == pytest.approx(104.0)
+    assert late.x < 0.9 * early.x  # the faded fish swam at least 10 % less far
