@@ -141,10 +141,39 @@ def located(name: str, truth: dict, found: dict, engine: str) -> bool | None:
     if name == "actuator_bias":
         return None  # a joint bias's sign of turn depends on the fish's geometry: reported, not scored
     if name == "battery_fade":
-        return abs(p["fraction_lost"] / truth["battery"].amplitude_drop - 1) <= 0.4
+        return abs(p["fraction_lost"] / truth["speed_lost"] - 1) <= 0.4
     if name == "table_misfit":
         return p["speed_factor"] < 1
     return None
+
+
+def physics_speed_lost(battery, session: Path) -> float:
+    """The share of forward speed a physics fish with `battery` has lost by the session's last step,
+    under the session's own mix of actions (the vocabulary's `fraction_lost`): each action's arc per
+    step once the fish is up to speed, with the amplitude and frequency the fade has reached then,
+    against the fresh fish's, weighted by how often the session used the action."""
+    from koi.services.mismatch.data import load
+    from koi.services.sim.fishmodel import Battery, FishModel
+    from koi.services.sim.physics import PhysicsFish
+    from koi.services.sim.surrogate import SurrogateModel
+
+    runs, _, _ = load([session])
+    t_end = max(float(r.t.max()) - r.t_session0 for r in runs)
+    uses = np.bincount(np.concatenate([r.m for r in runs]), minlength=7).astype(np.float64)
+    frac = min(t_end / battery.over_s, 1.0)
+    X = SurrogateModel.default().X
+    arcs = []
+    for fade in (None, Battery(amplitude_drop=battery.amplitude_drop * frac, frequency_drop=battery.frequency_drop * frac,
+                                over_s=1e-9)):
+        fish = PhysicsFish(7, FishModel.default().with_effects(battery=fade) if fade else FishModel.default())
+        fish.t_session = fish.t_session + 1.0  # past over_s: the fade reached
+        xy = []
+        for _ in range(30):
+            fish.step(X)
+            x, y, _ = fish.pose()
+            xy.append(np.stack([x, y], -1))
+        arcs.append(np.hypot(*(xy[-1] - xy[-11]).T) / 10)
+    return float(1.0 - (uses * arcs[1]).sum() / (uses * arcs[0]).sum())
 
 
 def _wall(region) -> str:
@@ -191,6 +220,8 @@ def _one(job) -> dict:
         f = Path(tmp) / "session.mcap"
         t0 = time.time()
         generate(spec, f)
+        if engine == "physics" and "battery" in truth:
+            truth["speed_lost"] = physics_speed_lost(truth["battery"], f)
         t1 = time.time()
         args = [str(f), "--out", str(Path(tmp) / "out"), "--no-report"]
         if engine == "physics":
