@@ -56,14 +56,16 @@ MIN_SIZE = {
     "table_misfit": 0.04,  # |speed_factor - 1|, or a turn changed by 0.02 rad per step
 }
 Z_MIN_LARGE = 2.5
-SHARE_LARGE = {"wall_effect": 0.01, "pump_current": 0.10}
+SHARE_LARGE = {"wall_effect": 0.005, "pump_current": 0.10}
 LOCAL_EFFECTS = tuple(SHARE_LARGE)
 """A second bar for the effects that act in one part of the tank only (few steps see them, so
 their z is small however strong they are): z >= 2.5 with at least SHARE_LARGE of the held-out
-loss. wall_effect: on the tuning seeds' effect-free sessions (0-19) its share was at most 0.1 %
-(its z up to 2.5), on half-magnitude wall sessions 1.2-8 % (a bar of 10 % named 4 of those 20, 1 %
-names 16). pump_current keeps 10 %: a lower bar let a small jet join a uniform current on
-physics-fish sessions (share 1.2 %), and its half-magnitude sessions pass 10 % already."""
+loss. wall_effect: on the tuning seeds' effect-free sessions (0-59) its share was at most 0.1 %
+(its z up to 2.5), on half-magnitude wall sessions 0.8-8 %: a bar of 10 % named 4 of seeds 0-19,
+1 % 16 of those and 38 of seeds 20-59 (the two it missed had 0.84 and 0.89 % at z 3.1 and 3.2),
+0.5 % names those two as well (a rerun of seeds 20-39 at 0.5 %: 20 of 20, no other names).
+pump_current keeps 10 %: a lower bar let a small jet join a uniform current on physics-fish
+sessions (share 1.2 %), and its half-magnitude sessions pass 10 % already."""
 SCREEN_Z = 1.0
 """A candidate whose z was below this in one round is not fitted again in the next (speed: an
 effect that explained nothing beside the chosen ones does not start to after one more joins)."""
