@@ -65,8 +65,11 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
 
     Each fish is seen through the camera model (`camera_spec`, None for the truth) as the tracker
     would see it; guidance and the policy work on what the camera reports, as in the tank. A fish
-    whose episode has ended swims on with u = 0 until the last one ends. Returns one metrics.json
-    record per task (poses in it are the camera's)."""
+    whose episode has ended swims on with u = 0 until the last one ends. A policy with `sees_fish`
+    is handed the batch and its index (`see_fish(fish, i)`) before each decision: an analysis of
+    what a controller that knew the fish's whole state could do (`bench/physics_headroom.py`), not
+    something a deployed policy has. Returns one metrics.json record per task (poses in it are the
+    camera's)."""
     from koi.services.sim.camera import Camera
     from koi.services.sim.physics import PhysicsFish
     from koi.services.angles import wrap_angle
@@ -100,6 +103,8 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
                 continue
             if getattr(policy, "needs_pose", False):
                 policy.see_pose(k, float(x[i]), float(y[i]), float(yaw[i]))
+            if getattr(policy, "sees_fish", False):  # an analysis policy that reads the fish's own state
+                policy.see_fish(fish, i)
             m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
             step["m"], step["u"] = m, float(table.X[m])
             u[i] = table.X[m]

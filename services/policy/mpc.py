@@ -91,17 +91,32 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
         proj = geometry.project(table, x1, y1, i_last, rows_e, PLAN_BACK, PLAN_AHEAD)
         d = geometry.signed_distance(x1, y1, proj)
         alpha = wrap_angle(yaw1 - geometry.path_angle(proj))
-        off = xp.abs(d) >= R_E
-        here = xp.minimum(xp.abs(d), R_E * xp.ones_like(d)) + xp.where(off, R_E * (cfg.horizon - j - 1), 0.0)
-        cost = cost + xp.where(alive, here, xp.zeros_like(here))
-        alive = alive & ~off
+        cost, alive = add_pose_cost(cost, alive, d, j, cfg)
         xs, ys, yaws, m_last, turn_last, i_last, kk = x1, y1, yaw1, m, turn, proj.i, kk + 1
-    if cfg.heading_weight:
-        want = xp.atan2(d, cfg.Delta * xp.ones_like(d))
-        term = cfg.heading_weight * cfg.Delta * xp.abs(wrap_angle(want - alpha))
-        cost = cost + xp.where(alive, term, xp.zeros_like(term))
+    cost = add_terminal_cost(cost, alive, d, alpha, cfg)
     first = xp.min(xp.reshape(cost, (n, N_ACTIONS, width // N_ACTIONS)), axis=2)
     return xp.argmin(first, axis=1), first
+
+
+def add_pose_cost(cost, alive, d, j: int, cfg: MPCConfig):
+    """J's term for predicted pose j (0-based) of each sequence at distance d (m) from the path:
+    |d|, or R_E for this and every remaining step once the sequence has left the path. Returns the
+    new (cost, alive)."""
+    xp = array_namespace(d)
+    off = xp.abs(d) >= R_E
+    here = xp.minimum(xp.abs(d), R_E * xp.ones_like(d)) + xp.where(off, R_E * (cfg.horizon - j - 1), 0.0)
+    return cost + xp.where(alive, here, xp.zeros_like(here)), alive & ~off
+
+
+def add_terminal_cost(cost, alive, d, alpha, cfg: MPCConfig):
+    """J's terminal line-of-sight heading term for the last predicted pose (d in m, alpha in rad)
+    of the sequences still on the path."""
+    if not cfg.heading_weight:
+        return cost
+    xp = array_namespace(d)
+    want = xp.atan2(d, cfg.Delta * xp.ones_like(d))
+    term = cfg.heading_weight * cfg.Delta * xp.abs(wrap_angle(want - alpha))
+    return cost + xp.where(alive, term, xp.zeros_like(term))
 
 
 class MPCPolicy:
