@@ -12,7 +12,7 @@ Method:
    the held-out steps of all folds (every run is held out once), as a z statistic over the held-out
    steps (clusters of BLOCK_STEPS consecutive steps of a run). The strongest candidate that passes the explicit null (z >= Z_MIN and a share of the held-out loss >=
    SHARE_MIN, or for an effect of one part of the tank (LOCAL_EFFECTS) z >= Z_MIN_LARGE and a
-   share >= SHARE_LARGE; and a size a lab would care about, `MIN_SIZE`) joins; repeat until none passes. Confusable
+   share >= SHARE_LARGE, both per effect; and a size a lab would care about, `MIN_SIZE`) joins; repeat until none passes. Confusable
    effects compete in the same round, so the one whose shape fits (within the step or across steps,
    in the tank frame or the body frame, a trend over time or a constant) wins and the other
    explains nothing after it. No effect passing is the answer "nothing significant is missing".
@@ -55,15 +55,17 @@ MIN_SIZE = {
     "actuator_bias": 0.006,  # rad per step
     "table_misfit": 0.04,  # |speed_factor - 1|, or a turn changed by 0.02 rad per step
 }
-Z_MIN_LARGE = 2.5
+Z_MIN_LARGE = {"wall_effect": 2.0, "pump_current": 2.5}
 SHARE_LARGE = {"wall_effect": 0.005, "pump_current": 0.10}
 LOCAL_EFFECTS = tuple(SHARE_LARGE)
 """A second bar for the effects that act in one part of the tank only (few steps see them, so
-their z is small however strong they are): z >= 2.5 with at least SHARE_LARGE of the held-out
-loss. wall_effect: on the tuning seeds' effect-free sessions (0-59) its share was at most 0.1 %
-(its z up to 2.5), on half-magnitude wall sessions 0.8-8 %: a bar of 10 % named 4 of seeds 0-19,
-1 % 16 of those and 38 of seeds 20-59 (the two it missed had 0.84 and 0.89 % at z 3.1 and 3.2),
-0.5 % names those two as well (a rerun of seeds 20-39 at 0.5 %: 20 of 20, no other names).
+their z is small however strong they are): z >= Z_MIN_LARGE with at least SHARE_LARGE of the
+held-out loss. The share is what keeps effect-free sessions out. wall_effect: on the tuning
+seeds' effect-free sessions (0-59) its share was at most 0.1 % (its z up to 2.5); its z bar is 2.0
+because on seeds 20-59 one full-magnitude wall session had z 2.28 with a share of 15 % (all the
+others 2.8 and more). On half-magnitude wall sessions its share was 0.8-8 %: a bar of 10 % named
+4 of seeds 0-19, 1 % 16 of those and 38 of seeds 20-59 (the two it missed had 0.84 and 0.89 % at
+z 3.1 and 3.2), 0.5 % names those two as well (seeds 20-39 at 0.5 %: 20 of 20, no other names).
 pump_current keeps 10 %: a lower bar let a small jet join a uniform current on physics-fish
 sessions (share 1.2 %), and its half-magnitude sessions pass 10 % already."""
 SCREEN_Z = 1.0
@@ -217,7 +219,7 @@ class Analysis:
                 size = size_of(cand, prune(block, self.table), self.table)
                 if DEBUG:
                     print(f"  {cand.name}/{cand.variant}: z {z:.1f} share {share:.3f} size {size:.3f}")
-                local = cand.name in LOCAL_EFFECTS and z >= Z_MIN_LARGE and share >= SHARE_LARGE[cand.name]
+                local = cand.name in LOCAL_EFFECTS and z >= Z_MIN_LARGE[cand.name] and share >= SHARE_LARGE[cand.name]
                 passes = ((z >= Z_MIN and share >= SHARE_MIN) or local) and size >= MIN_SIZE[cand.name]
                 seen[key(cand)] = z
                 self.log.append({"round": rnd + 1, "name": cand.name, "variant": cand.variant or None, "z": round(z, 3),
