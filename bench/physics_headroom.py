@@ -7,8 +7,9 @@ heading within 0.3 rad) the physics fish, seen without the camera, is steered by
 - the MPC reference planning with Table 1 (`koi.services.policy.mpc`, horizon 2), and
 - an oracle MPC that plans with the physics fish itself: at every step it copies the fish's whole
   state (body, servos, CPG) into a batch of 7^H physics fish, swims every sequence of H actions,
-  and scores them with the MPC's own cost (`mpc.add_pose_cost`, `add_terminal_cost`). It is no deployable policy (a
-  camera sees none of that state); it measures what the surrogate's table cannot tell a controller.
+  and scores them with the MPC's own cost (`mpc.add_pose_cost`, `add_terminal_cost`). It is no
+  deployable policy (a camera sees none of that state); it measures what the surrogate's table
+  cannot tell a controller.
 
 Prints e_bar per curve and the mean per controller.
 
@@ -33,7 +34,8 @@ from koi.services.guidance import path as path_mod  # noqa: E402
 from koi.services.loop import run_episodes_physics  # noqa: E402
 from koi.services.policy.learn.evaluate import eval_curves  # noqa: E402
 from koi.services.policy.los import LOSPolicy  # noqa: E402
-from koi.services.policy.mpc import PLAN_AHEAD, PLAN_BACK, MPCConfig, MPCPolicy, add_pose_cost, add_terminal_cost  # noqa: E402
+from koi.services.policy.mpc import (PLAN_AHEAD, PLAN_BACK, MPCConfig, MPCPolicy, add_pose_cost,  # noqa: E402
+                                     add_terminal_cost)
 from koi.services.sim.fishmodel import FishModel  # noqa: E402
 from koi.services.sim.physics import PhysicsFish  # noqa: E402
 from koi.services.sim.surrogate import SurrogateModel  # noqa: E402
