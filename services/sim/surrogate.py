@@ -187,7 +187,7 @@ def step_increments(k, m, D, A, ramp_base: float):
     xp = array_namespace(k, m)  # SCALAR for one fish's plain ints (D, A numpy [7, 2] then)
     idx = m * 2 + k % 2
     if xp is SCALAR:
-        D_km, A_km = float(D[idx // 2, idx % 2]), float(A[idx // 2, idx % 2])
+        D_km, A_km = float(D[m, k % 2]), float(A[m, k % 2])
     elif D.ndim == 3:
         n = D.shape[0]
         D_km = xp.take_along_axis(xp.reshape(D, (n, -1)), idx[:, None], axis=1)[:, 0]
