@@ -112,6 +112,7 @@ class Node:
         fish's key for the topic). Invalid payloads are counted as `dropped.<topic>` and logged."""
         key = key or self.keys.fish(self.fish, topic)
         fixed = not any(c in key for c in "*$")  # a key without wildcards: every sample comes on it
+        rx, type_name = f"rx.{topic}", topic_type(topic)
 
         def on_sample(sample: zenoh.Sample) -> None:
             key_expr = key if fixed else str(sample.key_expr)
@@ -123,8 +124,6 @@ class Node:
                 return
             self.counters[rx] += 1
             self._deliver(handler, (msg, key_expr))
-
-        rx, type_name = f"rx.{topic}", topic_type(topic)
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
