@@ -41,6 +41,19 @@ def array_namespace(*arrays):
 _PLAIN = (float, int, bool)
 
 
+def windows(a, width: int, step: int = 1):
+    """A read-only view [len(a) - (width - 1) * step, width] of the 1-D array a (numpy or torch):
+    row r is a[r], a[r + step], ..., a[r + (width - 1) * step]. No copy: indexing its rows reads
+    runs of a."""
+    n = a.shape[0] - (width - 1) * step
+    if n < 1:
+        raise ValueError(f"{a.shape[0]} values hold no window of {width} at step {step}")
+    span = (width - 1) * step + 1
+    if isinstance(a, np.ndarray):
+        return np.lib.stride_tricks.sliding_window_view(a, span)[:, ::step]
+    return a.unfold(0, span, 1)[:, ::step]  # torch (unfold, unlike as_strided, compiles)
+
+
 def dtype_of(a):
     """a's dtype, or `float` for a plain Python number (SCALAR's astype takes it)."""
     return float if type(a) in _PLAIN else a.dtype

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 from itertools import accumulate, repeat
 from operator import mul
 
@@ -126,10 +127,44 @@ def evaluate_floats(Px, Py, w: float, derivatives: int = 0):
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class LocalCurve:
+    """A batch of N curves, each written about a parameter of its own: B(w0 + u) = sum_j c[j] u^j.
+    c: [n+1, 2, N] Taylor coefficients (m per unit of w^j; coefficient-major, as
+    `path.PathTable.taylor`: a batch's arithmetic runs along N), w0: [N]."""
+
+    c: object
+    w0: object
+
+
+def evaluate_local(curve: LocalCurve, w, derivatives: int = 0):
+    """`evaluate` on a LocalCurve, as (x, y) pairs: B, B', B'' at w [N] by Horner's rule in
+    u = w - w0 (the same polynomial as the Bernstein sum; elementwise operations only, so a batch
+    pays a few per degree and a compiler fuses them)."""
+    c = curve.c
+    n = c.shape[0] - 1
+    u = w - curve.w0
+    p, d1, d2 = c[n], None, None  # [2, N]; d1, d2: B' and B''/2 so far (None: still zero)
+    for j in range(n - 1, -1, -1):
+        if derivatives >= 2 and d1 is not None:
+            d2 = d1 if d2 is None else d2 * u + d1
+        if derivatives >= 1:
+            d1 = p if d1 is None else d1 * u + p
+        p = p * u + c[j]
+    out = [p]
+    if derivatives >= 1:
+        out.append(d1 if d1 is not None else 0.0 * p)
+    if derivatives >= 2:
+        out.append(2.0 * d2 if d2 is not None else 0.0 * p)
+    return tuple((B[0], B[1]) for B in out)
+
+
 def evaluate_xy(P, w, derivatives: int, xp):
     """`evaluate` as (x, y) pairs, for code written once for arrays and floats: P an array
-    [..., n+1, 2] of namespace xp, or with xp = `koi.services.arrays.SCALAR` a pair (Px, Py) of
-    coordinate lists (or a `FloatCurve`) and w a float."""
+    [..., n+1, 2] of namespace xp or a `LocalCurve`, or with xp = `koi.services.arrays.SCALAR` a
+    pair (Px, Py) of coordinate lists (or a `FloatCurve`) and w a float."""
+    if isinstance(P, LocalCurve):
+        return evaluate_local(P, w, derivatives)
     if xp is SCALAR:
         if isinstance(P, FloatCurve):
             return evaluate_floats(P, None, w, derivatives)

@@ -16,6 +16,12 @@ Array-namespace code, batched over N fish. Fish n follows path `rows[n]` of the 
 given as plain floats (guidance's `Follower`) runs the same equations on `SCALAR`, on path 0;
 only the sample searches have a form of their own there (`_refine_one`, `_lookahead_one`: the
 same samples in the same order, held to the batch's numbers by the tests).
+
+A batch reads its search windows as views of the table's padded sample rows (no index arithmetic
+per sample) and evaluates the curve near the nearest sample from the table's Taylor coefficients
+by Horner's rule (elementwise operations only): the same numbers as the Bernstein sum (to
+rounding; the tests hold the two to 1e-9), several times fewer operations, and code a compiler
+fuses into one loop over the fish.
 """
 
 from __future__ import annotations
@@ -24,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from koi.services.arrays import SCALAR, array_namespace
-from koi.services.guidance.bezier import evaluate_xy
+from koi.services.arrays import SCALAR, array_namespace, windows
+from koi.services.guidance.bezier import LocalCurve, evaluate_xy
 from koi.services.guidance.path import PathTable
 from koi.services.angles import wrap_angle
 
@@ -99,10 +105,10 @@ def project(table: PathTable, x, y, i_prev, rows=None, back: float = WINDOW_BACK
     if xp is SCALAR:
         last = table.row0.last
         return _refine_one(table.row0, x, y, min(max(i_prev - nb, 0), last), min(i_prev + na, last))
-    offsets = xp.arange(-nb, na + 1, dtype=xp.int64)
-    last = _row(table.n_valid, rows)[:, None] - 1
-    idx = xp.minimum(xp.clip(i_prev[:, None] + offsets[None, :], 0, None), last)
-    return _refine(table, x, y, idx, rows, xp)
+    if nb > table.pad or na > table.pad_after:
+        raise ValueError(f"a window of {back} m back and {ahead} m ahead exceeds the path table's padding")
+    i_prev = xp.clip(i_prev, 0, table.n_samples - 1)  # a sample of the table (the view reads no further)
+    return _refine(table, x, y, i_prev - nb, nb + na + 1, rows, xp)
 
 
 def locate(table: PathTable, x, y, rows=None) -> Projection:
@@ -112,10 +118,7 @@ def locate(table: PathTable, x, y, rows=None) -> Projection:
         return _project_line(table, x, y, rows, xp)
     if xp is SCALAR:
         return _refine_one(table.row0, x, y, 0, table.row0.last)
-    idx = xp.arange(table.n_samples, dtype=xp.int64)[None, :]
-    last = _row(table.n_valid, rows)[:, None] - 1
-    idx = xp.minimum(xp.broadcast_to(idx, (x.shape[0], table.n_samples)), last)
-    return _refine(table, x, y, idx, rows, xp)
+    return _refine(table, x, y, xp.zeros_like(x, dtype=xp.int64), table.n_samples, rows, xp)
 
 
 def _line(table: PathTable, rows, xp):
@@ -138,16 +141,34 @@ def _project_line(table: PathTable, x, y, rows, xp) -> Projection:
     return Projection(ax + s * tx, ay + s * ty, s / L, tx, ty, i, s >= L)
 
 
-def _refine(table: PathTable, x, y, idx, rows, xp) -> Projection:
-    cx, cy = _gather(table.px, idx, rows, xp), _gather(table.py, idx, rows, xp)
+def _offsets(table: PathTable, start, rows, xp):
+    """Where each fish's sample `start` [N] (which may lie before the path or past its end) sits in
+    the table's padded rows."""
+    row_len = table.pad + table.n_samples + table.pad_after
+    if rows is None:
+        rows = xp.zeros_like(start) if table.n_paths == 1 else xp.arange(start.shape[0], dtype=start.dtype)
+    return rows * row_len + (table.pad + start)
+
+
+def _samples(table: PathTable, start, width: int, rows, xp, step: int = 1):
+    """The sample positions clip(start + step * j, 0, last) of each fish's path for j < width, as
+    ([N, width], [N, width]) in m: rows of views of the padded samples (`PathTable.px_pad`), which
+    repeat the first sample before the path and the end point after it."""
+    at = _offsets(table, start, rows, xp)
+    return windows(table.px_pad, width, step)[at], windows(table.py_pad, width, step)[at]
+
+
+def _refine(table: PathTable, x, y, start, width: int, rows, xp) -> Projection:
+    """The nearest of the samples clip(start + j, 0, last), j < width (the first of equal ones),
+    then Newton's method on the curve from there."""
+    cx, cy = _samples(table, start, width, rows, xp)
     dist2 = (cx - x[:, None]) ** 2 + (cy - y[:, None]) ** 2
-    j = xp.argmin(dist2, axis=1)[:, None]
-    i = xp.take_along_axis(idx, j, axis=1)  # [N, 1] nearest sample index
     last = _row(table.n_valid, rows)[:, None] - 1
+    i = xp.minimum(xp.clip(start[:, None] + xp.argmin(dist2, axis=1)[:, None], 0, None), last)  # [N, 1] nearest sample
     lo = _gather(table.w, xp.clip(i - 1, 0, None), rows, xp)[:, 0]
     hi = _gather(table.w, xp.minimum(i + 1, last), rows, xp)[:, 0]
     w = _gather(table.w, i, rows, xp)[:, 0]
-    w, px, py, tx, ty = _per_fish(_foot, _row(table.P, rows), (x, y, w, lo, hi), xp)
+    w, px, py, tx, ty = _per_fish(_foot, table, rows, (i[:, 0], w), (x, y, w, lo, hi), xp)
     return Projection(px, py, w, tx, ty, i[:, 0], w >= 1.0)
 
 
@@ -161,18 +182,32 @@ def _refine_one(row, x: float, y: float, lo: int, hi: int) -> Projection:
     return Projection(px, py, w, tx, ty, i, w >= 1.0)
 
 
-def _per_fish(fn, P, arrays, xp, *constants):
-    """fn(P, *arrays, *constants, xp) on the batch (arrays [N], P [N or 1, n+1, 2]), or for one
-    fish in numpy on plain floats (xp = SCALAR, P as coordinate lists): the same lines either
-    way, the float path several times faster at size 1. Returns fn's outputs as arrays [N]."""
-    if xp is np and arrays[0].shape[0] == 1 and P.shape[0] == 1:
-        dtype = arrays[0].dtype
-        try:
-            out = fn((P[0, :, 0].tolist(), P[0, :, 1].tolist()), *(float(a[0]) for a in arrays), *constants, SCALAR)
-            return tuple(np.asarray([o], dtype=dtype) for o in out)
-        except (ArithmeticError, ValueError):
-            pass  # a float overflow or domain error (a point far out): the arrays give inf / nan instead
-    return fn(P, *arrays, *constants, xp)
+def _local(table: PathTable, i, w0, rows, xp) -> LocalCurve:
+    """Each fish's curve about its sample i [N] (parameter w0 [N]): the table's Taylor
+    coefficients there, gathered once for a whole refinement."""
+    S = table.px.shape[1]
+    if rows is None:
+        flat = i if table.px.shape[0] == 1 else xp.arange(i.shape[0], dtype=i.dtype) * S + i
+    else:
+        flat = rows * S + i
+    return LocalCurve(xp.take(table.taylor, flat, axis=2), w0)
+
+
+def _per_fish(fn, table: PathTable, rows, at, arrays, xp, *constants):
+    """fn(curve, *arrays, *constants, xp) on the batch (arrays [N]; the curve each fish's
+    `LocalCurve` about its sample at = (i, w0)), or for one fish in numpy on plain floats (xp =
+    SCALAR, the control points as coordinate lists): the same lines either way, the float path
+    several times faster at size 1. Returns fn's outputs as arrays [N]."""
+    if xp is np and arrays[0].shape[0] == 1:
+        P = _row(table.P, rows)
+        if P.shape[0] == 1:
+            dtype = arrays[0].dtype
+            try:
+                out = fn((P[0, :, 0].tolist(), P[0, :, 1].tolist()), *(float(a[0]) for a in arrays), *constants, SCALAR)
+                return tuple(np.asarray([o], dtype=dtype) for o in out)
+            except (ArithmeticError, ValueError):
+                pass  # a float overflow or domain error (a point far out): the arrays give inf / nan instead
+    return fn(_local(table, *at, rows, xp), *arrays, *constants, xp)
 
 
 def _foot(P, x, y, w, lo, hi, xp):
@@ -215,20 +250,21 @@ def lookahead(table: PathTable, x, y, proj: Projection, rows=None, radius: float
     n = int(round(span / (table.ds * LOOKAHEAD_STRIDE)))
     if xp is SCALAR:
         return _lookahead_one(table.row0, x, y, proj, radius, n)
+    if n * LOOKAHEAD_STRIDE > table.pad_after:
+        raise ValueError(f"a look-ahead span of {span} m exceeds the path table's padding")
     last = _row(table.n_valid, rows)[:, None] - 1
-    steps = xp.arange(1, n + 1, dtype=xp.int64)[None, :] * LOOKAHEAD_STRIDE
-    idx = xp.minimum(proj.i[:, None] + steps, last)
-    cx, cy = _gather(table.px, idx, rows, xp), _gather(table.py, idx, rows, xp)
+    i = proj.i[:, None]
+    cx, cy = _samples(table, proj.i + LOOKAHEAD_STRIDE, n, rows, xp, LOOKAHEAD_STRIDE)  # samples i + 5, i + 10, ...
     outside = ((cx - x[:, None]) ** 2 + (cy - y[:, None]) ** 2) >= radius * radius
-    found = xp.any(outside, axis=1)
-    first = xp.argmax(xp.astype(outside, xp.int8), axis=1)[:, None]
-    j = xp.take_along_axis(idx, first, axis=1)
+    first = xp.min(xp.where(outside, xp.arange(n, dtype=i.dtype), n), axis=1)[:, None]  # n: none outside
+    found = first[:, 0] < n  # (a min over indices: several times faster than any and argmax once compiled)
+    j = xp.minimum(i + (first + 1) * LOOKAHEAD_STRIDE, last)  # the first sample outside the circle
     hi = _gather(table.w, j, rows, xp)[:, 0]
     lo = xp.maximum(_gather(table.w, xp.clip(j - LOOKAHEAD_STRIDE, 0, None), rows, xp)[:, 0], proj.w)
     lo = xp.minimum(lo, hi)
-    bqx, bqy = _per_fish(_crossing, _row(table.P, rows), (x, y, lo, hi), xp, radius)
-    end_x = _gather(table.px, idx[:, -1:], rows, xp)[:, 0]
-    end_y = _gather(table.py, idx[:, -1:], rows, xp)[:, 0]
+    bqx, bqy = _per_fish(_crossing, table, rows, (j[:, 0], hi), (x, y, lo, hi), xp, radius)
+    end = xp.minimum(i + n * LOOKAHEAD_STRIDE, last)  # no sample outside: the search's last sample
+    end_x, end_y = _gather(table.px, end, rows, xp)[:, 0], _gather(table.py, end, rows, xp)[:, 0]
     qx, qy = xp.where(found, bqx, end_x), xp.where(found, bqy, end_y)
     P_out = (proj.px - x) ** 2 + (proj.py - y) ** 2 >= radius * radius
     return xp.where(P_out, proj.px, qx), xp.where(P_out, proj.py, qy)

@@ -3,6 +3,11 @@
 Curves of different degrees share one array by exact degree elevation; paths of different
 lengths share one sample count by repeating their end point. Built once per path with numpy
 (`build`), then moved to any array namespace or device (`to`).
+
+Beside the samples, each sample carries the curve's Taylor coefficients about its own parameter
+(`taylor`): the same polynomial as the control points, written so that a batch of fish evaluates
+it near that sample by Horner's rule, a few elementwise operations per degree (the Bernstein sum
+costs a basis of n+1 values per fish and a reduction over it).
 """
 
 from __future__ import annotations
@@ -18,13 +23,25 @@ from koi.services.guidance.bezier import FloatCurve, elevate, evaluate
 DS = 0.01
 """Spacing of the path samples along the arc, metres. The sample polygon sags by at most
 ds^2 / (8 R), 0.025 mm at R = 0.5 m; projection then refines on the exact curve."""
+PAD_BEHIND = 0.5
+"""How far before a path's start its padded sample rows repeat the first sample, metres (the
+projection's window looks at most this far behind)."""
+PAD_AHEAD = 3.2
+"""How far past a path's last valid sample its padded rows repeat the end point, metres (the
+window and the look-ahead search reach at most this far ahead)."""
 
 
 @dataclass(frozen=True)
 class PathTable:
     """N paths. P: [N, n+1, 2] control points (m); px, py: [N, S] sample positions (m) at arc
     length j * ds (the last valid sample is the exact end point, padding repeats it); w: [N, S]
-    Bezier parameters of the samples; n_valid: [N] valid samples; length: [N] arc length (m)."""
+    Bezier parameters of the samples; n_valid: [N] valid samples; length: [N] arc length (m);
+    taylor: [n+1, 2, N * S] the curve about each sample, coefficient-major so that a batch's gather
+    is contiguous per coefficient: path r's sample s has B(w + u) = sum_j taylor[j, :, r * S + s] u^j
+    (m per unit of w^j; exact, zero past the path's own degree). px_pad, py_pad: [N * (pad + S +
+    pad_after)] the sample rows end to end, each preceded by `pad` copies of its first sample and
+    followed by `pad_after` more copies of its end point: the samples clip(s, 0, last) for any s in
+    [-pad, S - 1 + pad_after] read as one run of memory, so a search window is a view, not a gather."""
 
     P: object
     px: object
@@ -32,6 +49,11 @@ class PathTable:
     w: object
     n_valid: object
     length: object
+    taylor: object
+    px_pad: object
+    py_pad: object
+    pad: int
+    pad_after: int
     ds: float = DS
 
     @cached_property
@@ -63,6 +85,9 @@ class PathTable:
             w=xp.asarray(self.w, dtype=real, **kw),
             n_valid=xp.asarray(self.n_valid, dtype=xp.int64, **kw),
             length=xp.asarray(self.length, dtype=real, **kw),
+            taylor=xp.asarray(self.taylor, dtype=real, **kw),
+            px_pad=xp.asarray(self.px_pad, dtype=real, **kw),
+            py_pad=xp.asarray(self.py_pad, dtype=real, **kw),
         )
 
 
@@ -91,6 +116,17 @@ def arc_length_table(P: np.ndarray, n_fine: int) -> tuple[np.ndarray, np.ndarray
     return w, np.concatenate([[0.0], np.cumsum(seg)])
 
 
+def taylor_coefficients(P: np.ndarray, w: np.ndarray, degree: int) -> np.ndarray:
+    """[len(w), degree+1, 2]: the Taylor coefficients of the curve P ([m+1, 2], degree m <= degree)
+    about each parameter w, B^(j)(w) / j! = C(m, j) sum_i b_{i,m-j}(w) (Delta^j P)_i, zero for j > m."""
+    m = P.shape[0] - 1
+    out = np.zeros((len(w), degree + 1, 2))
+    for j in range(m + 1):
+        (Bj,) = evaluate(np.diff(P, n=j, axis=0), w)  # the Bernstein sum of degree m - j
+        out[:, j] = math.comb(m, j) * Bj
+    return out
+
+
 def build(control_points: list, ds: float = DS, n_samples: int | None = None) -> PathTable:
     """Sample each path of `control_points` (a list of [n_i+1, 2] arrays, metres) at arc length
     spacing ds (m). n_samples pads every path to that many samples (default: the longest)."""
@@ -114,17 +150,22 @@ def build(control_points: list, ds: float = DS, n_samples: int | None = None) ->
         w = np.interp(s, s_f, w_f)
         w[-1] = 1.0
         (B,) = evaluate(c, w)
-        tables.append((B, w, L))
+        tables.append((B, w, L, c))
     S = max(len(t[1]) for t in tables) if n_samples is None else n_samples
     if S < max(len(t[1]) for t in tables):
         raise ValueError(f"n_samples={S} is too few for the longest path")
     px = np.empty((len(curves), S))
     py = np.empty((len(curves), S))
     ws = np.ones((len(curves), S))
-    for i, (B, w, _) in enumerate(tables):
+    taylor = np.empty((degree + 1, 2, len(curves) * S))
+    for i, (B, w, _, c) in enumerate(tables):
         n = len(w)
         px[i, :n], py[i, :n], ws[i, :n] = B[:, 0], B[:, 1], w
         px[i, n:], py[i, n:] = B[-1, 0], B[-1, 1]
+        taylor[:, :, i * S:(i + 1) * S] = taylor_coefficients(c, ws[i], degree).transpose(1, 2, 0)
     n_valid = np.array([len(t[1]) for t in tables], dtype=np.int64)
     length = np.array([t[2] for t in tables])
-    return PathTable(P, px, py, ws, n_valid, length, ds)
+    pad, pad_after = int(math.ceil(PAD_BEHIND / ds)), int(math.ceil(PAD_AHEAD / ds))
+    px_pad, py_pad = (np.concatenate([np.repeat(a[:, :1], pad, axis=1), a, np.repeat(a[:, -1:], pad_after, axis=1)],
+                                     axis=1).reshape(-1) for a in (px, py))
+    return PathTable(P, px, py, ws, n_valid, length, taylor, px_pad, py_pad, pad, pad_after, ds)
