@@ -123,10 +123,8 @@ class FishEnv:
         self._advance, self._start_obs = self._advance_eager, self._start_obs_eager
         if cfg.compile:
             self._advance = torch.compile(self._advance_eager, dynamic=False)
-            if geometry.is_line(self.table):
-                # the fish reset at a step are a different number each time: one graph for any
-                # number (on curves the sample searches branch on the batch size and would recompile)
-                self._start_obs = torch.compile(self._start_obs_eager, dynamic=True)
+            # the fish reset at a step are a different number each time: one graph for any number
+            self._start_obs = torch.compile(self._start_obs_eager, dynamic=True)
         self.reset()
 
     # --- set-up ---------------------------------------------------------------------------------
@@ -186,7 +184,11 @@ class FishEnv:
             if cfg.randomize_split > 0:  # the beat's turn split differently between its halves (t_a 0 and 1)
                 split = cfg.randomize_split * (2 * torch.rand(n, 1, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
                 self.A[ids] = self.A[ids] + torch.stack([split, -split], dim=-1)
-        i, vec = self._start_obs(x, y, yaw, self.k[ids], self.i_prev[ids], rows)
+        args = (x, y, yaw, self.k[ids], self.i_prev[ids], rows)
+        if self.cfg.compile:
+            for a in args:
+                torch._dynamo.decorators.mark_unbacked(a, 0)  # no 0/1 specialisation: one graph for any number, 1 included
+        i, vec = self._start_obs(*args)
         self.i_prev[ids] = i
         self.obs_raw[ids] = vec
         return self.observations()

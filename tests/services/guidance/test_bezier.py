@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from koi.services.guidance.bezier import evaluate, evaluate_floats
+from koi.services.guidance.bezier import LocalCurve, evaluate, evaluate_floats, evaluate_local, evaluate_xy
+from koi.services.guidance.path import taylor_coefficients
 
 
 def power_form(P, w):
@@ -49,3 +50,28 @@ def test_floats_torch_and_numpy_batches_give_the_same_numbers():
     line = np.array([[0.0, 0.0], [1.0, 2.0]])
     B, dB, ddB = evaluate(line, np.linspace(0, 1, 5), 2)
     assert B.shape == dB.shape == ddB.shape == (5, 2) and np.all(ddB == 0) and np.allclose(dB, [1.0, 2.0])
+
+
+@pytest.mark.parametrize("n", [1, 2, 6, 10])
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_taylor_form_gives_the_bernstein_numbers(n, backend):
+    """The batch's curve about a parameter of its own (Taylor coefficients, Horner's rule) gives
+    B, B' and B'' of the Bernstein sum to 1e-9 in float64: near its own parameter, as the
+    projection uses it, and across the whole curve (a degree-n curve stored at a higher degree
+    too, as a table of mixed degrees stores it)."""
+    rng = np.random.default_rng(10 + n)
+    P = rng.uniform(0, 3, (n + 1, 2))
+    m = 256
+    w0 = rng.uniform(0, 1, m)
+    for degree in (n, n + 3):
+        c = taylor_coefficients(P, w0, degree).transpose(1, 2, 0)  # [degree+1, 2, m], as the table holds it
+        for spread in (0.01, 1.0):
+            w = np.clip(w0 + rng.uniform(-spread, spread, m), 0.0, 1.0)
+            ref = evaluate(np.broadcast_to(P, (m, n + 1, 2)), w, 2)
+            if backend == "torch":
+                got = evaluate_local(LocalCurve(torch.from_numpy(c), torch.from_numpy(w0)), torch.from_numpy(w), 2)
+                got = [(bx.numpy(), by.numpy()) for bx, by in got]
+            else:
+                got = evaluate_xy(LocalCurve(c, w0), w, 2, np)
+            for (bx, by), r in zip(got, ref):
+                np.testing.assert_allclose(np.stack([bx, by], axis=-1), r, rtol=1e-9, atol=1e-9)

@@ -207,3 +207,34 @@ def test_one_fish_as_plain_floats_gives_the_batchs_numbers(degree):
                         batch.proj.px[f], batch.proj.py[f], batch.proj.w[f]]
                 np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
                 assert s.proj.i == batch.proj.i[f] and s.done == batch.done[f] and s.proj.at_end == batch.proj.at_end[f]
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_search_windows_read_the_clamped_samples(backend):
+    """A batch's search window, a view of the padded sample rows, holds exactly the samples
+    clip(start + step * j, 0, last) of each fish's own path: before the start, inside, past the last
+    valid sample of a short path (padding to the longest) and past the table's end; and a window
+    wider than the padding is refused, not read from a neighbouring row."""
+    rng = np.random.default_rng(30)
+    curves = [random_curve(rng, d) for d in (6, 8, 10)]
+    table = path.build(curves)
+    n = 400
+    rows = rng.integers(0, len(curves), n)
+    last = table.n_valid[rows] - 1
+    for width, step in ((111, 1), (60, 5), (table.n_samples, 1)):
+        reach = table.pad_after - step * (width - 1)
+        start = rng.integers(-table.pad, table.n_samples + reach, n) if width < table.n_samples else np.zeros(n, int)
+        want_x = table.px[rows[:, None], np.clip(start[:, None] + step * np.arange(width), 0, last[:, None])]
+        want_y = table.py[rows[:, None], np.clip(start[:, None] + step * np.arange(width), 0, last[:, None])]
+        if backend == "torch":
+            import array_api_compat.torch as xt
+            import torch
+
+            got = geometry._samples(table.to(xt), torch.from_numpy(start), width, torch.from_numpy(rows), xt, step)
+            got = [g.numpy() for g in got]
+        else:
+            got = geometry._samples(table, start, width, rows, np, step)
+        np.testing.assert_array_equal(got[0], want_x)
+        np.testing.assert_array_equal(got[1], want_y)
+    with pytest.raises(ValueError, match="padding"):
+        geometry.project(table, np.zeros(2), np.zeros(2), np.zeros(2, dtype=np.int64), None, back=1.0)

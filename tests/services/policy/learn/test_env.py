@@ -218,12 +218,15 @@ def test_koi_train_on_the_physics_fish(tmp_path):
     assert (out / "policy.onnx").exists()
 
 
-def test_compiled_env_gives_the_eager_numbers_through_resets():
+@pytest.mark.parametrize("curve", ["line", "bezier"])
+def test_compiled_env_gives_the_eager_numbers_through_resets(curve):
     """compile=True (the step in one graph, the reset fish's observation in one graph for any
     number of them) gives the eager env's observations, rewards and ends, step by step, while runs
-    end and restart (random actions on the line: many go off the path), and draws the same starts."""
+    end and restart (random actions: many go off the path), and draws the same starts: on the line
+    (closed forms) and on curves (the sample searches and Newton refinements)."""
     n, steps = 48, 30
-    envs = [FishEnv(EnvConfig(n_envs=n, curve="line", dtype="float64", seed=3, compile=c)) for c in (False, True)]
+    envs = [FishEnv(EnvConfig(n_envs=n, curve=curve, n_curves=8, dtype="float64", seed=3, compile=c))
+            for c in (False, True)]
     gen = torch.Generator().manual_seed(1)
     resets = 0
     for _ in range(steps):
