@@ -143,6 +143,9 @@ def evaluate_local(curve: LocalCurve, w, derivatives: int = 0):
     pays a few per degree and a compiler fuses them)."""
     c = curve.c
     n = c.shape[0] - 1
+    if w is curve.w0 and n >= derivatives:  # at w0 itself (u = 0): Horner's rule would return these very numbers
+        return tuple((c[d][0] * k, c[d][1] * k) if k != 1 else (c[d][0], c[d][1])
+                     for d, k in zip(range(derivatives + 1), (1, 1, 2)))
     u = w - curve.w0
     p, d1, d2 = c[n], None, None  # [2, N]; d1, d2: B' and B''/2 so far (None: still zero)
     for j in range(n - 1, -1, -1):

@@ -32,7 +32,7 @@ import numpy as np
 
 from koi.services.arrays import SCALAR, array_namespace, windows
 from koi.services.guidance.bezier import LocalCurve, evaluate_xy
-from koi.services.guidance.path import PathTable
+from koi.services.guidance.path import COARSE, PathTable
 from koi.services.angles import wrap_angle
 
 R_E = 0.643
@@ -44,7 +44,7 @@ WINDOW_AHEAD = 0.8
 """How far ahead of the previous projection the search looks, metres (a step is <= 0.17 m)."""
 LOOKAHEAD_SPAN = 3.0
 """How far ahead of P the search for q looks, metres along the path."""
-LOOKAHEAD_STRIDE = 5
+LOOKAHEAD_STRIDE = COARSE
 """The search for q tests every 5th sample (5 cm); the crossing is then refined on the curve."""
 
 NEWTON_ITERS = 4
@@ -155,6 +155,10 @@ def _samples(table: PathTable, start, width: int, rows, xp, step: int = 1):
     ([N, width], [N, width]) in m: rows of views of the padded samples (`PathTable.px_pad`), which
     repeat the first sample before the path and the end point after it."""
     at = _offsets(table, start, rows, xp)
+    if step == COARSE:  # the decimated rows: every COARSE-th sample from `at` is contiguous there
+        m = table.px_coarse.shape[0] // COARSE
+        at = (at % COARSE) * m + at // COARSE
+        return windows(table.px_coarse, width)[at], windows(table.py_coarse, width)[at]
     return windows(table.px_pad, width, step)[at], windows(table.py_pad, width, step)[at]
 
 

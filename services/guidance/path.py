@@ -26,6 +26,9 @@ ds^2 / (8 R), 0.025 mm at R = 0.5 m; projection then refines on the exact curve.
 PAD_BEHIND = 0.5
 """How far before a path's start its padded sample rows repeat the first sample, metres (the
 projection's window looks at most this far behind)."""
+COARSE = 5
+"""The stride of the look-ahead's coarse search, samples: the padded rows are also kept decimated
+by it (`PathTable.px_coarse`), so that search reads contiguous memory too."""
 PAD_AHEAD = 3.2
 """How far past a path's last valid sample its padded rows repeat the end point, metres (the
 window and the look-ahead search reach at most this far ahead)."""
@@ -41,7 +44,10 @@ class PathTable:
     (m per unit of w^j; exact, zero past the path's own degree). px_pad, py_pad: [N * (pad + S +
     pad_after)] the sample rows end to end, each preceded by `pad` copies of its first sample and
     followed by `pad_after` more copies of its end point: the samples clip(s, 0, last) for any s in
-    [-pad, S - 1 + pad_after] read as one run of memory, so a search window is a view, not a gather."""
+    [-pad, S - 1 + pad_after] read as one run of memory, so a search window is a view, not a gather.
+    px_coarse, py_coarse: px_pad and py_pad decimated by COARSE, phase by phase (padded to a multiple
+    of COARSE with the last value): px_pad[t + COARSE k] = px_coarse[(t % COARSE) * M + t // COARSE + k]
+    with M = len(px_coarse) // COARSE, so every COARSE-th sample from any t is one run of memory."""
 
     P: object
     px: object
@@ -52,6 +58,8 @@ class PathTable:
     taylor: object
     px_pad: object
     py_pad: object
+    px_coarse: object
+    py_coarse: object
     pad: int
     pad_after: int
     ds: float = DS
@@ -88,6 +96,8 @@ class PathTable:
             taylor=xp.asarray(self.taylor, dtype=real, **kw),
             px_pad=xp.asarray(self.px_pad, dtype=real, **kw),
             py_pad=xp.asarray(self.py_pad, dtype=real, **kw),
+            px_coarse=xp.asarray(self.px_coarse, dtype=real, **kw),
+            py_coarse=xp.asarray(self.py_coarse, dtype=real, **kw),
         )
 
 
@@ -168,4 +178,13 @@ def build(control_points: list, ds: float = DS, n_samples: int | None = None) ->
     pad, pad_after = int(math.ceil(PAD_BEHIND / ds)), int(math.ceil(PAD_AHEAD / ds))
     px_pad, py_pad = (np.concatenate([np.repeat(a[:, :1], pad, axis=1), a, np.repeat(a[:, -1:], pad_after, axis=1)],
                                      axis=1).reshape(-1) for a in (px, py))
-    return PathTable(P, px, py, ws, n_valid, length, taylor, px_pad, py_pad, pad, pad_after, ds)
+    px_coarse, py_coarse = (decimate(a, COARSE) for a in (px_pad, py_pad))
+    return PathTable(P, px, py, ws, n_valid, length, taylor, px_pad, py_pad, px_coarse, py_coarse, pad, pad_after, ds)
+
+
+def decimate(a: np.ndarray, stride: int) -> np.ndarray:
+    """The 1-D array a as its `stride` phases one after the other (a[0::stride], a[1::stride], ...),
+    each padded with a's last value to ceil(len(a) / stride) values."""
+    m = -(-len(a) // stride)
+    a = np.concatenate([a, np.repeat(a[-1:], m * stride - len(a))])
+    return a.reshape(m, stride).T.reshape(-1)

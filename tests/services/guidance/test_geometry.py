@@ -221,7 +221,7 @@ def test_search_windows_read_the_clamped_samples(backend):
     n = 400
     rows = rng.integers(0, len(curves), n)
     last = table.n_valid[rows] - 1
-    for width, step in ((111, 1), (60, 5), (table.n_samples, 1)):
+    for width, step in ((111, 1), (60, 5), (40, 3), (table.n_samples, 1)):  # 5: the decimated rows
         reach = table.pad_after - step * (width - 1)
         start = rng.integers(-table.pad, table.n_samples + reach, n) if width < table.n_samples else np.zeros(n, int)
         want_x = table.px[rows[:, None], np.clip(start[:, None] + step * np.arange(width), 0, last[:, None])]
