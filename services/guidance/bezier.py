@@ -9,8 +9,6 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from itertools import accumulate, repeat
-from operator import mul
 
 import numpy as np
 from array_api_compat import device
@@ -84,49 +82,6 @@ def evaluate(P, w, derivatives: int = 0):
     return tuple(out)
 
 
-class FloatCurve:
-    """One curve's control points as plain floats, with what `evaluate_floats` needs made once: the
-    control points of B, B' and B'' (eq. 3's derivatives), each multiplied by its binomial
-    coefficient, as complex numbers x + iy. Px, Py: the control points' coordinates (n+1 floats
-    each)."""
-
-    __slots__ = ("Px", "Py", "n", "levels")
-
-    def __init__(self, Px, Py):
-        self.Px, self.Py = [float(v) for v in Px], [float(v) for v in Py]
-        n = self.n = len(self.Px) - 1
-        levels, cx, cy = [], self.Px, self.Py
-        for d in range(3):  # B, B', B'': degree n - d, with the factor n (n-1) ... of the derivative
-            m = n - d
-            if m < 0:
-                break
-            c = _binomials(m)  # x + iy: one complex sum does both coordinates (a real times a complex is exact per part)
-            levels.append([complex(c[i] * cx[i], c[i] * cy[i]) for i in range(m + 1)])
-            cx = [m * (cx[i + 1] - cx[i]) for i in range(m)]
-            cy = [m * (cy[i + 1] - cy[i]) for i in range(m)]
-        self.levels = levels
-
-
-def evaluate_floats(Px, Py, w: float, derivatives: int = 0):
-    """`evaluate` for one curve and one w on plain floats, as (x, y) pairs: the same basis,
-    derivative control points and sums (for one fish a float costs a fraction of a size-1 array's
-    numpy call; the tests hold both to 1e-12). Px, Py: the control points' coordinates (n+1 floats
-    each), or Px a `FloatCurve` (made once per curve) and Py None."""
-    curve = Px if isinstance(Px, FloatCurve) else FloatCurve(Px, Py)
-    n, levels = curve.n, curve.levels
-    a = list(accumulate(repeat(w, n), mul, initial=1.0))  # w^0 .. w^n
-    b = list(accumulate(repeat(1.0 - w, n), mul, initial=1.0))  # (1-w)^0 .. (1-w)^n
-    out = []
-    for d in range(derivatives + 1):
-        if d >= len(levels):
-            out.append((0.0, 0.0))
-            continue
-        m = n - d
-        z = sum(map(mul, map(mul, a[:m + 1], b[m::-1]), levels[d]))  # sum_i b_{i,m}(w) / C(m, i) * C(m, i) Q_i
-        out.append((z.real, z.imag))
-    return tuple(out)
-
-
 @dataclass(frozen=True)
 class LocalCurve:
     """A batch of N curves, each written about a parameter of its own: B(w0 + u) = sum_j c[j] u^j.
@@ -162,16 +117,49 @@ def evaluate_local(curve: LocalCurve, w, derivatives: int = 0):
     return tuple((B[0], B[1]) for B in out)
 
 
+class LocalFloats:
+    """One curve about one parameter on plain Python numbers, for one fish: B(w0 + u) = sum_j c[j] u^j
+    with c a list of complex numbers x + iy (the table's Taylor coefficients of one sample)."""
+
+    __slots__ = ("c", "w0")
+
+    def __init__(self, c: list, w0: float):
+        self.c, self.w0 = c, w0
+
+
+def evaluate_local_floats(curve: LocalFloats, w: float, derivatives: int = 0):
+    """`evaluate_local` for one fish on floats: the same Horner recurrence on complex numbers (a
+    complex times a real u is exact per part, so each coordinate gets the batch's real arithmetic).
+    Returns (x, y) pairs of floats."""
+    c = curve.c
+    n = len(c) - 1
+    if w is curve.w0 and n >= derivatives:  # at w0 itself: Horner's rule would return these very numbers
+        out = [c[0], c[1], 2 * c[2]][:derivatives + 1]
+        return tuple((z.real, z.imag) for z in out)
+    u = w - curve.w0
+    p, d1, d2 = c[n], None, None
+    for j in range(n - 1, -1, -1):
+        if derivatives >= 2 and d1 is not None:
+            d2 = d1 if d2 is None else d2 * u + d1
+        if derivatives >= 1:
+            d1 = p if d1 is None else d1 * u + p
+        p = p * u + c[j]
+    out = [p]
+    if derivatives >= 1:
+        out.append(d1 if d1 is not None else 0j)
+    if derivatives >= 2:
+        out.append(2.0 * d2 if d2 is not None else 0j)
+    return tuple((z.real, z.imag) for z in out)
+
+
 def evaluate_xy(P, w, derivatives: int, xp):
     """`evaluate` as (x, y) pairs, for code written once for arrays and floats: P an array
     [..., n+1, 2] of namespace xp or a `LocalCurve`, or with xp = `koi.services.arrays.SCALAR` a
-    pair (Px, Py) of coordinate lists (or a `FloatCurve`) and w a float."""
+    `LocalFloats` and w a float."""
     if isinstance(P, LocalCurve):
         return evaluate_local(P, w, derivatives)
     if xp is SCALAR:
-        if isinstance(P, FloatCurve):
-            return evaluate_floats(P, None, w, derivatives)
-        return evaluate_floats(P[0], P[1], w, derivatives)
+        return evaluate_local_floats(P, w, derivatives)
     return tuple((B[..., 0], B[..., 1]) for B in evaluate(P, w, derivatives))
 
 

@@ -18,7 +18,7 @@ from functools import cached_property
 
 import numpy as np
 
-from koi.services.guidance.bezier import FloatCurve, elevate, evaluate
+from koi.services.guidance.bezier import elevate, evaluate
 
 DS = 0.01
 """Spacing of the path samples along the arc, metres. The sample polygon sags by at most
@@ -69,8 +69,10 @@ class PathTable:
         """Path 0 in plain Python numbers (made once per table), for one fish on floats."""
         n = int(self.n_valid[0])
         px, py, w = (np.asarray(a[0][:n], dtype=np.float64) for a in (self.px, self.py, self.w))
-        return PathRow(FloatCurve(np.asarray(self.P[0, :, 0]).tolist(), np.asarray(self.P[0, :, 1]).tolist()), px, py,
-                       px.tolist(), py.tolist(), w.tolist(), n - 1, float(self.length[0]))
+        t = np.asarray(self.taylor[:, :, :n], dtype=np.float64)  # path 0's samples come first
+        taylor = (t[:, 0] + 1j * t[:, 1]).T.tolist()
+        return PathRow(np.asarray(self.P[0, :, 0]).tolist(), np.asarray(self.P[0, :, 1]).tolist(), px, py,
+                       px.tolist(), py.tolist(), w.tolist(), taylor, n - 1, float(self.length[0]))
 
     @property
     def n_paths(self) -> int:
@@ -103,17 +105,20 @@ class PathTable:
 
 @dataclass(frozen=True)
 class PathRow:
-    """One path of a PathTable for one fish's observation on plain floats: P the control points as a
-    `bezier.FloatCurve`, the valid samples as numpy arrays (px, py: window searches) and as
-    lists (px_list, py_list, w_list: single samples), `last` the index of the last valid sample,
+    """One path of a PathTable for one fish's observation on plain floats: Px, Py the control points'
+    coordinates (lists), the valid samples as numpy arrays (px, py: window searches) and as lists
+    (px_list, py_list, w_list: single samples), taylor the Taylor coefficients of each valid sample as
+    complex numbers x + iy (`bezier.LocalFloats`), `last` the index of the last valid sample,
     `length` the arc length (m)."""
 
-    P: FloatCurve
+    Px: list
+    Py: list
     px: np.ndarray
     py: np.ndarray
     px_list: list
     py_list: list
     w_list: list
+    taylor: list
     last: int
     length: float
 

@@ -1,5 +1,6 @@
-"""The one Bezier evaluation (eq. 3) on numpy batches, torch and plain floats: the definition's
-power form, its derivatives, and the same numbers whichever namespace runs it."""
+"""The Bezier evaluation (eq. 3) on numpy batches and torch, and the Taylor form the projection
+evaluates near a sample (batches and one fish on floats): the definition's power form, its
+derivatives, and the same numbers whichever form and namespace runs it."""
 
 import math
 
@@ -7,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from koi.services.guidance.bezier import LocalCurve, evaluate, evaluate_floats, evaluate_local, evaluate_xy
+from koi.services.arrays import SCALAR
+from koi.services.guidance.bezier import LocalCurve, LocalFloats, evaluate, evaluate_local, evaluate_xy
 from koi.services.guidance.path import taylor_coefficients
 
 
@@ -41,8 +43,10 @@ def test_floats_torch_and_numpy_batches_give_the_same_numbers():
     got_t = evaluate(torch.from_numpy(P), torch.from_numpy(w), 2)
     for r, t in zip(ref, got_t):
         np.testing.assert_allclose(t.numpy(), r, rtol=0, atol=1e-12)
-    for f in range(4):  # one fish on plain floats, as guidance's one-fish path runs it
-        out = evaluate_floats(P[f, :, 0].tolist(), P[f, :, 1].tolist(), float(w[f]), 2)
+    for f in range(4):  # one fish on plain floats, as guidance's one-fish path runs it (about a nearby w0)
+        w0 = float(w[f]) - 0.004
+        c = taylor_coefficients(P[f], np.array([w0]), 8)[0]
+        out = evaluate_xy(LocalFloats([complex(cx, cy) for cx, cy in c], w0), float(w[f]), 2, SCALAR)
         for (bx, by), r in zip(out, ref):
             assert isinstance(bx, float)
             np.testing.assert_allclose([bx, by], r[f], rtol=0, atol=1e-12)
@@ -58,7 +62,7 @@ def test_taylor_form_gives_the_bernstein_numbers(n, backend):
     """The batch's curve about a parameter of its own (Taylor coefficients, Horner's rule) gives
     B, B' and B'' of the Bernstein sum to 1e-9 in float64: near its own parameter, as the
     projection uses it, and across the whole curve (a degree-n curve stored at a higher degree
-    too, as a table of mixed degrees stores it)."""
+    too, as a table of mixed degrees stores it); one fish on plain floats gives the batch's numbers."""
     rng = np.random.default_rng(10 + n)
     P = rng.uniform(0, 3, (n + 1, 2))
     m = 256
@@ -75,3 +79,7 @@ def test_taylor_form_gives_the_bernstein_numbers(n, backend):
                 got = evaluate_xy(LocalCurve(c, w0), w, 2, np)
             for (bx, by), r in zip(got, ref):
                 np.testing.assert_allclose(np.stack([bx, by], axis=-1), r, rtol=1e-9, atol=1e-9)
+            for f in range(0, m, 37):  # one fish on floats: the batch's numbers, coordinate by coordinate
+                one = LocalFloats([complex(cx, cy) for cx, cy in c[:, :, f]], float(w0[f]))
+                for (fx, fy), (bx, by) in zip(evaluate_xy(one, float(w[f]), 2, SCALAR), got):
+                    assert abs(fx - bx[f]) <= 1e-12 * (1 + abs(bx[f])) and abs(fy - by[f]) <= 1e-12 * (1 + abs(by[f]))
