@@ -9,7 +9,7 @@ fish's arrays. Plain Python numbers get `SCALAR`; anything else (torch tensors, 
 array_api_compat's namespace.
 
 `SCALAR` is the same few functions on plain Python floats, for code written with operators and
-these functions only (guidance's observation of one fish, with `bezier.evaluate_local_floats`; the
+these functions only (guidance's observation of one fish, with `bezier.evaluate_local`; the
 surrogate step and its effects): for one fish a float costs a fraction of a size-1 array's numpy call,
 and the equations stay written once. numpy's main namespace took a guidance observation from
 0.9 ms to 0.2 ms; plain floats throughout (`task.observe` and the sim's `effects.advance` given

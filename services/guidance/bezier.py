@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from array_api_compat import device
@@ -82,27 +81,35 @@ def evaluate(P, w, derivatives: int = 0):
     return tuple(out)
 
 
-@dataclass(frozen=True)
 class LocalCurve:
-    """A batch of N curves, each written about a parameter of its own: B(w0 + u) = sum_j c[j] u^j.
-    c: [n+1, 2, N] Taylor coefficients (m per unit of w^j; coefficient-major, as
-    `path.PathTable.taylor`: a batch's arithmetic runs along N), w0: [N]."""
+    """Curves, each written about a parameter of its own: B(w0 + u) = sum_j c[j] u^j, c the Taylor
+    coefficients (m per unit of w^j; `path.PathTable.taylor`). A batch of N: c [n+1, 2, N]
+    (coefficient-major: the batch's arithmetic runs along N), w0 [N]; one fish on plain floats: c a
+    list of n+1 complex numbers x + iy, w0 a float."""
 
-    c: object
-    w0: object
+    __slots__ = ("c", "w0")
+
+    def __init__(self, c, w0):
+        self.c, self.w0 = c, w0
+
+
+def _xy(B):
+    """A point or vector of `evaluate_local` as its (x, y) pair: the rows of [2, N], or the parts of x + iy."""
+    return (B.real, B.imag) if type(B) is complex else (B[0], B[1])
 
 
 def evaluate_local(curve: LocalCurve, w, derivatives: int = 0):
-    """`evaluate` on a LocalCurve, as (x, y) pairs: B, B', B'' at w [N] by Horner's rule in
-    u = w - w0 (the same polynomial as the Bernstein sum; elementwise operations only, so a batch
-    pays a few per degree and a compiler fuses them)."""
+    """`evaluate` on a LocalCurve, as (x, y) pairs: B, B', B'' at w ([N], or a float for one fish)
+    by Horner's rule in u = w - w0: the same polynomial as the Bernstein sum, in elementwise
+    operations only (a batch pays a few per degree and a compiler fuses them); on complex numbers
+    for one fish, where a complex times a real u is exact per part, so each coordinate gets the
+    batch's real arithmetic."""
     c = curve.c
-    n = c.shape[0] - 1
+    n = len(c) - 1
     if w is curve.w0 and n >= derivatives:  # at w0 itself (u = 0): Horner's rule would return these very numbers
-        return tuple((c[d][0] * k, c[d][1] * k) if k != 1 else (c[d][0], c[d][1])
-                     for d, k in zip(range(derivatives + 1), (1, 1, 2)))
+        return tuple(_xy(c[d] * 2 if d == 2 else c[d]) for d in range(derivatives + 1))
     u = w - curve.w0
-    p, d1, d2 = c[n], None, None  # [2, N]; d1, d2: B' and B''/2 so far (None: still zero)
+    p, d1, d2 = c[n], None, None  # d1, d2: B' and B''/2 so far (None: still zero)
     for j in range(n - 1, -1, -1):
         if derivatives >= 2 and d1 is not None:
             d2 = d1 if d2 is None else d2 * u + d1
@@ -114,52 +121,17 @@ def evaluate_local(curve: LocalCurve, w, derivatives: int = 0):
         out.append(d1 if d1 is not None else 0.0 * p)
     if derivatives >= 2:
         out.append(2.0 * d2 if d2 is not None else 0.0 * p)
-    return tuple((B[0], B[1]) for B in out)
-
-
-class LocalFloats:
-    """One curve about one parameter on plain Python numbers, for one fish: B(w0 + u) = sum_j c[j] u^j
-    with c a list of complex numbers x + iy (the table's Taylor coefficients of one sample)."""
-
-    __slots__ = ("c", "w0")
-
-    def __init__(self, c: list, w0: float):
-        self.c, self.w0 = c, w0
-
-
-def evaluate_local_floats(curve: LocalFloats, w: float, derivatives: int = 0):
-    """`evaluate_local` for one fish on floats: the same Horner recurrence on complex numbers (a
-    complex times a real u is exact per part, so each coordinate gets the batch's real arithmetic).
-    Returns (x, y) pairs of floats."""
-    c = curve.c
-    n = len(c) - 1
-    if w is curve.w0 and n >= derivatives:  # at w0 itself: Horner's rule would return these very numbers
-        out = [c[0], c[1], 2 * c[2]][:derivatives + 1]
-        return tuple((z.real, z.imag) for z in out)
-    u = w - curve.w0
-    p, d1, d2 = c[n], None, None
-    for j in range(n - 1, -1, -1):
-        if derivatives >= 2 and d1 is not None:
-            d2 = d1 if d2 is None else d2 * u + d1
-        if derivatives >= 1:
-            d1 = p if d1 is None else d1 * u + p
-        p = p * u + c[j]
-    out = [p]
-    if derivatives >= 1:
-        out.append(d1 if d1 is not None else 0j)
-    if derivatives >= 2:
-        out.append(2.0 * d2 if d2 is not None else 0j)
-    return tuple((z.real, z.imag) for z in out)
+    return tuple(_xy(B) for B in out)
 
 
 def evaluate_xy(P, w, derivatives: int, xp):
     """`evaluate` as (x, y) pairs, for code written once for arrays and floats: P an array
-    [..., n+1, 2] of namespace xp or a `LocalCurve`, or with xp = `koi.services.arrays.SCALAR` a
-    `LocalFloats` and w a float."""
+    [..., n+1, 2] of namespace xp, or a `LocalCurve` (a batch's, or with xp =
+    `koi.services.arrays.SCALAR` one fish's on floats, w then a float)."""
     if isinstance(P, LocalCurve):
         return evaluate_local(P, w, derivatives)
     if xp is SCALAR:
-        return evaluate_local_floats(P, w, derivatives)
+        raise TypeError("one fish on floats evaluates a LocalCurve")
     return tuple((B[..., 0], B[..., 1]) for B in evaluate(P, w, derivatives))
 
 

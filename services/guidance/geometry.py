@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from koi.services.arrays import SCALAR, array_namespace, windows
-from koi.services.guidance.bezier import LocalCurve, LocalFloats, evaluate_xy
+from koi.services.guidance.bezier import LocalCurve, evaluate_xy
 from koi.services.guidance.path import COARSE, PathTable
 from koi.services.angles import wrap_angle
 
@@ -181,7 +181,7 @@ def _refine_one(row, x: float, y: float, lo: int, hi: int) -> Projection:
     dist2 = (row.px[lo:hi + 1] - x) ** 2 + (row.py[lo:hi + 1] - y) ** 2
     i = lo + int(dist2.argmin())
     wl = row.w_list
-    w, px, py, tx, ty = _foot(LocalFloats(row.taylor[i], wl[i]), x, y, wl[i], wl[max(i - 1, 0)],
+    w, px, py, tx, ty = _foot(LocalCurve(row.taylor[i], wl[i]), x, y, wl[i], wl[max(i - 1, 0)],
                               wl[min(i + 1, row.last)], SCALAR)
     return Projection(px, py, w, tx, ty, i, w >= 1.0)
 
@@ -200,13 +200,13 @@ def _local(table: PathTable, i, w0, rows, xp) -> LocalCurve:
 def _per_fish(fn, table: PathTable, rows, at, arrays, xp, *constants):
     """fn(curve, *arrays, *constants, xp) on the batch (arrays [N]; the curve each fish's
     `LocalCurve` about its sample at = (i, w0)), or for one fish in numpy on plain floats (xp =
-    SCALAR, the curve a `LocalFloats`): the same lines either way, the float path several times
+    SCALAR, the curve a `LocalCurve` on floats): the same lines either way, the float path several times
     faster at size 1. Returns fn's outputs as arrays [N]."""
     if xp is np and arrays[0].shape[0] == 1:
         dtype = arrays[0].dtype
         c = _local(table, *at, rows, xp).c[:, :, 0]
         try:
-            curve = LocalFloats((c[:, 0] + 1j * c[:, 1]).tolist(), float(at[1][0]))
+            curve = LocalCurve((c[:, 0] + 1j * c[:, 1]).tolist(), float(at[1][0]))
             out = fn(curve, *(float(a[0]) for a in arrays), *constants, SCALAR)
             return tuple(np.asarray([o], dtype=dtype) for o in out)
         except (ArithmeticError, ValueError):
@@ -315,7 +315,7 @@ def _lookahead_one(row, x: float, y: float, proj: Projection, radius: float, n: 
             wl = row.w_list
             hi = wl[ij]
             lo = min(max(wl[max(ij - LOOKAHEAD_STRIDE, 0)], proj.w), hi)
-            return _crossing(LocalFloats(row.taylor[ij], hi), x, y, lo, hi, radius, SCALAR)
+            return _crossing(LocalCurve(row.taylor[ij], hi), x, y, lo, hi, radius, SCALAR)
         if ij == last:
             break
     end = min(proj.i + n * LOOKAHEAD_STRIDE, last)  # no sample outside: the search's last sample

@@ -108,7 +108,7 @@ class PathRow:
     """One path of a PathTable for one fish's observation on plain floats: Px, Py the control points'
     coordinates (lists), the valid samples as numpy arrays (px, py: window searches) and as lists
     (px_list, py_list, w_list: single samples), taylor the Taylor coefficients of each valid sample as
-    complex numbers x + iy (`bezier.LocalFloats`), `last` the index of the last valid sample,
+    complex numbers x + iy (a `bezier.LocalCurve` on floats), `last` the index of the last valid sample,
     `length` the arc length (m)."""
 
     Px: list

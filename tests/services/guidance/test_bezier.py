@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from koi.services.arrays import SCALAR
-from koi.services.guidance.bezier import LocalCurve, LocalFloats, evaluate, evaluate_local, evaluate_xy
+from koi.services.guidance.bezier import LocalCurve, evaluate, evaluate_local, evaluate_xy
 from koi.services.guidance.path import taylor_coefficients
 
 
@@ -46,7 +46,7 @@ def test_floats_torch_and_numpy_batches_give_the_same_numbers():
     for f in range(4):  # one fish on plain floats, as guidance's one-fish path runs it (about a nearby w0)
         w0 = float(w[f]) - 0.004
         c = taylor_coefficients(P[f], np.array([w0]), 8)[0]
-        out = evaluate_xy(LocalFloats([complex(cx, cy) for cx, cy in c], w0), float(w[f]), 2, SCALAR)
+        out = evaluate_xy(LocalCurve([complex(cx, cy) for cx, cy in c], w0), float(w[f]), 2, SCALAR)
         for (bx, by), r in zip(out, ref):
             assert isinstance(bx, float)
             np.testing.assert_allclose([bx, by], r[f], rtol=0, atol=1e-12)
@@ -80,6 +80,6 @@ def test_taylor_form_gives_the_bernstein_numbers(n, backend):
             for (bx, by), r in zip(got, ref):
                 np.testing.assert_allclose(np.stack([bx, by], axis=-1), r, rtol=1e-9, atol=1e-9)
             for f in range(0, m, 37):  # one fish on floats: the batch's numbers, coordinate by coordinate
-                one = LocalFloats([complex(cx, cy) for cx, cy in c[:, :, f]], float(w0[f]))
+                one = LocalCurve([complex(cx, cy) for cx, cy in c[:, :, f]], float(w0[f]))
                 for (fx, fy), (bx, by) in zip(evaluate_xy(one, float(w[f]), 2, SCALAR), got):
                     assert abs(fx - bx[f]) <= 1e-12 * (1 + abs(bx[f])) and abs(fy - by[f]) <= 1e-12 * (1 + abs(by[f]))
