@@ -199,7 +199,10 @@ def test_step_clock_guidance_numbers_steps_itself(bus):
     # the reset: obs k arrives k h after it, late by no more than a delivery on a busy machine
     late = [t - t_reset - o.k * 0.5 for t, o in obs]
     assert len(late) >= 3 and 0.0 < late[0] <= 0.6 and all(-0.05 < x < 0.25 for x in late[1:]), late
-    assert obs[0][1].d == pytest.approx(0.1, abs=1e-9) and obs[1][1].v > 0.0
+    # obs 0 is the first pose stamped at or after guidance heard the reset: the sim's reset pose
+    # (d = 0.1 exactly) or, when the sim stamped that one before guidance heard the reset, the next
+    # 25 Hz frame, 40 ms on (the fish has moved well under 10 um sideways)
+    assert obs[0][1].d == pytest.approx(0.1, abs=1e-5) and obs[1][1].v > 0.0
 
 
 def test_realtime_loop_equals_lockstep(tmp_path, koi):
