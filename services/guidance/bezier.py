@@ -12,7 +12,7 @@ import math
 import numpy as np
 from array_api_compat import device
 
-from koi.services.arrays import SCALAR, array_namespace
+from koi.services.arrays import array_namespace
 
 
 SMALL = 4096
@@ -122,17 +122,6 @@ def evaluate_local(curve: LocalCurve, w, derivatives: int = 0):
     if derivatives >= 2:
         out.append(2.0 * d2 if d2 is not None else 0.0 * p)
     return tuple(_xy(B) for B in out)
-
-
-def evaluate_xy(P, w, derivatives: int, xp):
-    """`evaluate` as (x, y) pairs, for code written once for arrays and floats: P an array
-    [..., n+1, 2] of namespace xp, or a `LocalCurve` (a batch's, or with xp =
-    `koi.services.arrays.SCALAR` one fish's on floats, w then a float)."""
-    if isinstance(P, LocalCurve):
-        return evaluate_local(P, w, derivatives)
-    if xp is SCALAR:
-        raise TypeError("one fish on floats evaluates a LocalCurve")
-    return tuple((B[..., 0], B[..., 1]) for B in evaluate(P, w, derivatives))
 
 
 def elevate(P: np.ndarray, degree: int) -> np.ndarray:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from koi.services.arrays import SCALAR, array_namespace, windows
-from koi.services.guidance.bezier import LocalCurve, evaluate_xy
+from koi.services.guidance.bezier import LocalCurve, evaluate_local
 from koi.services.guidance.path import COARSE, PathTable
 from koi.services.angles import wrap_angle
 
@@ -215,17 +215,17 @@ def _per_fish(fn, table: PathTable, rows, at, arrays, xp, *constants):
 
 
 def _foot(P, x, y, w, lo, hi, xp):
-    """P on the curve: Newton's method on (B(w) - p) . B'(w) = 0 from w, kept inside [lo, hi].
+    """P (a `LocalCurve`) on the curve: Newton's method on (B(w) - p) . B'(w) = 0 from w, kept inside [lo, hi].
     Returns (w, px, py, tx, ty): the parameter, the point and the unit tangent there."""
     for _ in range(NEWTON_ITERS):
-        (bx, by), (dx, dy), (ddx, ddy) = evaluate_xy(P, w, 2, xp)
+        (bx, by), (dx, dy), (ddx, ddy) = evaluate_local(P, w, 2)
         rx, ry = bx - x, by - y
         f = rx * dx + ry * dy
         fp = (dx * dx + dy * dy) + (rx * ddx + ry * ddy)
         ok = fp > 1e-12
         w = xp.where(ok, w - f / xp.where(ok, fp, xp.ones_like(fp)), w)
         w = xp.minimum(xp.maximum(w, lo), hi)
-    (bx, by), (dx, dy) = evaluate_xy(P, w, 1, xp)
+    (bx, by), (dx, dy) = evaluate_local(P, w, 1)
     speed = xp.sqrt(dx * dx + dy * dy)
     speed = xp.where(speed > 1e-12, speed, xp.ones_like(speed))
     return w, bx, by, dx / speed, dy / speed
@@ -275,11 +275,11 @@ def lookahead(table: PathTable, x, y, proj: Projection, rows=None, radius: float
 
 
 def _crossing(P, x, y, lo, hi, radius, xp):
-    """Where the curve leaves the circle of `radius` round p inside the bracket [lo, hi]: a
+    """Where the curve (a `LocalCurve`) leaves the circle of `radius` round p inside the bracket [lo, hi]: a
     safeguarded Newton on g(w) = |B(w) - p|^2 - radius^2 from the secant's guess; lo itself when
     the bracket starts outside the circle. Returns the point (qx, qy)."""
-    (lx, ly), = evaluate_xy(P, lo, 0, xp)
-    (hx, hy), = evaluate_xy(P, hi, 0, xp)
+    (lx, ly), = evaluate_local(P, lo, 0)
+    (hx, hy), = evaluate_local(P, hi, 0)
     g_lo = xp.sqrt((lx - x) ** 2 + (ly - y) ** 2) - radius
     g_hi = xp.sqrt((hx - x) ** 2 + (hy - y) ** 2) - radius
     span_g = g_hi - g_lo
@@ -287,7 +287,7 @@ def _crossing(P, x, y, lo, hi, radius, xp):
     frac = xp.where(ok, -g_lo / xp.where(ok, span_g, xp.ones_like(span_g)), xp.ones_like(span_g))
     w = lo + xp.clip(frac, 0.0, 1.0) * (hi - lo)
     for _ in range(ROOT_ITERS):
-        (bx, by), (dx, dy) = evaluate_xy(P, w, 1, xp)
+        (bx, by), (dx, dy) = evaluate_local(P, w, 1)
         rx, ry = bx - x, by - y
         g = (rx * rx + ry * ry) - radius * radius
         dg = 2.0 * (rx * dx + ry * dy)
@@ -295,7 +295,7 @@ def _crossing(P, x, y, lo, hi, radius, xp):
         w = xp.where(ok, w - g / xp.where(ok, dg, xp.ones_like(dg)), w)
         w = xp.minimum(xp.maximum(w, lo), hi)
     w = xp.where(g_lo >= 0, lo, w)
-    (qx, qy), = evaluate_xy(P, w, 0, xp)
+    (qx, qy), = evaluate_local(P, w, 0)
     return qx, qy
 
 

@@ -33,7 +33,7 @@ import array_api_compat.torch as xt
 import numpy as np
 import torch
 
-from koi.services.guidance import geometry, path, task
+from koi.services.guidance import path, task
 from koi.services.guidance.bezier import evaluate
 from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
 from koi.services.guidance.geometry import R_E

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from koi.services.arrays import SCALAR
-from koi.services.guidance.bezier import LocalCurve, evaluate, evaluate_local, evaluate_xy
+from koi.services.guidance.bezier import LocalCurve, evaluate, evaluate_local
 from koi.services.guidance.path import taylor_coefficients
 
 
@@ -46,7 +45,7 @@ def test_floats_torch_and_numpy_batches_give_the_same_numbers():
     for f in range(4):  # one fish on plain floats, as guidance's one-fish path runs it (about a nearby w0)
         w0 = float(w[f]) - 0.004
         c = taylor_coefficients(P[f], np.array([w0]), 8)[0]
-        out = evaluate_xy(LocalCurve([complex(cx, cy) for cx, cy in c], w0), float(w[f]), 2, SCALAR)
+        out = evaluate_local(LocalCurve([complex(cx, cy) for cx, cy in c], w0), float(w[f]), 2)
         for (bx, by), r in zip(out, ref):
             assert isinstance(bx, float)
             np.testing.assert_allclose([bx, by], r[f], rtol=0, atol=1e-12)
@@ -76,10 +75,10 @@ def test_taylor_form_gives_the_bernstein_numbers(n, backend):
                 got = evaluate_local(LocalCurve(torch.from_numpy(c), torch.from_numpy(w0)), torch.from_numpy(w), 2)
                 got = [(bx.numpy(), by.numpy()) for bx, by in got]
             else:
-                got = evaluate_xy(LocalCurve(c, w0), w, 2, np)
+                got = evaluate_local(LocalCurve(c, w0), w, 2)
             for (bx, by), r in zip(got, ref):
                 np.testing.assert_allclose(np.stack([bx, by], axis=-1), r, rtol=1e-9, atol=1e-9)
             for f in range(0, m, 37):  # one fish on floats: the batch's numbers, coordinate by coordinate
                 one = LocalCurve([complex(cx, cy) for cx, cy in c[:, :, f]], float(w0[f]))
-                for (fx, fy), (bx, by) in zip(evaluate_xy(one, float(w[f]), 2, SCALAR), got):
+                for (fx, fy), (bx, by) in zip(evaluate_local(one, float(w[f]), 2), got):
                     assert abs(fx - bx[f]) <= 1e-12 * (1 + abs(bx[f])) and abs(fy - by[f]) <= 1e-12 * (1 + abs(by[f]))
