@@ -7,7 +7,7 @@ heading within 0.3 rad) the physics fish, seen without the camera, is steered by
 - the MPC reference planning with Table 1 (`koi.services.policy.mpc`, horizon 2), and
 - an oracle MPC that plans with the physics fish itself: at every step it copies the fish's whole
   state (body, servos, CPG) into a batch of 7^H physics fish, swims every sequence of H actions,
-  and scores them with the MPC's own cost (`mpc.add_pose_cost`, `add_terminal_cost`). It is no
+  and scores them with the MPC's own cost (`mpc.score_pose`, `add_terminal_cost`). It is no
   deployable policy (a camera sees none of that state); it measures what the surrogate's table
   cannot tell a controller.
 
@@ -28,61 +28,41 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from koi.services.angles import wrap_angle  # noqa: E402
-from koi.services.guidance import geometry  # noqa: E402
-from koi.services.guidance import path as path_mod  # noqa: E402
 from koi.services.loop import run_episodes_physics  # noqa: E402
 from koi.services.policy.learn.evaluate import eval_curves  # noqa: E402
 from koi.services.policy.los import LOSPolicy  # noqa: E402
-from koi.services.policy.mpc import (PLAN_AHEAD, PLAN_BACK, MPCConfig, MPCPolicy, add_pose_cost,  # noqa: E402
-                                     add_terminal_cost)
+from koi.services.policy.mpc import MPCConfig, MPCPolicy, add_terminal_cost, score_pose  # noqa: E402
 from koi.services.sim.fishmodel import FishModel  # noqa: E402
 from koi.services.sim.physics import PhysicsFish  # noqa: E402
 from koi.services.sim.surrogate import SurrogateModel  # noqa: E402
 
 
-class OracleMPC:
-    """The MPC's search and cost with the physics fish as its model (see the module docstring)."""
+class OracleMPC(MPCPolicy):
+    """The MPC's search and cost with the physics fish as its model (see the module docstring);
+    MPCPolicy's path, pose and progress bookkeeping."""
 
-    needs_pose = True
     sees_fish = True
 
-    def __init__(self, fish_model: FishModel, X, cfg: MPCConfig):
-        self.X, self.cfg = np.asarray(X), cfg
+    def __init__(self, fish_model: FishModel, model: SurrogateModel, cfg: MPCConfig):
+        super().__init__(model, cfg)
+        self.X = np.asarray(model.X)
         self.n = 7 ** cfg.horizon
         self.planner = PhysicsFish(self.n, fish_model)
         self.seq = np.array(np.unravel_index(np.arange(self.n), (7,) * cfg.horizon)).T  # [n, H], first action slowest
         self.name = "oracle"
 
-    def reset(self) -> None:
-        self.i_prev = None
-
-    def set_path(self, control_points) -> None:
-        self.table = path_mod.build([np.asarray(control_points, dtype=np.float64)])
-        self.reset()
-
-    def see_pose(self, k, x, y, yaw) -> None:
-        self.xy = (np.array([x]), np.array([y]))
-
     def see_fish(self, fish: PhysicsFish, i: int) -> None:
         self.state = tuple(np.repeat(a[i:i + 1], self.n, axis=0) for a in fish.snapshot())
 
     def act(self, t_a, v, d, alpha, beta) -> int:
-        x, y = self.xy
-        first = self.i_prev is None
-        proj = geometry.locate(self.table, x, y) if first else geometry.project(self.table, x, y, np.array([self.i_prev]))
-        self.i_prev = int(proj.i[0])
+        self.project_pose()
         self.planner.restore(self.state)
         i_last = np.full(self.n, self.i_prev)
         cost, alive = np.zeros(self.n), np.ones(self.n, dtype=bool)
         for j in range(self.cfg.horizon):
             self.planner.step(self.X[self.seq[:, j]])
             px, py, pyaw = self.planner.pose()
-            p = geometry.project(self.table, px, py, i_last, None, PLAN_BACK, PLAN_AHEAD)
-            d = geometry.signed_distance(px, py, p)
-            alpha = wrap_angle(pyaw - geometry.path_angle(p))
-            cost, alive = add_pose_cost(cost, alive, d, j, self.cfg)
-            i_last = p.i
+            cost, alive, d, alpha, i_last = score_pose(self.table, cost, alive, px, py, pyaw, i_last, None, j, self.cfg)
         cost = add_terminal_cost(cost, alive, d, alpha, self.cfg)
         return int(np.argmin(np.min(cost.reshape(7, -1), axis=1)))
 
@@ -97,7 +77,7 @@ def main() -> int:
     table, fm = SurrogateModel.default(), FishModel.default()
     cfg = MPCConfig(horizon=a.horizon)
     makers = {"los": lambda: LOSPolicy(), "mpc (Table 1)": lambda: MPCPolicy(table, cfg),
-              "oracle (physics fish)": lambda: OracleMPC(fm, table.X, cfg)}
+              "oracle (physics fish)": lambda: OracleMPC(fm, table, cfg)}
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}; "
           f"seeds {a.seeds}, {a.curves} curves per degree, {a.repeats} starts, horizon {a.horizon}, no camera")
     res: dict = {k: [] for k in makers}

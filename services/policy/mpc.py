@@ -88,24 +88,25 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
         D, A = (model_D[fid], model_A[fid]) if per_fish else (model_D, model_A)
         x1, y1, yaw1, turn = advance(xs, ys, yaws, m, st, D, A, ramp_base, h, effects)
         yaw1 = wrap_angle(yaw1)
-        proj = geometry.project(table, x1, y1, i_last, rows_e, PLAN_BACK, PLAN_AHEAD)
-        d = geometry.signed_distance(x1, y1, proj)
-        alpha = wrap_angle(yaw1 - geometry.path_angle(proj))
-        cost, alive = add_pose_cost(cost, alive, d, j, cfg)
-        xs, ys, yaws, m_last, turn_last, i_last, kk = x1, y1, yaw1, m, turn, proj.i, kk + 1
+        cost, alive, d, alpha, i1 = score_pose(table, cost, alive, x1, y1, yaw1, i_last, rows_e, j, cfg)
+        xs, ys, yaws, m_last, turn_last, i_last, kk = x1, y1, yaw1, m, turn, i1, kk + 1
     cost = add_terminal_cost(cost, alive, d, alpha, cfg)
     first = xp.min(xp.reshape(cost, (n, N_ACTIONS, width // N_ACTIONS)), axis=2)
     return xp.argmin(first, axis=1), first
 
 
-def add_pose_cost(cost, alive, d, j: int, cfg: MPCConfig):
-    """J's term for predicted pose j (0-based) of each sequence at distance d (m) from the path:
-    |d|, or R_E for this and every remaining step once the sequence has left the path. Returns the
-    new (cost, alive)."""
-    xp = array_namespace(d)
+def score_pose(table: path_mod.PathTable, cost, alive, x, y, yaw, i_last, rows, j: int, cfg: MPCConfig):
+    """Predicted pose j (0-based; x, y, yaw in m, rad) of each sequence against the path: projected
+    in the planning window (PLAN_BACK, PLAN_AHEAD) from sample i_last, and J's term for it: |d|, or
+    R_E for this and every remaining step once the sequence has left the path. Returns the new
+    (cost, alive) and the pose's d (m), alpha (rad) and sample index."""
+    xp = array_namespace(x)
+    proj = geometry.project(table, x, y, i_last, rows, PLAN_BACK, PLAN_AHEAD)
+    d = geometry.signed_distance(x, y, proj)
+    alpha = wrap_angle(yaw - geometry.path_angle(proj))
     off = xp.abs(d) >= R_E
     here = xp.minimum(xp.abs(d), R_E * xp.ones_like(d)) + xp.where(off, R_E * (cfg.horizon - j - 1), 0.0)
-    return cost + xp.where(alive, here, xp.zeros_like(here)), alive & ~off
+    return cost + xp.where(alive, here, xp.zeros_like(here)), alive & ~off, d, alpha, proj.i
 
 
 def add_terminal_cost(cost, alive, d, alpha, cfg: MPCConfig):
@@ -147,15 +148,21 @@ class MPCPolicy:
         """The pose (m, rad) that starts step k; `act` decides on the last one seen."""
         self.pose = (int(k), float(x), float(y), float(yaw))
 
-    def act(self, t_a: int, v: float, d: float, alpha: float, beta: float) -> int:
+    def project_pose(self):
+        """The last pose seen, projected on the path (a run's first decision searches the whole
+        path); sets i_prev and k_prev. Returns the pose as arrays of one: K, X, Y, YAW."""
         if self.table is None or self.pose is None:
             raise RuntimeError("the MPC policy needs the path (set_path) and the pose (see_pose) before act")
         k, x, y, yaw = self.pose
-        mod = self.model
         X, Y, YAW, K = np.array([x]), np.array([y]), np.array([yaw]), np.array([k])
-        first = self.k_prev is None or k <= self.k_prev  # a run's first decision: search the whole path
+        first = self.k_prev is None or k <= self.k_prev
         proj = geometry.locate(self.table, X, Y) if first else geometry.project(self.table, X, Y, np.array([self.i_prev]))
-        self.i_prev = int(proj.i[0])
+        self.i_prev, self.k_prev = int(proj.i[0]), k
+        return K, X, Y, YAW
+
+    def act(self, t_a: int, v: float, d: float, alpha: float, beta: float) -> int:
+        K, X, Y, YAW = self.project_pose()
+        mod = self.model
         m_prev, turn_prev = np.array([self.m_prev]), np.array([self.turn_prev])
         best, _ = plan(self.table, mod.D, mod.A, mod.ramp_base, mod.h, mod.effects, X, Y, YAW, K, m_prev, turn_prev,
                        np.array([self.i_prev]), np.zeros(1, dtype=np.int64), self.cfg)
@@ -163,5 +170,5 @@ class MPCPolicy:
         # what the model says this step turns: the next plan's state (yaw inertia, delay)
         st = StepState(K, m_prev, turn_prev, K * mod.h)
         *_, turn = advance(X, Y, YAW, np.array([m]), st, mod.D, mod.A, mod.ramp_base, mod.h, mod.effects)
-        self.m_prev, self.turn_prev, self.k_prev = m, float(turn[0]), k
+        self.m_prev, self.turn_prev = m, float(turn[0])
         return m
