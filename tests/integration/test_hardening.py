@@ -101,9 +101,13 @@ def test_a_flood_of_bad_policy_updates_costs_one_worker(bus):
     child = bus.start("policy", "koi.services.policy")
     s = bus.client()
     bus.wait_alive(s, {"policy"})
-    before = _threads(child.proc.pid)
     pub = declare_publisher(s, KEYS.policy("fish1"))
     blob = os.urandom(1 << 19)
+    # One bad update first, so that threads started once (the update worker, Zenoh's own for large
+    # messages) are in `before`; the flood must then add none of its own.
+    pub.put(encode(PolicyUpdate("fish1", "warm", "onnx", "00" * 32, blob, time.time(), "warm-up")))
+    assert wait_for(lambda: info_of(s, "policy").counters.get("rejected.policy", 0) == 1)
+    before = _threads(child.proc.pid)
     n = 60
     for i in range(n):
         pub.put(encode(PolicyUpdate("fish1", f"v{i}", "onnx", "00" * 32, blob, time.time(), "flood\nforged line")))
@@ -112,11 +116,11 @@ def test_a_flood_of_bad_policy_updates_costs_one_worker(bus):
     while time.monotonic() < deadline:
         peak = max(peak, _threads(child.proc.pid))
         c = info_of(s, "policy").counters
-        if c.get("rejected.policy", 0) + c.get("superseded.policy", 0) == n:
+        if c.get("rejected.policy", 0) + c.get("superseded.policy", 0) == n + 1:
             break
         time.sleep(0.05)
     c = info_of(s, "policy").counters
-    assert c.get("rejected.policy", 0) + c.get("superseded.policy", 0) == n and c.get("rejected.policy", 0) >= 1
+    assert c.get("rejected.policy", 0) + c.get("superseded.policy", 0) == n + 1 and c.get("rejected.policy", 0) >= 2
     assert peak <= before + 1  # was one thread per update
     pub.put(encode(PolicyUpdate("fish2", "v", "onnx", "00" * 32, b"x", time.time(), "t")))  # name != key
     assert wait_for(lambda: info_of(s, "policy").counters.get("dropped.policy", 0) == 1)
