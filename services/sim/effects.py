@@ -5,8 +5,8 @@ each value holds the effect's parameters (SI units, tank frame, heading counter-
 
 | name | parameters | what it does to one step of h seconds |
 | --- | --- | --- |
-| `current` | `vx`, `vy` (m/s) | a uniform water current drifts the fish |
-| `pump_current` | `peak_speed` (m/s), `direction` (rad), `region` [xmin, xmax, ymin, ymax] (m), `falloff_m`, `shape` ("jet" or "cell") | a jet: flow of `peak_speed` towards `direction` inside `region`, fading over `falloff_m` outside it; a cell: the tank's circulation cell (stream function sin(pi x/Lx) sin(pi y/Ly)) whose strongest flow, `peak_speed`, is in `region` going towards `direction` |
+| `current` | `vx`, `vy` (m/s), `pickup_s` (s, default 0) | a uniform water current drifts the fish; a fish released at rest takes it up over `pickup_s` (below) |
+| `pump_current` | `peak_speed` (m/s), `direction` (rad), `region` [xmin, xmax, ymin, ymax] (m), `falloff_m`, `shape` ("jet" or "cell"), `pickup_s` (s, default 0) | a jet: flow of `peak_speed` towards `direction` inside `region`, fading over `falloff_m` outside it; a cell: the tank's circulation cell (stream function sin(pi x/Lx) sin(pi y/Ly)) whose strongest flow, `peak_speed`, is in `region` going towards `direction` |
 | `actuation_delay` | `lag_s` (s, < h) | a command acts `lag_s` late: the step's first `lag_s` moves under the previous command |
 | `yaw_inertia` | `carry` (0..1) | the step turns (1 - carry) of its own turn plus carry of the previous step's turn |
 | `turn_speed_loss` | `loss_per_rad` (1/rad) | the step's arc shrinks by the factor 1 - loss_per_rad |turn| |
@@ -15,6 +15,13 @@ each value holds the effect's parameters (SI units, tank frame, heading counter-
 | `battery_fade` | `fraction_lost` (0..1), `t0`, `t1` (s of session) | arc and turn fall linearly by `fraction_lost` from session time t0 to t1, then stay |
 | `actuator_bias` | `rad_per_step` (rad per step) | every step turns this much more |
 | `table_misfit` | `speed_factor`, `actions` [{`m`, `turn_factor`}] | every arc is scaled by speed_factor, action m's turn by its turn_factor |
+
+A fish is released at rest in the tank at each reset, so the water has to speed it up before it
+drifts with it: the drift is the water's velocity times 1 - exp(-(t / pickup_s)^2), t the time since
+the run's reset (s; k h into step k). With pickup_s = 0 the drift is there at once. (A body taken
+up by the water through a drag that grows with the slip speed starts slowly, then closes in: the
+physics fish, released in a 1.35 cm/s current, drifts at 23 % of it 1.75 s after the reset, 71 %
+after 4.25 s and 97 % after 8.25 s, that is pickup_s = 3.7 s to within a few tenths.)
 
 `advance` applies them to a batch in any array namespace (numpy for `koi mismatch` and analysis;
 torch for the batched trainer) or to one fish on plain floats (the sim's `SurrogateFish`): one
@@ -36,9 +43,9 @@ VOCABULARY = ("current", "pump_current", "actuation_delay", "yaw_inertia", "turn
 """The names of the effects, exactly as model files and mismatch.json spell them."""
 
 PARAMS = {
-    "current": {"vx": 0.0, "vy": 0.0},
+    "current": {"vx": 0.0, "vy": 0.0, "pickup_s": 0.0},
     "pump_current": {"peak_speed": 0.0, "direction": 0.0, "region": [0.0, TANK[0], 0.0, TANK[1]], "falloff_m": 0.1,
-                     "shape": "jet"},
+                     "shape": "jet", "pickup_s": 0.0},
     "actuation_delay": {"lag_s": 0.0},
     "yaw_inertia": {"carry": 0.0},
     "turn_speed_loss": {"loss_per_rad": 0.0},
@@ -126,6 +133,9 @@ class Effects:
                 p.append("wall_effect: band_m must be > 0 and slowdown in [0, 1]")
         if "pump_current" in self.on and g("pump_current")["falloff_m"] <= 0:
             p.append("pump_current.falloff_m must be > 0")
+        for name in ("current", "pump_current"):
+            if name in self.on and g(name)["pickup_s"] < 0:
+                p.append(f"{name}.pickup_s must be >= 0")
         if "table_misfit" in self.on and g("table_misfit")["speed_factor"] <= 0:
             p.append("table_misfit.speed_factor must be > 0")
         return p
@@ -171,16 +181,29 @@ def wall_weight(x, y, band: float, tank=TANK):
     return w, nx, ny
 
 
-def _drift_velocity(x, y, eff: Effects):
-    """Velocity of the water (currents) plus the wall's push at (x, y), m/s."""
+def pickup(t, pickup_s: float):
+    """The share of the water's velocity a fish released at rest t s ago (scalar or array) drifts
+    with: 1 - exp(-(t / pickup_s)^2); 1 with pickup_s = 0."""
+    if pickup_s <= 0:
+        return 1.0 + 0.0 * t
+    xp = array_namespace(t)
+    return 1.0 - xp.exp(-(t / pickup_s) ** 2)
+
+
+def _drift_velocity(x, y, eff: Effects, t_run):
+    """Velocity of the fish's drift (m/s) at (x, y), t_run s after the run's reset: the currents',
+    as far as the fish has taken them up, plus the wall's push."""
     xp = array_namespace(x)
     vx, vy = 0.0 * x, 0.0 * y
     if "current" in eff.on:
         c = eff.on["current"]
-        vx, vy = vx + c["vx"], vy + c["vy"]
+        g = pickup(t_run, c["pickup_s"])
+        vx, vy = vx + c["vx"] * g, vy + c["vy"] * g
     if "pump_current" in eff.on:
-        u, v = pump_velocity(x, y, eff.on["pump_current"])
-        vx, vy = vx + u, vy + v
+        pc = eff.on["pump_current"]
+        u, v = pump_velocity(x, y, pc)
+        g = pickup(t_run, pc["pickup_s"])
+        vx, vy = vx + u * g, vy + v * g
     if "wall_effect" in eff.on and eff.on["wall_effect"]["push_speed"] != 0:
         we = eff.on["wall_effect"]
         w, nx, ny = wall_weight(x, y, we["band_m"])
@@ -258,8 +281,9 @@ def advance(x, y, yaw, m, st: StepState, D, A, ramp_base: float, h: float, eff: 
         turn = a
     if any(n in eff.on for n in ("current", "pump_current", "wall_effect")):
         # the water's drift, trapezoidal along the step's path
-        u0, v0 = _drift_velocity(x, y, eff)
-        u1, v1 = _drift_velocity(xe, ye, eff)
         dt = tau * h
+        t0 = (st.k + 0.0 * x) * h  # s since the reset, in x's type and shape
+        u0, v0 = _drift_velocity(x, y, eff, t0)
+        u1, v1 = _drift_velocity(xe, ye, eff, t0 + dt)
         xe, ye = xe + 0.5 * (u0 + u1) * dt, ye + 0.5 * (v0 + v1) * dt
     return xe, ye, yawe, turn

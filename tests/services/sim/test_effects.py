@@ -47,6 +47,36 @@ def test_a_uniform_current_carries_the_fish_along():
     assert 0.1 < drift[1] < 0.5, drift
 
 
+def test_a_fish_released_at_rest_takes_up_a_current_as_the_surrogates_pickup_says():
+    """The surrogate's `pickup_s` (effects.pickup) is the shape of this: released at rest in a
+    1.35 cm/s current, the swimming physics fish's drift (its step's motion against the same step in
+    still water, turned to its heading) grows as 1 - exp(-(t / 3.7 s)^2) to within 0.1 of the
+    current's speed."""
+    from koi.services.sim.effects import pickup
+
+    n, K, h = 8, 20, 0.5
+    c = np.array([0.0, 0.0135])
+    yaw0 = np.linspace(-np.pi, np.pi, n, endpoint=False)
+    runs = []
+    for model in (BASE, BASE.with_effects(current=Current(kind="uniform", velocity=tuple(c)))):
+        fish = PhysicsFish(n, model)
+        fish.reset(np.zeros(n), np.zeros(n), yaw0)
+        P = [np.stack(fish.pose(), -1)]
+        for _ in range(K):
+            fish.step(np.zeros(n))
+            P.append(np.stack(fish.pose(), -1))
+        runs.append(np.array(P))
+    still, carried = runs
+    d0, d1 = np.diff(still, axis=0), np.diff(carried, axis=0)
+    rot = carried[:-1, :, 2] - still[:-1, :, 2]
+    turned = np.stack([np.cos(rot) * d0[..., 0] - np.sin(rot) * d0[..., 1],
+                       np.sin(rot) * d0[..., 0] + np.cos(rot) * d0[..., 1]], -1)
+    drift = ((d1[..., :2] - turned) / h).mean(axis=1) @ c / (c @ c)  # share of the current, per step
+    t_mid = (np.arange(K) + 0.5) * h
+    np.testing.assert_allclose(drift, pickup(t_mid, 3.7), atol=0.1)
+    assert drift[:2].max() < 0.3 and drift[-4:].min() > 0.9
+
+
 def test_the_pump_field_has_no_flow_through_the_walls_and_the_fish_drifts_with_it():
     xy = np.array([[0.0, 1.0], [3.0, 0.5], [1.5, 0.0], [1.0, 2.0]])
     v = pump_field(xy, 0.1, 1.0, (3.0, 2.0))

@@ -37,6 +37,28 @@ def test_current_drifts_by_velocity_times_h():
     assert (x - px, y - py, yaw - pyaw) == pytest.approx((0.01, -0.005, 0.0))
 
 
+def test_a_fish_released_at_rest_takes_up_the_current_over_pickup_s():
+    """pickup_s: the drift is the water's velocity times 1 - exp(-(t / pickup_s)^2), t from the
+    run's reset (k h into step k), trapezoidal over the step; 0 is the current at once."""
+    c = {"vx": 0.02, "vy": -0.01}
+    g = lambda t: 1 - math.exp(-(t / 2.0) ** 2)  # noqa: E731
+    for k, tau in ((0, 1.0), (3, 1.0), (3, 0.4), (40, 1.0)):
+        x, y, _, _ = one_step({"current": dict(c, pickup_s=2.0)}, k=k, tau=tau)
+        px, py, _, _ = plain(k=k, tau=tau)
+        t0, t1 = k * T.h, (k + tau) * T.h
+        share = 0.5 * (g(t0) + g(t1))
+        assert (x - px, y - py) == pytest.approx((0.02 * share * tau * T.h, -0.01 * share * tau * T.h), abs=1e-15)
+    x0, _, _, _ = one_step({"current": dict(c, pickup_s=0.0)}, k=0)
+    assert x0 - plain(k=0)[0] == pytest.approx(0.02 * T.h)
+    eff = {"peak_speed": 0.03, "shape": "cell", "region": [0, 3, 0, 0.5]}
+    slow = one_step({"pump_current": dict(eff, pickup_s=3.0)}, k=0, y=0.2)
+    fast = one_step({"pump_current": eff}, k=0, y=0.2)
+    base = plain(k=0, y=0.2)
+    assert 0 < abs(slow[0] - base[0]) < 0.1 * abs(fast[0] - base[0])
+    with pytest.raises(EffectsError, match="pickup_s must be >= 0"):
+        Effects.from_dict({"current": {"vx": 0.01, "pickup_s": -1.0}})
+
+
 def test_bias_inertia_and_misfit_change_the_turn():
     a = plain()[3]
     assert one_step({"actuator_bias": {"rad_per_step": 0.03}})[3] == pytest.approx(a + 0.03)
@@ -93,9 +115,11 @@ def test_pump_jet_flows_only_in_its_region():
 
 
 def test_numpy_and_torch_agree():
-    eff = Effects.from_dict({"current": {"vx": 0.01}, "actuation_delay": {"lag_s": 0.08}, "yaw_inertia": {"carry": 0.2},
-                             "wall_effect": {"slowdown": 0.3}, "battery_fade": {"fraction_lost": 0.1},
-                             "pump_current": {"peak_speed": 0.03, "shape": "cell", "region": [0, 3, 0, 0.5]}})
+    eff = Effects.from_dict({"current": {"vx": 0.01, "pickup_s": 2.0}, "actuation_delay": {"lag_s": 0.08},
+                             "yaw_inertia": {"carry": 0.2}, "wall_effect": {"slowdown": 0.3},
+                             "battery_fade": {"fraction_lost": 0.1},
+                             "pump_current": {"peak_speed": 0.03, "shape": "cell", "region": [0, 3, 0, 0.5],
+                                              "pickup_s": 1.5}})
     rng = np.random.default_rng(0)
     n = 50
     args = dict(x=rng.uniform(0, 3, n), y=rng.uniform(0, 2, n), yaw=rng.uniform(-3, 3, n), m=rng.integers(0, 7, n),
@@ -113,13 +137,14 @@ def test_numpy_and_torch_agree():
 def test_one_fish_on_floats_gives_the_batchs_numbers(shape):
     """The sim's one-fish path (plain floats through the same `advance`) equals the numpy batch to
     1e-12 with every effect on, near the walls and away from them, mid-step and at its end."""
-    eff = Effects.from_dict({"current": {"vx": 0.01, "vy": -0.005}, "actuation_delay": {"lag_s": 0.08},
+    eff = Effects.from_dict({"current": {"vx": 0.01, "vy": -0.005, "pickup_s": 2.5}, "actuation_delay": {"lag_s": 0.08},
                              "yaw_inertia": {"carry": 0.2}, "turn_speed_loss": {"loss_per_rad": 0.3},
                              "speed_dependent_turning": {"gain": 0.5},
                              "wall_effect": {"slowdown": 0.3, "push_speed": 0.02, "band_m": 0.3},
                              "battery_fade": {"fraction_lost": 0.1}, "actuator_bias": {"rad_per_step": 0.02},
                              "table_misfit": {"speed_factor": 0.9, "actions": [{"m": 2, "turn_factor": 0.5}]},
-                             "pump_current": {"peak_speed": 0.03, "shape": shape, "region": [0, 3, 0, 0.5]}})
+                             "pump_current": {"peak_speed": 0.03, "shape": shape, "region": [0, 3, 0, 0.5],
+                                              "pickup_s": 1.0}})
     rng = np.random.default_rng(3)
     n = 60
     args = dict(x=rng.uniform(0, 3, n), y=rng.uniform(0, 2, n), yaw=rng.uniform(-3, 3, n), m=rng.integers(0, 7, n),
@@ -137,7 +162,7 @@ def test_one_fish_on_floats_gives_the_batchs_numbers(shape):
 
 def test_loader_schema_2_round_trip_and_rejections(tmp_path):
     body = T.with_effects({"current": {"vx": 0.01}}).to_dict()
-    assert body["schema"] == 2 and body["effects"]["current"] == {"vx": 0.01, "vy": 0.0}
+    assert body["schema"] == 2 and body["effects"]["current"] == {"vx": 0.01, "vy": 0.0, "pickup_s": 0.0}
     p = tmp_path / "m.json"
     p.write_text(json.dumps(body))
     assert SurrogateModel.load(p).effects.names() == ["current"]
@@ -160,7 +185,7 @@ def test_loader_schema_2_round_trip_and_rejections(tmp_path):
 def test_fish_and_batched_trainer_run_the_same_effects():
     from koi.services.policy.learn.env import EnvConfig, FishEnv
 
-    model = T.with_effects({"current": {"vx": 0.02, "vy": 0.01}, "yaw_inertia": {"carry": 0.3},
+    model = T.with_effects({"current": {"vx": 0.02, "vy": 0.01, "pickup_s": 1.5}, "yaw_inertia": {"carry": 0.3},
                             "actuation_delay": {"lag_s": 0.1}})
     env = FishEnv(EnvConfig(n_envs=1, model=model, dtype="float64", k_max=1000))
     start = (float(env.x[0]), float(env.y[0]), float(env.yaw[0]))
