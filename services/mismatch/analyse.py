@@ -10,9 +10,11 @@ Method:
 3. Forward selection: every candidate effect not yet in the model is fitted on each fold's
    training runs together with the chosen ones; its evidence is the reduction of the robust loss on
    the held-out steps of all folds (every run is held out once), as a z statistic over the held-out
-   steps (clusters of BLOCK_STEPS consecutive steps of a run). The strongest candidate that passes the explicit null (z >= Z_MIN and a share of the held-out loss >=
-   SHARE_MIN, or for an effect of one part of the tank (LOCAL_EFFECTS) z >= Z_MIN_LARGE and a
-   share >= SHARE_LARGE, both per effect; and a size a lab would care about, `MIN_SIZE`) joins; repeat until none passes. Confusable
+   steps (clusters of BLOCK_STEPS consecutive steps of a run). The strongest candidate that passes
+   the explicit null (z >= Z_MIN and a share of the held-out loss >= SHARE_MIN, SHARE_DRIFT for a
+   drift of the water over the whole tank; or for an effect of one part of the tank (LOCAL_EFFECTS)
+   z >= Z_MIN_LARGE and a share >= SHARE_LARGE, both per effect; and a size a lab would care about,
+   `MIN_SIZE`) joins; repeat until none passes. Confusable
    effects compete in the same round, so the one whose shape fits (within the step or across steps,
    in the tank frame or the body frame, a trend over time or a constant) wins and the other
    explains nothing after it. No effect passing is the answer "nothing significant is missing".
@@ -55,6 +57,13 @@ MIN_SIZE = {
     "actuator_bias": 0.006,  # rad per step
     "table_misfit": 0.04,  # |speed_factor - 1|, or a turn changed by 0.02 rad per step
 }
+SHARE_DRIFT = 0.01
+"""The general bar's share for a drift of the water over the whole tank (`current`, the pump's
+`cell`): nothing else in the model moves the fish in the tank frame alone, so its z is the
+evidence, and on physics-fish sessions its share is small however clear it is (the replay's own
+spread is in the null loss): a half-magnitude uniform current of 1.0-1.4 cm/s gave z 8-10 with a
+share of 2.2-3.3 %, a pump's cell z 5-7 at 1.1-1.9 % (tuning seeds 0-3), where effect-free
+sessions gave both z <= 0.3."""
 Z_MIN_LARGE = {"wall_effect": 2.0, "pump_current": 2.5}
 SHARE_LARGE = {"wall_effect": 0.005, "pump_current": 0.10}
 LOCAL_EFFECTS = tuple(SHARE_LARGE)
@@ -87,6 +96,13 @@ class Chosen:
     z: float
     p: float
     share: float  # of the null's held-out loss, at the round it joined
+
+
+def share_min(c: Candidate) -> float:
+    """The general bar's least share of the held-out loss for candidate c."""
+    if c.name == "current" or (c.name == "pump_current" and c.variant.startswith("cell")):
+        return SHARE_DRIFT
+    return SHARE_MIN
 
 
 def size_of(c: Candidate, block: dict, table: SurrogateModel) -> float:
@@ -220,7 +236,7 @@ class Analysis:
                 if DEBUG:
                     print(f"  {cand.name}/{cand.variant}: z {z:.1f} share {share:.3f} size {size:.3f}")
                 local = cand.name in LOCAL_EFFECTS and z >= Z_MIN_LARGE[cand.name] and share >= SHARE_LARGE[cand.name]
-                passes = ((z >= Z_MIN and share >= SHARE_MIN) or local) and size >= MIN_SIZE[cand.name]
+                passes = ((z >= Z_MIN and share >= share_min(cand)) or local) and size >= MIN_SIZE[cand.name]
                 seen[key(cand)] = z
                 self.log.append({"round": rnd + 1, "name": cand.name, "variant": cand.variant or None, "z": round(z, 3),
                                  "share": round(share, 4), "size": round(size, 4), "passes": bool(passes),

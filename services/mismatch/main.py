@@ -56,16 +56,21 @@ def wall_of(region) -> str:
     return min(d, key=d.get)
 
 
+def _pickup(p: dict) -> str:
+    t = p.get("pickup_s", 0.0)
+    return f" (a fish released at rest takes it up over about {t:.1f} s)" if t >= 0.5 else ""
+
+
 def describe(name: str, p: dict, table: SurrogateModel) -> tuple[str, dict]:
     """The sentence and `where` of an effect with parameters p."""
     if name == "current":
         speed = math.hypot(p["vx"], p["vy"])
         return (f"A current of {100 * speed:.1f} cm/s towards {_deg(math.atan2(p['vy'], p['vx'])):.0f} deg drifts "
-                "the fish in every run", {})
+                f"the fish in every run{_pickup(p)}", {})
     if name == "pump_current":
         shape = "a circulation cell, strongest" if p["shape"] == "cell" else "a jet"
         return (f"A pump current ({shape}) of up to {100 * p['peak_speed']:.1f} cm/s towards {_deg(p['direction']):.0f} deg "
-                f"flows along the {wall_of(p['region'])} wall", {"region": p["region"]})
+                f"flows along the {wall_of(p['region'])} wall{_pickup(p)}", {"region": p["region"]})
     if name == "actuation_delay":
         return (f"Commands act {1000 * p['lag_s']:.0f} ms late: the start of every step still follows the previous "
                 "command", {"lag_s": p["lag_s"]})
@@ -99,7 +104,8 @@ def describe(name: str, p: dict, table: SurrogateModel) -> tuple[str, dict]:
 
 def params_of(name: str, p: dict) -> dict:
     """The params object of mismatch.json: the vocabulary's parameters (numbers, SI)."""
-    keep = {"current": ("vx", "vy"), "pump_current": ("peak_speed", "direction"), "actuation_delay": ("lag_s",),
+    keep = {"current": ("vx", "vy", "pickup_s"), "pump_current": ("peak_speed", "direction", "pickup_s"),
+            "actuation_delay": ("lag_s",),
             "yaw_inertia": ("carry",), "turn_speed_loss": ("loss_per_rad",), "speed_dependent_turning": ("gain",),
             "wall_effect": ("band_m", "slowdown", "push_speed"), "battery_fade": ("fraction_lost",),
             "actuator_bias": ("rad_per_step",), "table_misfit": ("speed_factor", "actions")}[name]

@@ -52,13 +52,14 @@ class Candidate:
         th = list(map(float, theta))
         n = self.name
         if n == "current":
-            return {n: {"vx": th[0], "vy": th[1]}}
+            return {n: {"vx": th[0], "vy": th[1], "pickup_s": th[2] if self.variant == "pickup" else 0.0}}
         if n == "pump_current":
-            if self.variant == "cell":
+            if self.variant.startswith("cell"):
                 # the strongest flow of the cell is along the long walls; report the bottom wall's
                 speed = abs(th[0])
                 return {n: {"peak_speed": speed, "direction": 0.0 if th[0] >= 0 else math.pi,
-                            "region": jet_region("bottom"), "falloff_m": JET_FALLOFF_M, "shape": "cell"}}
+                            "region": jet_region("bottom"), "falloff_m": JET_FALLOFF_M, "shape": "cell",
+                            "pickup_s": th[1] if self.variant == "cell_pickup" else 0.0}}
             u, v = th
             return {n: {"peak_speed": math.hypot(u, v), "direction": math.atan2(v, u), "region": jet_region(self.variant),
                         "falloff_m": JET_FALLOFF_M, "shape": "jet"}}
@@ -91,10 +92,13 @@ def jet_region(wall: str, tank=TANK, width: float = JET_WIDTH_M) -> list:
 
 def candidates() -> list[Candidate]:
     """All candidate families (several variants for the pump and the wall; the best is kept)."""
-    c = [Candidate("current", "", ["vx", "vy"], [-0.2, -0.2], [0.2, 0.2], [0.0, 0.0])]
+    c = [Candidate("current", "", ["vx", "vy"], [-0.2, -0.2], [0.2, 0.2], [0.0, 0.0]),
+         # a fish released at rest that the water takes seconds to speed up (effects.pickup)
+         Candidate("current", "pickup", ["vx", "vy", "pickup_s"], [-0.2, -0.2, 0.0], [0.2, 0.2, 15.0], [0.0, 0.0, 2.0])]
     for w in WALLS:
         c.append(Candidate("pump_current", w, ["u", "v"], [-0.3, -0.3], [0.3, 0.3], [0.0, 0.0]))
     c.append(Candidate("pump_current", "cell", ["signed_speed"], [-0.3], [0.3], [0.0]))
+    c.append(Candidate("pump_current", "cell_pickup", ["signed_speed", "pickup_s"], [-0.3, 0.0], [0.3, 15.0], [0.0, 2.0]))
     c.append(Candidate("actuation_delay", "", ["lag_s"], [0.0], [0.45], [0.1]))
     c.append(Candidate("yaw_inertia", "", ["carry"], [0.0], [0.9], [0.2]))
     c.append(Candidate("turn_speed_loss", "", ["loss_per_rad"], [0.0], [3.0], [0.2]))

@@ -80,6 +80,19 @@ def test_params_come_back_within_the_outside_tolerances(tmp):
     assert abs(math.remainder(e["params"]["direction"], 2 * math.pi)) < math.pi / 4
 
 
+def test_a_current_the_released_fish_takes_up_slowly_comes_back_with_its_pickup(tmp):
+    """The fish starts every run at rest in the tank: a current it takes up over seconds is still
+    `current`, with its pickup_s; a current there at once keeps pickup_s 0 (the simpler variant)."""
+    eff = {"current": {"vx": -0.012, "vy": 0.009, "pickup_s": 3.0}}
+    doc = analyse(session(tmp, "current-pickup", eff), tmp / "out-cp")
+    e = doc["effects"][0]
+    assert e["name"] == "current" and "takes it up over" in e["sentence"], doc["selection"][:3]
+    p = e["params"]
+    assert math.hypot(p["vx"] + 0.012, p["vy"] - 0.009) / 0.015 < 0.35 and abs(p["pickup_s"] - 3.0) < 1.0
+    doc = analyse(session(tmp, "current", CASES["current"][0]), tmp / "out-c3")
+    assert doc["effects"][0]["params"]["pickup_s"] == 0.0
+
+
 def test_nothing_is_named_on_a_clean_session(tmp, capsys):
     f = session(tmp, "clean", {})
     assert main([str(f), "--out", str(tmp / "out-clean")]) == 0
