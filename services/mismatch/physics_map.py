@@ -4,8 +4,8 @@ The physics fish has physical knobs, not kinematic ones, so each found effect is
 
 | found | physics fish | how |
 | --- | --- | --- |
-| current | current uniform, velocity (vx, vy) | as is |
-| pump_current | current pump (the circulation cell), speed = peak_speed, sense from the flow's direction in its region | as is |
+| current | current uniform, velocity (vx, vy) | as is (pickup_s is the physics fish's own: its body takes the water up) |
+| pump_current | current pump (the circulation cell), speed = peak_speed, sense from the flow's direction in its region | as is (pickup_s likewise) |
 | actuation_delay | delay = lag_s | as is (the CPG sees the command late) |
 | battery_fade | battery: amplitude_drop = fraction_lost over t1 s, frequency unchanged | forward speed is about proportional to the beat's amplitude |
 | actuator_bias | joint_bias (the same rest angle on the three joints) | scaled by the heading change per step that a joint bias makes on this fish, measured on it |

@@ -6,7 +6,7 @@ each value holds the effect's parameters (SI units, tank frame, heading counter-
 | name | parameters | what it does to one step of h seconds |
 | --- | --- | --- |
 | `current` | `vx`, `vy` (m/s), `pickup_s` (s, default 0) | a uniform water current drifts the fish; a fish released at rest takes it up over `pickup_s` (below) |
-| `pump_current` | `peak_speed` (m/s), `direction` (rad), `region` [xmin, xmax, ymin, ymax] (m), `falloff_m`, `shape` ("jet" or "cell"), `pickup_s` (s, default 0) | a jet: flow of `peak_speed` towards `direction` inside `region`, fading over `falloff_m` outside it; a cell: the tank's circulation cell (stream function sin(pi x/Lx) sin(pi y/Ly)) whose strongest flow, `peak_speed`, is in `region` going towards `direction` |
+| `pump_current` | `peak_speed` (m/s), `direction` (rad), `region` [xmin, xmax, ymin, ymax] (m), `falloff_m`, `shape` ("jet" or "cell"), `pickup_s` (s, default 0) | a jet: flow of `peak_speed` towards `direction` inside `region`, fading over `falloff_m` outside it; a cell: the tank's circulation cell (stream function sin(pi x/Lx) sin(pi y/Ly)) whose strongest flow, `peak_speed`, is in `region` going towards `direction`; taken up over `pickup_s` as `current` |
 | `actuation_delay` | `lag_s` (s, < h) | a command acts `lag_s` late: the step's first `lag_s` moves under the previous command |
 | `yaw_inertia` | `carry` (0..1) | the step turns (1 - carry) of its own turn plus carry of the previous step's turn |
 | `turn_speed_loss` | `loss_per_rad` (1/rad) | the step's arc shrinks by the factor 1 - loss_per_rad |turn| |
