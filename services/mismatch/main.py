@@ -35,6 +35,7 @@ import numpy as np
 from koi.services.helpfmt import HelpFormatter
 from koi.services.mismatch.analyse import Z_MIN, Analysis, unexplained
 from koi.services.mismatch.data import MismatchInputError, load
+from koi.services.sim.effects import PARAMS
 from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.surrogate import ModelError, SurrogateModel
 
@@ -109,7 +110,7 @@ def params_of(name: str, p: dict) -> dict:
             "yaw_inertia": ("carry",), "turn_speed_loss": ("loss_per_rad",), "speed_dependent_turning": ("gain",),
             "wall_effect": ("band_m", "slowdown", "push_speed"), "battery_fade": ("fraction_lost",),
             "actuator_bias": ("rad_per_step",), "table_misfit": ("speed_factor", "actions")}[name]
-    return {k: p[k] for k in keep}
+    return {k: p.get(k, PARAMS[name].get(k)) for k in keep}
 
 
 def clean_fish(fish_model: FishModel) -> FishModel:

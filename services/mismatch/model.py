@@ -62,7 +62,7 @@ class Candidate:
                             "pickup_s": th[1] if self.variant == "cell_pickup" else 0.0}}
             u, v = th
             return {n: {"peak_speed": math.hypot(u, v), "direction": math.atan2(v, u), "region": jet_region(self.variant),
-                        "falloff_m": JET_FALLOFF_M, "shape": "jet"}}
+                        "falloff_m": JET_FALLOFF_M, "shape": "jet", "pickup_s": 0.0}}
         if n == "actuation_delay":
             return {n: {"lag_s": th[0]}}
         if n == "yaw_inertia":
