@@ -16,8 +16,8 @@ sessions with no effect. A cell's score: the right name among those found, the l
 outside check's tolerances, false alarms (anything named on a none session), and the held-out
 one-step and 5 s rollout position errors before/after, with 95 % intervals (Wilson for rates,
 bootstrap of the median for errors). Effects found on effect-free physics sessions are reported
-as the baseline and not scored. Tune on seeds below 100 (this project tuned on 0-3 and 10-13); report
-on seeds >= 1000.
+as the baseline and not scored. Tune on seeds below 100 (this project tuned on 0-3, 10-13, 0-59 and
+0-9); report on seeds >= 1000.
 
     python bench/mismatch_bench.py --sessions 20 --workers 2 --out runs/mismatch-bench
 """
