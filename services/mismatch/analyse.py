@@ -62,8 +62,9 @@ SHARE_DRIFT = 0.01
 `cell`): nothing else in the model moves the fish in the tank frame alone, so its z is the
 evidence, and on physics-fish sessions its share is small however clear it is (the replay's own
 spread is in the null loss): a half-magnitude uniform current of 1.0-1.4 cm/s gave z 8-10 with a
-share of 2.2-3.3 %, a pump's cell z 5-7 at 1.1-1.9 % (tuning seeds 0-3), where effect-free
-sessions gave both z <= 0.3."""
+share of 2.2-3.3 % (tuning seeds 0-3), a pump's cell z 5-7 at 1.1-1.9 % (seeds 0-1), where
+effect-free sessions gave both z <= 0.3; seeds 0-9 (surrogate) and 0-5 (physics), every cell,
+then showed no false alarm at this bar."""
 Z_MIN_LARGE = {"wall_effect": 2.0, "pump_current": 2.5}
 SHARE_LARGE = {"wall_effect": 0.005, "pump_current": 0.10}
 LOCAL_EFFECTS = tuple(SHARE_LARGE)
