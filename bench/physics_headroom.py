@@ -45,7 +45,6 @@ class OracleMPC(MPCPolicy):
 
     def __init__(self, fish_model: FishModel, model: SurrogateModel, cfg: MPCConfig):
         super().__init__(model, cfg)
-        self.X = np.asarray(model.X)
         self.n = 7 ** cfg.horizon
         self.planner = PhysicsFish(self.n, fish_model)
         self.seq = np.array(np.unravel_index(np.arange(self.n), (7,) * cfg.horizon)).T  # [n, H], first action slowest
@@ -60,7 +59,7 @@ class OracleMPC(MPCPolicy):
         i_last = np.full(self.n, self.i_prev)
         cost, alive = np.zeros(self.n), np.ones(self.n, dtype=bool)
         for j in range(self.cfg.horizon):
-            self.planner.step(self.X[self.seq[:, j]])
+            self.planner.step(self.model.X[self.seq[:, j]])
             px, py, pyaw = self.planner.pose()
             cost, alive, d, alpha, i_last = score_pose(self.table, cost, alive, px, py, pyaw, i_last, None, j, self.cfg)
         cost = add_terminal_cost(cost, alive, d, alpha, self.cfg)
