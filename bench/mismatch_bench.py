@@ -93,7 +93,9 @@ def draw_physics(name: str, scale: float, rng) -> dict:
     if name == "delay":
         return {"delay": scale * rng.uniform(0.1, 0.2)}
     if name == "battery":
-        return {"battery": Battery(amplitude_drop=scale * rng.uniform(0.2, 0.3), frequency_drop=0.0, over_s=360.0)}
+        # full: the beat's amplitude falls by 0.4-0.6 over 360 s, which costs this fish 12-18 % of its speed
+        # under LOS (the surrogate's cell: 15-30 %); 0.2-0.3 (the half) costs 6-9 %
+        return {"battery": Battery(amplitude_drop=scale * rng.uniform(0.4, 0.6), frequency_drop=0.0, over_s=360.0)}
     if name == "joint_bias":
         b = scale * rng.uniform(0.03, 0.05) * rng.choice([-1, 1])
         return {"joint_bias": (b, b, b)}
@@ -148,32 +150,24 @@ def located(name: str, truth: dict, found: dict, engine: str) -> bool | None:
 
 
 def physics_speed_lost(battery, session: Path) -> float:
-    """The share of forward speed a physics fish with `battery` has lost by the session's last step,
-    under the session's own mix of actions (the vocabulary's `fraction_lost`): each action's arc per
-    step once the fish is up to speed, with the amplitude and frequency the fade has reached then,
-    against the fresh fish's, weighted by how often the session used the action."""
+    """The share of forward speed a physics fish with `battery` has lost by the session's last step
+    (the vocabulary's `fraction_lost`): every run of the session replayed under its recorded
+    actions (`koi.services.mismatch.reference.replay`) by the fish with the fade it has reached by
+    then and by the fresh fish; one minus the ratio of their summed arcs per step."""
     from koi.services.mismatch.data import load
+    from koi.services.mismatch.reference import replay
     from koi.services.sim.fishmodel import Battery, FishModel
-    from koi.services.sim.physics import PhysicsFish
     from koi.services.sim.surrogate import SurrogateModel
 
     runs, _, _ = load([session])
     t_end = max(float(r.t.max()) - r.t_session0 for r in runs)
-    uses = np.bincount(np.concatenate([r.m for r in runs]), minlength=7).astype(np.float64)
     frac = min(t_end / battery.over_s, 1.0)
     X = SurrogateModel.default().X
-    arcs = []
-    for fade in (None, Battery(amplitude_drop=battery.amplitude_drop * frac, frequency_drop=battery.frequency_drop * frac,
-                                over_s=1e-9)):
-        fish = PhysicsFish(7, FishModel.default().with_effects(battery=fade) if fade else FishModel.default())
-        fish.t_session = fish.t_session + 1.0  # past over_s: the fade reached
-        xy = []
-        for _ in range(30):
-            fish.step(X)
-            x, y, _ = fish.pose()
-            xy.append(np.stack([x, y], -1))
-        arcs.append(np.hypot(*(xy[-1] - xy[-11]).T) / 10)
-    return float(1.0 - (uses * arcs[1]).sum() / (uses * arcs[0]).sum())
+    faded = Battery(amplitude_drop=battery.amplitude_drop * frac, frequency_drop=battery.frequency_drop * frac,
+                    over_s=1e-9)  # reached from the first step
+    arcs = [sum(float(arc.sum()) for arc, _, _ in replay(model, X, runs))
+            for model in (FishModel.default(), FishModel.default().with_effects(battery=faded))]
+    return 1.0 - arcs[1] / arcs[0]
 
 
 def _wall(region) -> str:

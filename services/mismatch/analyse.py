@@ -12,7 +12,7 @@ Method:
    the held-out steps of all folds (every run is held out once), as a z statistic over the held-out
    steps (clusters of BLOCK_STEPS consecutive steps of a run). The strongest candidate that passes
    the explicit null (z >= Z_MIN and a share of the held-out loss >= SHARE_MIN, SHARE_DRIFT for a
-   drift of the water over the whole tank; or for an effect of one part of the tank (LOCAL_EFFECTS)
+   drift of the water over the whole tank, SHARE_FADE for a battery's fade; or for an effect of one part of the tank (LOCAL_EFFECTS)
    z >= Z_MIN_LARGE and a share >= SHARE_LARGE, both per effect; and a size a lab would care about,
    `MIN_SIZE`) joins; repeat until none passes. Confusable
    effects compete in the same round, so the one whose shape fits (within the step or across steps,
@@ -65,6 +65,13 @@ spread is in the null loss): a half-magnitude uniform current of 1.0-1.4 cm/s ga
 share of 2.2-3.3 % (tuning seeds 0-3), a pump's cell z 5-7 at 1.1-1.9 % (seeds 0-1), where
 effect-free sessions gave both z <= 0.3; seeds 0-9 (surrogate) and 0-5 (physics), every cell,
 then showed no false alarm at this bar."""
+SHARE_FADE = 0.01
+"""The general bar's share for battery_fade: like a drift of the water it acts on every step (a
+trend over the session that nothing else in the model has), so its z is the evidence, and on
+physics-fish sessions the replay's own spread in the null loss keeps its share small: half-magnitude
+fades (the beat's amplitude down 0.2-0.3 over 360 s, 5-7 % of the speed lost) gave z 5.9-8.5 with
+shares of 2.0-3.1 %, full ones 5-10 %; effect-free sessions z <= 1.5 at a share of 0.0 % (tuning
+seeds 0-5)."""
 Z_MIN_LARGE = {"wall_effect": 2.0, "pump_current": 2.5}
 SHARE_LARGE = {"wall_effect": 0.005, "pump_current": 0.10}
 LOCAL_EFFECTS = tuple(SHARE_LARGE)
@@ -103,6 +110,8 @@ def share_min(c: Candidate) -> float:
     """The general bar's least share of the held-out loss for candidate c."""
     if c.name == "current" or (c.name == "pump_current" and c.variant.startswith("cell")):
         return SHARE_DRIFT
+    if c.name == "battery_fade":
+        return SHARE_FADE
     return SHARE_MIN
 
 

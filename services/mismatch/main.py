@@ -89,7 +89,8 @@ def describe(name: str, p: dict, table: SurrogateModel) -> tuple[str, dict]:
                 f"pushed {'away from' if push >= 0 else 'towards'} it at up to {100 * abs(push):.1f} cm/s",
                 {"band_m": p["band_m"]})
     if name == "battery_fade":
-        return (f"Speed and turning fade by {100 * p['fraction_lost']:.0f} % over the session "
+        what = "Speed and turning fade" if p.get("turn_share", 1.0) >= 0.5 else "Speed fades (turns keep their size)"
+        return (f"{what} by {100 * p['fraction_lost']:.0f} % over the session "
                 f"({p['t0']:.0f} to {p['t1']:.0f} s): the battery runs down", {"time": [p["t0"], p["t1"]]})
     if name == "actuator_bias":
         r = p["rad_per_step"]
@@ -108,7 +109,7 @@ def params_of(name: str, p: dict) -> dict:
     keep = {"current": ("vx", "vy", "pickup_s"), "pump_current": ("peak_speed", "direction", "pickup_s"),
             "actuation_delay": ("lag_s",),
             "yaw_inertia": ("carry",), "turn_speed_loss": ("loss_per_rad",), "speed_dependent_turning": ("gain",),
-            "wall_effect": ("band_m", "slowdown", "push_speed"), "battery_fade": ("fraction_lost",),
+            "wall_effect": ("band_m", "slowdown", "push_speed"), "battery_fade": ("fraction_lost", "turn_share"),
             "actuator_bias": ("rad_per_step",), "table_misfit": ("speed_factor", "actions")}[name]
     return {k: p.get(k, PARAMS[name].get(k)) for k in keep}
 

@@ -74,7 +74,8 @@ class Candidate:
         if n == "wall_effect":
             return {n: {"band_m": float(self.variant), "slowdown": th[0], "push_speed": th[1]}}
         if n == "battery_fade":
-            return {n: {"fraction_lost": th[0], "t0": 0.0, "t1": ctx["t_end"]}}
+            return {n: {"fraction_lost": th[0], "t0": 0.0, "t1": ctx["t_end"],
+                        "turn_share": 0.0 if self.variant == "speed" else 1.0}}
         if n == "actuator_bias":
             return {n: {"rad_per_step": th[0]}}
         if n == "table_misfit":
@@ -106,6 +107,8 @@ def candidates() -> list[Candidate]:
     for band in ("0.15", "0.3"):
         c.append(Candidate("wall_effect", band, ["slowdown", "push_speed"], [0.0, -0.1], [1.0, 0.1], [0.1, 0.0]))
     c.append(Candidate("battery_fade", "", ["fraction_lost"], [0.0], [0.9], [0.05]))
+    # a weaker beat that keeps its turns (they come from the beat's offset, which it keeps)
+    c.append(Candidate("battery_fade", "speed", ["fraction_lost"], [0.0], [0.9], [0.05]))
     c.append(Candidate("actuator_bias", "", ["rad_per_step"], [-0.3], [0.3], [0.0]))
     c.append(Candidate("table_misfit", "speed", ["speed_factor"], [0.3], [2.0], [1.0]))
     c.append(Candidate("table_misfit", "turns", ["speed_factor"] + [f"turn_factor_{m}" for m in range(7)],

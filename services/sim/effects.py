@@ -12,7 +12,7 @@ each value holds the effect's parameters (SI units, tank frame, heading counter-
 | `turn_speed_loss` | `loss_per_rad` (1/rad) | the step's arc shrinks by the factor 1 - loss_per_rad |turn| |
 | `speed_dependent_turning` | `gain` | the turn scales with (v/V_max)^gain: a fish still speeding up turns less |
 | `wall_effect` | `band_m` (m), `slowdown` (0..1), `push_speed` (m/s) | within `band_m` of a wall the arc shrinks by up to `slowdown` (at the wall, linearly to 0 at the band's edge) and the fish is pushed away from it at up to `push_speed` |
-| `battery_fade` | `fraction_lost` (0..1), `t0`, `t1` (s of session) | arc and turn fall linearly by `fraction_lost` from session time t0 to t1, then stay |
+| `battery_fade` | `fraction_lost` (0..1), `t0`, `t1` (s of session), `turn_share` (default 1) | the arc falls linearly by `fraction_lost` from session time t0 to t1, then stays; the turn falls by `turn_share` x `fraction_lost` (1: turns fade with the speed; 0: they keep their size, as where turning comes from the beat's offset, which a weaker beat keeps) |
 | `actuator_bias` | `rad_per_step` (rad per step) | every step turns this much more |
 | `table_misfit` | `speed_factor`, `actions` [{`m`, `turn_factor`}] | every arc is scaled by speed_factor, action m's turn by its turn_factor |
 
@@ -51,7 +51,7 @@ PARAMS = {
     "turn_speed_loss": {"loss_per_rad": 0.0},
     "speed_dependent_turning": {"gain": 0.0},
     "wall_effect": {"band_m": 0.2, "slowdown": 0.0, "push_speed": 0.0},
-    "battery_fade": {"fraction_lost": 0.0, "t0": 0.0, "t1": 600.0},
+    "battery_fade": {"fraction_lost": 0.0, "t0": 0.0, "t1": 600.0, "turn_share": 1.0},
     "actuator_bias": {"rad_per_step": 0.0},
     "table_misfit": {"speed_factor": 1.0, "actions": []},
 }
@@ -127,6 +127,8 @@ class Effects:
             b = g("battery_fade")
             if not 0 <= b["fraction_lost"] < 1 or b["t1"] <= b["t0"]:
                 p.append("battery_fade: fraction_lost must be in [0, 1) and t1 > t0")
+            if not 0 <= b["turn_share"] * b["fraction_lost"] < 1 or b["turn_share"] < 0:
+                p.append("battery_fade: turn_share must be >= 0 with turn_share * fraction_lost < 1")
         if "wall_effect" in self.on:
             w = g("wall_effect")
             if w["band_m"] <= 0 or not 0 <= w["slowdown"] <= 1:
@@ -230,8 +232,9 @@ def increments(k, m, D, A, ramp_base: float, eff: Effects, x, y, t_session, turn
         a = a * r ** on["speed_dependent_turning"]["gain"]
     if "battery_fade" in on:
         b = on["battery_fade"]
-        g = 1.0 - b["fraction_lost"] * xp.clip((t_session - b["t0"]) / (b["t1"] - b["t0"]), 0.0, 1.0)
-        s, a = s * g, a * g
+        ramp = xp.clip((t_session - b["t0"]) / (b["t1"] - b["t0"]), 0.0, 1.0)
+        s = s * (1.0 - b["fraction_lost"] * ramp)
+        a = a * (1.0 - b["turn_share"] * b["fraction_lost"] * ramp)
     if "actuator_bias" in on:
         a = a + on["actuator_bias"]["rad_per_step"]
     if "yaw_inertia" in on:

@@ -93,6 +93,18 @@ def test_a_current_the_released_fish_takes_up_slowly_comes_back_with_its_pickup(
     assert doc["effects"][0]["params"]["pickup_s"] == 0.0
 
 
+def test_a_fade_that_keeps_the_turns_is_told_from_one_that_fades_them(tmp):
+    """A weaker beat may cost speed only (turns come from the beat's offset): battery_fade with
+    turn_share 0; the fade of both keeps turn_share 1."""
+    eff = {"battery_fade": {"fraction_lost": 0.25, "t0": 0.0, "t1": 280.0, "turn_share": 0.0}}
+    doc = analyse(session(tmp, "battery-speed", eff), tmp / "out-bs")
+    e = doc["effects"][0]
+    assert e["name"] == "battery_fade" and "turns keep their size" in e["sentence"], doc["selection"][:3]
+    assert e["params"]["turn_share"] == 0.0 and abs(e["params"]["fraction_lost"] - 0.25) < 0.1
+    doc = analyse(session(tmp, "battery_fade", CASES["battery_fade"][0]), tmp / "out-b2")
+    assert doc["effects"][0]["params"]["turn_share"] == 1.0
+
+
 def test_nothing_is_named_on_a_clean_session(tmp, capsys):
     f = session(tmp, "clean", {})
     assert main([str(f), "--out", str(tmp / "out-clean")]) == 0

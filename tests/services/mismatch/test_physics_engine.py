@@ -1,12 +1,15 @@
 """koi mismatch --engine physics: runs replayed on the physics fish, corrected.json a fish model."""
 
 import json
+
+import numpy as np
 import pytest
 
 from koi.services.mismatch.main import main
 from koi.services.mismatch.physics_map import to_physics
 from koi.services.mismatch.sessions import SessionSpec, generate
-from koi.services.sim.fishmodel import Current, FishModel
+from koi.services.sim.experiment import physics_runs
+from koi.services.sim.fishmodel import Battery, Current, FishModel
 from koi.services.sim.surrogate import SurrogateModel
 
 FISH = FishModel.default()
@@ -21,12 +24,24 @@ def test_vocabulary_maps_to_the_fish_models_knobs():
     fm, missing = to_physics(FISH, X, found, 0.5)
     e = fm.effects
     assert e.current.kind == "uniform" and e.current.velocity == (0.02, -0.01)
-    assert e.delay == 0.12 and e.battery.amplitude_drop == 0.2 and e.battery.over_s == 300.0 and e.walls is not None
+    assert e.delay == 0.12 and e.battery.over_s == 300.0 and e.walls is not None
+    # the beat's amplitude drop that costs the fish 20 % of its mean arc over the seven actions
+    assert 0.3 < e.battery.amplitude_drop < 0.7
+    faded = FISH.with_effects(battery=Battery(amplitude_drop=e.battery.amplitude_drop, frequency_drop=0.0, over_s=1e-9))
+    assert 1 - mean_arc(faded) / mean_arc(FISH) == pytest.approx(0.2, abs=0.02)
     assert missing == ["yaw_inertia"]
     # a pump along the bottom wall going +x is the counter-clockwise cell
     fm, _ = to_physics(FISH, X, {"pump_current": {"peak_speed": 0.04, "direction": 0.0, "region": [0, 3, 0, 0.5],
                                                  "falloff_m": 0.15, "shape": "cell"}}, 0.5)
     assert fm.effects.current.kind == "pump" and fm.effects.current.sense == 1.0
+
+
+def mean_arc(model: FishModel, steps: int = 24) -> float:
+    """The mean arc per step (m) of the seven actions held from rest, over the second half."""
+    poses = physics_runs(model, X, np.repeat(np.arange(7), steps).reshape(7, steps))[:, steps // 2:]
+    turn = np.diff(np.unwrap(poses[..., 2], axis=1), axis=1)
+    chord = np.hypot(np.diff(poses[..., 0], axis=1), np.diff(poses[..., 1], axis=1))
+    return float((chord / np.sinc(turn / 2.0 / np.pi)).mean())
 
 
 def test_speed_factor_becomes_added_drag_that_slows_the_fish_by_it():

@@ -88,6 +88,16 @@ def test_battery_fades_linearly_then_stays():
         assert turn == pytest.approx(g * plain()[3])
 
 
+def test_battery_turn_share_sets_how_far_the_turns_fade_with_the_speed():
+    s0, a0 = math.dist(plain(m=3)[:2], (1.5, 1.0)), plain()[3]
+    for share in (0.0, 0.5):
+        eff = {"battery_fade": {"fraction_lost": 0.2, "t0": 0.0, "t1": 100.0, "turn_share": share}}
+        assert one_step(eff, t=100.0)[3] == pytest.approx((1 - 0.2 * share) * a0)
+        assert math.dist(one_step(eff, m=3, t=100.0)[:2], (1.5, 1.0)) == pytest.approx(0.8 * s0, rel=2e-3)
+    with pytest.raises(EffectsError, match="turn_share"):
+        Effects.from_dict({"battery_fade": {"fraction_lost": 0.2, "turn_share": -1.0}})
+
+
 def test_turn_speed_loss_and_speed_dependent_turning():
     s0 = math.dist(plain()[:2], (1.5, 1.0))
     a = plain()[3]
