@@ -108,7 +108,7 @@ class Chosen:
 
 def share_min(c: Candidate) -> float:
     """The general bar's least share of the held-out loss for candidate c."""
-    if c.name == "current" or (c.name == "pump_current" and c.variant.startswith("cell")):
+    if c.whole_tank_drift:
         return SHARE_DRIFT
     if c.name == "battery_fade":
         return SHARE_FADE

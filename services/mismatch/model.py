@@ -47,6 +47,16 @@ class Candidate:
     hi: list
     x0: list
 
+    @property
+    def is_cell(self) -> bool:
+        """The pump's circulation cell (with or without the pick-up), not a jet along one wall."""
+        return self.name == "pump_current" and self.variant.startswith("cell")
+
+    @property
+    def whole_tank_drift(self) -> bool:
+        """A drift of the water over the whole tank: a uniform current or the pump's cell."""
+        return self.name == "current" or self.is_cell
+
     def block(self, theta, ctx) -> dict:
         """{vocabulary name: effect params} for parameters theta."""
         th = list(map(float, theta))
@@ -54,7 +64,7 @@ class Candidate:
         if n == "current":
             return {n: {"vx": th[0], "vy": th[1], "pickup_s": th[2] if self.variant == "pickup" else 0.0}}
         if n == "pump_current":
-            if self.variant.startswith("cell"):
+            if self.is_cell:
                 # the strongest flow of the cell is along the long walls; report the bottom wall's
                 speed = abs(th[0])
                 return {n: {"peak_speed": speed, "direction": 0.0 if th[0] >= 0 else math.pi,
