@@ -12,9 +12,9 @@ Method:
    the held-out steps of all folds (every run is held out once), as a z statistic over the held-out
    steps (clusters of BLOCK_STEPS consecutive steps of a run). The strongest candidate that passes
    the explicit null (z >= Z_MIN and a share of the held-out loss >= SHARE_MIN, SHARE_DRIFT for a
-   drift of the water over the whole tank, SHARE_FADE for a battery's fade; or for an effect of one part of the tank (LOCAL_EFFECTS)
-   z >= Z_MIN_LARGE and a share >= SHARE_LARGE, both per effect; and a size a lab would care about,
-   `MIN_SIZE`) joins; repeat until none passes. Confusable
+   drift of the water over the whole tank, SHARE_FADE for a battery's fade; or for an effect of one
+   part of the tank (LOCAL_EFFECTS) z >= Z_MIN_LARGE and a share >= SHARE_LARGE, both per effect;
+   and a size a lab would care about, `MIN_SIZE`) joins; repeat until none passes. Confusable
    effects compete in the same round, so the one whose shape fits (within the step or across steps,
    in the tank frame or the body frame, a trend over time or a constant) wins and the other
    explains nothing after it. No effect passing is the answer "nothing significant is missing".

@@ -7,7 +7,7 @@ The physics fish has physical knobs, not kinematic ones, so each found effect is
 | current | current uniform, velocity (vx, vy) | as is (pickup_s is the physics fish's own: its body takes the water up) |
 | pump_current | current pump (the circulation cell), speed = peak_speed, sense from the flow's direction in its region | as is (pickup_s likewise) |
 | actuation_delay | delay = lag_s | as is (the CPG sees the command late) |
-| battery_fade | battery: the amplitude_drop over t1 s that costs this fish fraction_lost of its mean arc per step over the seven actions, frequency unchanged | found on it by the secant method (a weaker beat costs the straight swim far more than the hard turns: a drop of 0.25 costs 7 % on the hard turns, 18 % straight) |
+| battery_fade | battery: the amplitude_drop over t1 s that costs this fish fraction_lost of its mean arc per step over the seven actions, frequency unchanged | found on it: every action at ten drops in one batch, interpolated (a weaker beat costs the straight swim far more than the hard turns: a drop of 0.25 costs 7 % on the hard turns, 18 % straight) |
 | actuator_bias | joint_bias (the same rest angle on the three joints) | scaled by the heading change per step that a joint bias makes on this fish, measured on it |
 | table_misfit | added_drag on the head (speed_factor < 1) | the drag area that slows this fish's straight swim by speed_factor, found on it by the secant method |
 | wall_effect | walls on (contact and near-wall thrust) | the defaults |
