@@ -152,23 +152,20 @@ def located(name: str, truth: dict, found: dict, engine: str) -> bool | None:
 
 def physics_speed_lost(battery, session: Path) -> float:
     """The share of forward speed a physics fish with `battery` has lost by the session's last step
-    (the vocabulary's `fraction_lost`): every run of the session replayed under its recorded
-    actions (`koi.services.mismatch.reference.replay`) by the fish with the fade it has reached by
-    then and by the fresh fish; one minus the ratio of their summed arcs per step."""
+    (the vocabulary's `fraction_lost`): the distance over the session's runs, each replayed under
+    its recorded actions (`reference.replay_distance`), by the fish with the amplitude drop the fade
+    has reached by then against the fresh fish's (the bench draws no frequency drop)."""
     from koi.services.mismatch.data import load
-    from koi.services.mismatch.reference import replay
-    from koi.services.sim.fishmodel import Battery, FishModel
+    from koi.services.mismatch.reference import replay_distance
+    from koi.services.sim.fishmodel import FishModel
     from koi.services.sim.surrogate import SurrogateModel
 
+    assert battery.frequency_drop == 0.0
     runs, _, _ = load([session])
     t_end = max(float(r.t.max()) - r.t_session0 for r in runs)
-    frac = min(t_end / battery.over_s, 1.0)
-    X = SurrogateModel.default().X
-    faded = Battery(amplitude_drop=battery.amplitude_drop * frac, frequency_drop=battery.frequency_drop * frac,
-                    over_s=1e-9)  # reached from the first step
-    arcs = [sum(float(arc.sum()) for arc, _, _ in replay(model, X, runs))
-            for model in (FishModel.default(), FishModel.default().with_effects(battery=faded))]
-    return 1.0 - arcs[1] / arcs[0]
+    reached = battery.amplitude_drop * min(t_end / battery.over_s, 1.0)
+    d = replay_distance(FishModel.default(), SurrogateModel.default().X, runs, [0.0, reached])
+    return float(1.0 - d[1] / d[0])
 
 
 def _wall(region) -> str:

@@ -210,7 +210,7 @@ def run(args) -> dict:
     if args.engine == "physics":
         from koi.services.mismatch.physics_map import to_physics
 
-        fm, not_expr = to_physics(fish_model, ref.X, found, ref.h)
+        fm, not_expr = to_physics(fish_model, ref.X, found, ref.h, an.runs)
         body = fm.to_dict()
         body["name"] = (fish_model.name or "fish") + " (corrected by koi mismatch)"
         body.setdefault("calibration", {})

@@ -7,7 +7,7 @@ The physics fish has physical knobs, not kinematic ones, so each found effect is
 | current | current uniform, velocity (vx, vy) | as is (pickup_s is the physics fish's own: its body takes the water up) |
 | pump_current | current pump (the circulation cell), speed = peak_speed, sense from the flow's direction in its region | as is (pickup_s likewise) |
 | actuation_delay | delay = lag_s | as is (the CPG sees the command late) |
-| battery_fade | battery: the amplitude_drop over t1 s that costs this fish fraction_lost of its mean arc per step over the seven actions, frequency unchanged | found on it: every action at ten drops in one batch, interpolated (a weaker beat costs the straight swim far more than the hard turns: a drop of 0.25 costs 7 % on the hard turns, 18 % straight) |
+| battery_fade | battery: the amplitude_drop over t1 s that costs this fish fraction_lost of its distance over the recorded runs, frequency unchanged | found on it: the runs replayed under their recorded actions at ten drops in one batch, interpolated (a weaker beat costs the straight swim far more than the hard turns, a drop of 0.25 7 % on the hard turns and 18 % straight, and more in the first steps from rest) |
 | actuator_bias | joint_bias (the same rest angle on the three joints) | scaled by the heading change per step that a joint bias makes on this fish, measured on it |
 | table_misfit | added_drag on the head (speed_factor < 1) | the drag area that slows this fish's straight swim by speed_factor, found on it by the secant method |
 | wall_effect | walls on (contact and near-wall thrust) | the defaults |
@@ -22,9 +22,9 @@ import math
 
 import numpy as np
 
+from koi.services.mismatch.reference import replay_distance
 from koi.services.sim.experiment import physics_runs
 from koi.services.sim.fishmodel import Battery, Current, FishModel, Walls
-from koi.services.sim.physics import PhysicsFish
 
 STRAIGHT = 3  # the action u = 0
 PROBE_STEPS = 24
@@ -41,31 +41,19 @@ DROPS = np.linspace(0.0, 0.9, 10)
 """The beat's amplitude drops the battery's probe swims at once (one batch)."""
 
 
-def _battery_drop(fish: FishModel, X, fraction_lost: float, steps: int = PROBE_STEPS) -> float:
-    """The beat's amplitude drop that costs `fish` fraction_lost of its mean arc per step over the
-    seven actions (each held from rest; the arc over the second half of `steps`, chord over
-    sinc(turn / 2) step by step). One batch of every action at every drop in DROPS (a battery drop
-    is the CPG's amplitude target scaled down, which `PhysicsFish.amplitude` sets per fish), then
-    interpolated."""
-    n = len(X)
-    acts = np.tile(np.arange(n), len(DROPS))
-    f = PhysicsFish(len(acts), fish)
-    f.amplitude = f.amplitude * np.repeat(1.0 - DROPS, n)
-    poses = []
-    for k in range(steps):
-        f.step(np.asarray(X)[acts])
-        if k >= steps // 2 - 1:
-            poses.append(np.stack(f.pose(), -1))
-    p = np.array(poses)  # [K, N, 3]
-    turn = np.diff(np.unwrap(p[..., 2], axis=0), axis=0)
-    chord = np.hypot(np.diff(p[..., 0], axis=0), np.diff(p[..., 1], axis=0))
-    arc = (chord / np.sinc(turn / 2.0 / np.pi)).mean(0).reshape(len(DROPS), n).mean(1)
-    lost = 1.0 - arc / arc[0]  # rises with the drop
+def battery_drop(fish: FishModel, X, fraction_lost: float, runs) -> float:
+    """The beat's amplitude drop that costs `fish` fraction_lost of its distance over `runs` (each
+    replayed from rest under its recorded actions, `reference.replay`, up to its own last step).
+    Every run at every drop in DROPS in one batch, then interpolated."""
+    dist = replay_distance(fish, X, runs, DROPS)
+    lost = 1.0 - dist / dist[0]  # rises with the drop
     return float(np.interp(fraction_lost, np.maximum.accumulate(lost), DROPS))
 
 
-def to_physics(fish: FishModel, X, effects: dict, h: float) -> tuple[FishModel, list[str]]:
-    """`fish` with the effects found set in its effects block, and the effects it cannot express."""
+def to_physics(fish: FishModel, X, effects: dict, h: float, runs) -> tuple[FishModel, list[str]]:
+    """`fish` with the effects found set in its effects block, and the effects it cannot express.
+    runs: the recorded runs (`data.RunData`) the effects were found on (a battery's speed lost is
+    over what they did)."""
     changes: dict = {}
     missing = []
     for name, p in effects.items():
@@ -80,7 +68,7 @@ def to_physics(fish: FishModel, X, effects: dict, h: float) -> tuple[FishModel, 
         elif name == "actuation_delay":
             changes["delay"] = float(min(p["lag_s"], 0.99 * h))
         elif name == "battery_fade":
-            changes["battery"] = Battery(amplitude_drop=_battery_drop(fish, X, p["fraction_lost"]), frequency_drop=0.0,
+            changes["battery"] = Battery(amplitude_drop=battery_drop(fish, X, p["fraction_lost"], runs), frequency_drop=0.0,
                                          over_s=float(max(p["t1"], 1.0)))
         elif name == "wall_effect":
             changes["walls"] = Walls()

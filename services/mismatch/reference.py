@@ -19,10 +19,12 @@ from koi.services.sim.surrogate import _sinc
 IDLE_M = 3
 
 
-def replay(fish_model, X, runs) -> list[tuple[np.ndarray, np.ndarray]]:
+def replay(fish_model, X, runs, amplitude=None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per run: the simulated arc length [K] (m), turn [K] (rad) and the chord's direction off the
     arc's [K] (rad: the head yaws with the beat) of every step k = 0..K-1 of its recorded actions (a
-    missing k repeats the command before it)."""
+    missing k repeats the command before it; K is the longest run's, so a shorter run's last
+    entries repeat its last command). amplitude: the CPG's amplitude target of each run's fish
+    [len(runs)] (1 = full, as by default; a battery's drop d is 1 - d)."""
     K = max(int(r.k.max()) + 1 for r in runs)
     acts = np.full((len(runs), K), IDLE_M, dtype=np.int64)
     for i, r in enumerate(runs):
@@ -32,6 +34,8 @@ def replay(fish_model, X, runs) -> list[tuple[np.ndarray, np.ndarray]]:
             last = by_k.get(k, last)
             acts[i, k] = last
     fish = PhysicsFish(len(runs), fish_model)
+    if amplitude is not None:
+        fish.amplitude = fish.amplitude * np.asarray(amplitude, dtype=np.float64)
     poses = np.zeros((len(runs), K + 1, 3))
     poses[:, 0] = np.stack(fish.pose(), -1)
     for k in range(K):
@@ -44,6 +48,17 @@ def replay(fish_model, X, runs) -> list[tuple[np.ndarray, np.ndarray]]:
     direction = np.arctan2(np.diff(poses[..., 1], axis=1), np.diff(poses[..., 0], axis=1))
     rot = np.angle(np.exp(1j * (direction - (yaw[:, :-1] + turn / 2.0))))
     return [(arc[i], turn[i], rot[i]) for i in range(len(runs))]
+
+
+def replay_distance(fish_model, X, runs, drops) -> np.ndarray:
+    """The distance (m) the fish swims over all `runs` (each replayed from rest under its recorded
+    actions, up to its own last step) with the beat's amplitude lowered by each of `drops` [D]
+    (a battery's amplitude drop): [D]. All runs at every drop in one batch."""
+    drops = np.asarray(drops, dtype=np.float64)
+    every = list(runs) * len(drops)
+    rep = replay(fish_model, X, every, amplitude=np.repeat(1.0 - drops, len(runs)))
+    dist = np.array([arc[:int(r.k.max()) + 1].sum() for (arc, _, _), r in zip(rep, every)])
+    return dist.reshape(len(drops), len(runs)).sum(1)
 
 
 def reference_steps(steps: Steps, table, fish_model) -> Steps:

@@ -1,6 +1,7 @@
 """koi mismatch --engine physics: runs replayed on the physics fish, corrected.json a fish model."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,6 +15,9 @@ from koi.services.sim.surrogate import SurrogateModel
 
 FISH = FishModel.default()
 X = SurrogateModel.default().X
+# recorded runs as the mapping reads them (their k and m): a weaving run, a straight one, a hard turn
+RUNS = [SimpleNamespace(k=np.arange(16), m=np.array(seq)) for seq in
+        ([0, 6] * 8, [3] * 16, [1] * 16)]
 
 
 def test_vocabulary_maps_to_the_fish_models_knobs():
@@ -21,33 +25,33 @@ def test_vocabulary_maps_to_the_fish_models_knobs():
              "battery_fade": {"fraction_lost": 0.2, "t0": 0.0, "t1": 300.0}, "wall_effect": {"band_m": 0.3, "slowdown": 0.3,
                                                                                              "push_speed": 0.0},
              "yaw_inertia": {"carry": 0.3}}
-    fm, missing = to_physics(FISH, X, found, 0.5)
+    fm, missing = to_physics(FISH, X, found, 0.5, RUNS)
     e = fm.effects
     assert e.current.kind == "uniform" and e.current.velocity == (0.02, -0.01)
     assert e.delay == 0.12 and e.battery.over_s == 300.0 and e.walls is not None
-    # the beat's amplitude drop that costs the fish 20 % of its mean arc over the seven actions
-    assert 0.3 < e.battery.amplitude_drop < 0.7
+    # the beat's amplitude drop that costs the fish 20 % of its distance over the runs' actions
+    assert 0.3 < e.battery.amplitude_drop < 0.8
     faded = FISH.with_effects(battery=Battery(amplitude_drop=e.battery.amplitude_drop, frequency_drop=0.0, over_s=1e-9))
-    assert 1 - mean_arc(faded) / mean_arc(FISH) == pytest.approx(0.2, abs=0.02)
+    assert 1 - distance(faded) / distance(FISH) == pytest.approx(0.2, abs=0.01)
     assert missing == ["yaw_inertia"]
     # a pump along the bottom wall going +x is the counter-clockwise cell
     fm, _ = to_physics(FISH, X, {"pump_current": {"peak_speed": 0.04, "direction": 0.0, "region": [0, 3, 0, 0.5],
-                                                 "falloff_m": 0.15, "shape": "cell"}}, 0.5)
+                                                 "falloff_m": 0.15, "shape": "cell"}}, 0.5, RUNS)
     assert fm.effects.current.kind == "pump" and fm.effects.current.sense == 1.0
 
 
-def mean_arc(model: FishModel, steps: int = 24) -> float:
-    """The mean arc per step (m) of the seven actions held from rest, over the second half."""
-    poses = physics_runs(model, X, np.repeat(np.arange(7), steps).reshape(7, steps))[:, steps // 2:]
+def distance(model: FishModel) -> float:
+    """The distance (m) the fish swims over RUNS' actions from rest, summed over the steps' arcs."""
+    poses = physics_runs(model, X, np.stack([r.m for r in RUNS]))
     turn = np.diff(np.unwrap(poses[..., 2], axis=1), axis=1)
     chord = np.hypot(np.diff(poses[..., 0], axis=1), np.diff(poses[..., 1], axis=1))
-    return float((chord / np.sinc(turn / 2.0 / np.pi)).mean())
+    return float((chord / np.sinc(turn / 2.0 / np.pi)).sum())
 
 
 def test_speed_factor_becomes_added_drag_that_slows_the_fish_by_it():
     from koi.services.mismatch.physics_map import _straight
 
-    fm, _ = to_physics(FISH, X, {"table_misfit": {"speed_factor": 0.85, "actions": []}}, 0.5)
+    fm, _ = to_physics(FISH, X, {"table_misfit": {"speed_factor": 0.85, "actions": []}}, 0.5, RUNS)
     assert fm.effects.added_drag > 0
     assert _straight(fm, X)[0] / _straight(FISH, X)[0] == pytest.approx(0.85, abs=0.03)
 
