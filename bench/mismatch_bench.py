@@ -93,9 +93,9 @@ def draw_physics(name: str, scale: float, rng) -> dict:
     if name == "delay":
         return {"delay": scale * rng.uniform(0.1, 0.2)}
     if name == "battery":
-        # full: the beat's amplitude falls by 0.4-0.6 over 360 s, which costs this fish 7.5-12.5 % of its
-        # speed by the session's end under LOS (physics_speed_lost; the surrogate's cell: 15-30 %); the
-        # half, 0.2-0.3, 4-7 %
+        # full: the beat's amplitude falls by 0.4-0.6 over 360 s, which costs this fish 9-14 % of its
+        # speed by the session's end under LOS (physics_speed_lost on seeds 3000-3009; the surrogate's
+        # cell: 15-30 %); the half, 0.2-0.3, 4.5-8.5 %
         return {"battery": Battery(amplitude_drop=scale * rng.uniform(0.4, 0.6), frequency_drop=0.0, over_s=360.0)}
     if name == "joint_bias":
         b = scale * rng.uniform(0.03, 0.05) * rng.choice([-1, 1])

@@ -69,7 +69,7 @@ SHARE_FADE = 0.01
 """The general bar's share for battery_fade: like a drift of the water it acts on every step (a
 trend over the session that nothing else in the model has), so its z is the evidence, and on
 physics-fish sessions the replay's own spread in the null loss keeps its share small: half-magnitude
-fades (the beat's amplitude down 0.2-0.3 over 360 s, 5-7 % of the speed lost) gave z 5.9-8.5 with
+fades (the beat's amplitude down 0.2-0.3 over 360 s, 6-7 % of the speed lost) gave z 5.9-8.5 with
 shares of 2.0-3.1 %, full ones 5-10 %; effect-free sessions z <= 1.5 at a share of 0.0 % (tuning
 seeds 0-5)."""
 Z_MIN_LARGE = {"wall_effect": 2.0, "pump_current": 2.5}

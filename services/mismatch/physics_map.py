@@ -43,8 +43,8 @@ DROPS = np.linspace(0.0, 0.9, 10)
 
 def battery_drop(fish: FishModel, X, fraction_lost: float, runs) -> float:
     """The beat's amplitude drop that costs `fish` fraction_lost of its distance over `runs` (each
-    replayed from rest under its recorded actions, `reference.replay`, up to its own last step).
-    Every run at every drop in DROPS in one batch, then interpolated."""
+    replayed from rest under its recorded actions, `reference.replay_distance`, up to its own last
+    step): every run at every drop in DROPS in one batch, then interpolated."""
     dist = replay_distance(fish, X, runs, DROPS)
     lost = 1.0 - dist / dist[0]  # rises with the drop
     return float(np.interp(fraction_lost, np.maximum.accumulate(lost), DROPS))
