@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from koi.services.mismatch.data import Steps, with_reference
-from koi.services.sim.physics import PhysicsFish
+from koi.services.sim.experiment import physics_runs
 from koi.services.sim.surrogate import _sinc
 
 IDLE_M = 3
@@ -33,14 +33,7 @@ def replay(fish_model, X, runs, amplitude=None) -> list[tuple[np.ndarray, np.nda
         for k in range(int(r.k.max()) + 1):
             last = by_k.get(k, last)
             acts[i, k] = last
-    fish = PhysicsFish(len(runs), fish_model)
-    if amplitude is not None:
-        fish.amplitude = fish.amplitude * np.asarray(amplitude, dtype=np.float64)
-    poses = np.zeros((len(runs), K + 1, 3))
-    poses[:, 0] = np.stack(fish.pose(), -1)
-    for k in range(K):
-        fish.step(np.asarray(X)[acts[:, k]])
-        poses[:, k + 1] = np.stack(fish.pose(), -1)
+    poses = physics_runs(fish_model, X, acts, amplitude)
     yaw = np.unwrap(poses[..., 2], axis=1)
     chord = np.hypot(np.diff(poses[..., 0], axis=1), np.diff(poses[..., 1], axis=1))
     turn = np.diff(yaw, axis=1)

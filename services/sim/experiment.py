@@ -49,11 +49,14 @@ def surrogate_runs(model: SurrogateModel, actions: np.ndarray) -> np.ndarray:
     return out
 
 
-def physics_runs(fish_model: FishModel, X, actions: np.ndarray) -> np.ndarray:
+def physics_runs(fish_model: FishModel, X, actions: np.ndarray, amplitude=None) -> np.ndarray:
     """Poses [N, K+1, 3] of N physics fish from rest at the origin (heading +x) under actions
-    [N, K] (indices into the inputs X, rad), all in one batch."""
+    [N, K] (indices into the inputs X, rad), all in one batch. amplitude: the CPG's amplitude
+    target of each fish [N] (1 = full, as by default; a battery's drop d is 1 - d)."""
     n, K = actions.shape
     fish = PhysicsFish(n, fish_model)
+    if amplitude is not None:
+        fish.amplitude = fish.amplitude * np.asarray(amplitude, dtype=np.float64)
     out = np.zeros((n, K + 1, 3))
     out[:, 0] = np.stack(fish.pose(), -1)
     for k in range(K):
