@@ -34,7 +34,7 @@ import numpy as np
 from scipy.stats import norm
 
 from koi.services.mismatch.data import RunData, Steps, steps_of
-from koi.services.mismatch.model import NUISANCE, SIGMA_POS, SIGMA_YAW, Candidate, Fitter, candidates, rotate
+from koi.services.mismatch.model import NUISANCE, SIGMA_POS, SIGMA_YAW, Candidate, Fitter, add_shape, candidates, resolve, rotate
 from koi.services.angles import wrap_angle
 from koi.services.guidance.curves import TANK
 from koi.services.sim.effects import Effects, StepState, advance
@@ -346,11 +346,13 @@ def _strip_nuisance(eff: dict, model: list) -> dict:
 
 def _predict_end(table, eff: dict, s: Steps):
     """The simulated pose at each step's end (and its turn), from its measured start."""
+    eff, s = resolve(eff, s)
     st = StepState(s.k, s.m_prev, s.turn_prev, s.t0)
     x, y, yaw, turn = advance(s.x0, s.y0, s.yaw0, s.m, st, table.D if s.D is None else s.D,
                               table.A if s.A is None else s.A, table.ramp_base, table.h,
                               Effects.from_dict(eff) if eff else Effects(), s.dt / table.h)
     x, y = rotate(x, y, s.x0, s.y0, s.rot)
+    x, y, yaw = add_shape(x, y, yaw, s.yaw0, None if s.shape is None else s.shape[:, -1])
     return x, y, yaw, turn
 
 
@@ -378,6 +380,7 @@ def rollout(table, eff: dict, steps: Steps, run: int, K: int, with_path: bool = 
     k = steps.k[idx]
     if not np.all(np.diff(k[:K]) == 1) or not steps.ok[idx[K - 1], -1]:
         return None
+    eff, steps = resolve(eff, steps)
     e = Effects.from_dict(eff) if eff else Effects()
     i0 = idx[0]
     x, y, yaw = np.array([steps.x0[i0]]), np.array([steps.y0[i0]]), np.array([steps.yaw0[i0]])
@@ -389,9 +392,11 @@ def rollout(table, eff: dict, steps: Steps, run: int, K: int, with_path: bool = 
         st = StepState(np.array([steps.k[i]]), m_prev, turn_prev, np.array([steps.t0[i]]))
         D = table.D if steps.D is None else steps.D[i:i + 1]
         A = table.A if steps.A is None else steps.A[i:i + 1]
+        yaw_start = yaw
         x1, y1, yaw, turn = advance(x, y, yaw, np.array([steps.m[i]]), st, D, A, table.ramp_base, table.h, e,
                                     steps.dt[i] / table.h)
-        x, y = rotate(x1, y1, x, y, None if steps.rot is None else steps.rot[i:i + 1])
+        x1, y1 = rotate(x1, y1, x, y, None if steps.rot is None else steps.rot[i:i + 1])
+        x, y, yaw = add_shape(x1, y1, yaw, yaw_start, None if steps.shape is None else steps.shape[i:i + 1, -1])
         m_prev, turn_prev = np.array([steps.m[i]]), turn
         pred.append((x[0], y[0], yaw[0]))
         meas.append((steps.X[i, -1], steps.Y[i, -1], steps.YAW[i, -1]))

@@ -11,7 +11,7 @@ previous step's measured turn, and the session time (s since the file's first me
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -75,6 +75,9 @@ class Steps:
     D: np.ndarray | None = None  # per-step tables [N, 7, 2] (a reference simulator), or None: the table's
     A: np.ndarray | None = None
     rot: np.ndarray | None = None  # [N] rad: the reference's chord direction off the arc's (head yaw with the beat)
+    shape: np.ndarray | None = None  # [N, S, 3]: the reference's pose at TAUS off its arc (m, m body frame; rad)
+    lag_grid: np.ndarray | None = None  # [L] s: command delays the reference was also run at (or None)
+    lag_refs: tuple | None = None  # (D [L, N, 7, 2], A, rot [L, N], shape [L, N, S, 3]) at each of lag_grid
 
     def __len__(self) -> int:
         return len(self.k)
@@ -84,7 +87,20 @@ class Steps:
         kw = {f: getattr(self, f)[idx] for f in ("run", "k", "m", "m_prev", "turn_prev", "t0", "dt", "x0", "y0", "yaw0",
                                                  "X", "Y", "YAW", "ok")}
         return Steps(**kw, runs=self.runs, D=None if self.D is None else self.D[idx],
-                     A=None if self.A is None else self.A[idx], rot=None if self.rot is None else self.rot[idx])
+                     A=None if self.A is None else self.A[idx], rot=None if self.rot is None else self.rot[idx],
+                     shape=None if self.shape is None else self.shape[idx], lag_grid=self.lag_grid,
+                     lag_refs=None if self.lag_refs is None else tuple(a[:, idx] for a in self.lag_refs))
+
+    def at_lag(self, lag: float) -> "Steps":
+        """These steps with the reference run at command delay `lag` (s), interpolated linearly
+        between `lag_grid`'s (clamped to its ends); the steps themselves if there is no grid."""
+        if self.lag_grid is None:
+            return self
+        g = self.lag_grid
+        i = int(np.clip(np.searchsorted(g, lag) - 1, 0, len(g) - 2))
+        w = float(np.clip((lag - g[i]) / (g[i + 1] - g[i]), 0.0, 1.0))
+        D, A, rot, shape = ((1.0 - w) * a[i] + w * a[i + 1] for a in self.lag_refs)
+        return replace(self, D=D, A=A, rot=rot, shape=shape)
 
 
 def fit_pose(track: Track, tq: np.ndarray, window: float = WINDOW_S):

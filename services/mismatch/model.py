@@ -147,7 +147,7 @@ class Fitter:
 
     def predict(self, effects: dict, steps: Steps | None = None):
         """Simulated poses [N, S] at the samples of each step, from its measured start."""
-        s = steps or self.steps
+        effects, s = resolve(effects, steps or self.steps)
         t = self.table
         eff = Effects.from_dict(effects) if effects else Effects()
         tau_ = (TAUS[None, :] * s.dt[:, None]) / t.h
@@ -160,7 +160,8 @@ class Fitter:
                                tau_.ravel())
         shape = tau_.shape
         x, y = rotate(x, y, rep(s.x0), rep(s.y0), None if s.rot is None else rep(s.rot))
-        return x.reshape(shape), y.reshape(shape), yaw.reshape(shape)
+        x, y, yaw = x.reshape(shape), y.reshape(shape), yaw.reshape(shape)
+        return add_shape(x, y, yaw, s.yaw0[:, None], s.shape)
 
     def raw_residuals(self, effects: dict, steps: Steps | None = None):
         """[N, S, 3] residuals (measured - predicted) in sigma units: along-track x, y and heading;
@@ -232,6 +233,25 @@ def rotate(x, y, x0, y0, rot):
     c, s = np.cos(rot), np.sin(rot)
     dx, dy = x - x0, y - y0
     return x0 + c * dx - s * dy, y0 + s * dx + c * dy
+
+
+def resolve(effects: dict, steps: Steps) -> tuple[dict, Steps]:
+    """The effects and steps a prediction runs: where the reference was run at several command
+    delays (`Steps.lag_grid`), an `actuation_delay` is the reference's own at that lag, not the
+    table step's, so it leaves the effects and picks the steps' reference at its lag."""
+    if steps.lag_grid is None or "actuation_delay" not in effects:
+        return effects, steps
+    rest = {k: v for k, v in effects.items() if k != "actuation_delay"}
+    return rest, steps.at_lag(float(effects["actuation_delay"]["lag_s"]))
+
+
+def add_shape(x, y, yaw, yaw0, shape):
+    """Poses with a reference's own path off its arc (`Steps.shape`, body frame of a start
+    heading yaw0) added; shape None: unchanged."""
+    if shape is None:
+        return x, y, yaw
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    return x + c * shape[..., 0] - s * shape[..., 1], y + s * shape[..., 0] + c * shape[..., 1], yaw + shape[..., 2]
 
 
 def _merge_lag(full: list) -> list:

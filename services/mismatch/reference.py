@@ -6,25 +6,29 @@ each recorded run is replayed on the effect-free physics fish from rest under th
 actions (all runs in one batch), and each step's simulated arc length and turn, from the replay,
 stand in for the table's entries of that step (`data.with_reference`). The effects are then fitted
 on top of what the physics fish itself does, exactly as on top of a table.
+
+The replay is seen as the recording is: sampled at the recorded frames' times (each frame placed
+at its fraction of the recorded step it falls in) and read by the same local fit of the poses
+(`data.fit_pose`) at the same action stamps. The fit averages a head that yaws with the beat and a
+turn that bends within a step; read off the replay's exact step boundaries instead, it differed
+from the measured steps by 5-17 mrad per action on noise-free effect-free sessions (a per-action
+"table misfit" that was the measurement's, not the fish's).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from koi.services.mismatch.data import Steps, with_reference
+from koi.services.mismatch.data import TAUS, RunData, Steps, Track, fit_pose, with_reference
 from koi.services.sim.experiment import physics_runs
 from koi.services.sim.surrogate import _sinc
 
 IDLE_M = 3
 
 
-def replay(fish_model, X, runs, amplitude=None) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per run: the simulated arc length [K] (m), turn [K] (rad) and the chord's direction off the
-    arc's [K] (rad: the head yaws with the beat) of every step k = 0..K-1 of its recorded actions (a
-    missing k repeats the command before it; K is the longest run's, so a shorter run's last
-    entries repeat its last command). amplitude: the CPG's amplitude target of each run's fish
-    [len(runs)] (1 = full, as by default; a battery's drop d is 1 - d)."""
+def run_actions(runs) -> np.ndarray:
+    """The recorded actions as replay inputs [len(runs), K] (indices m): a missing k repeats the
+    command before it; K is the longest run's, so a shorter run's last entries repeat its last one."""
     K = max(int(r.k.max()) + 1 for r in runs)
     acts = np.full((len(runs), K), IDLE_M, dtype=np.int64)
     for i, r in enumerate(runs):
@@ -33,7 +37,15 @@ def replay(fish_model, X, runs, amplitude=None) -> list[tuple[np.ndarray, np.nda
         for k in range(int(r.k.max()) + 1):
             last = by_k.get(k, last)
             acts[i, k] = last
-    poses = physics_runs(fish_model, X, acts, amplitude)
+    return acts
+
+
+def replay(fish_model, X, runs, amplitude=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per run: the simulated arc length [K] (m), turn [K] (rad) and the chord's direction off the
+    arc's [K] (rad: the head yaws with the beat) of every step k = 0..K-1 of its recorded actions
+    (`run_actions`), from the replay's exact step boundaries. amplitude: the CPG's amplitude target
+    of each run's fish [len(runs)] (1 = full, as by default; a battery's drop d is 1 - d)."""
+    poses = physics_runs(fish_model, X, run_actions(runs), amplitude)
     yaw = np.unwrap(poses[..., 2], axis=1)
     chord = np.hypot(np.diff(poses[..., 0], axis=1), np.diff(poses[..., 1], axis=1))
     turn = np.diff(yaw, axis=1)
@@ -41,6 +53,35 @@ def replay(fish_model, X, runs, amplitude=None) -> list[tuple[np.ndarray, np.nda
     direction = np.arctan2(np.diff(poses[..., 1], axis=1), np.diff(poses[..., 0], axis=1))
     rot = np.angle(np.exp(1j * (direction - (yaw[:, :-1] + turn / 2.0))))
     return [(arc[i], turn[i], rot[i]) for i in range(len(runs))]
+
+
+def replay_tracks(fish_model, X, runs: list[RunData], delays=(0.0,)) -> list[list[Track]]:
+    """Each run replayed from rest (at the origin, heading +x) under its recorded actions, once
+    for each command delay of `delays` (s; all in one batch), and sampled at its recorded frames'
+    times: a frame a fraction f through recorded step k (from its action's stamp to the next
+    one's) is the replay's pose at (k + f) h, interpolated between the integration substeps;
+    frames before the first action see the fish at rest, frames after the last one go on at h a
+    step. Returns tracks[delay][run]."""
+    h, dt = fish_model.cpg.h, fish_model.dt
+    acts = run_actions(runs)
+    n = len(runs)
+    P = physics_runs(fish_model, X, np.tile(acts, (len(delays), 1)), every_substep=True,
+                     delay=np.repeat(np.asarray(delays, dtype=np.float64), n))  # [D n, K S + 1, 3]
+    yaw = np.unwrap(P[..., 2], axis=1)
+    grid = np.arange(P.shape[1]) * (h / int(round(h / dt)))  # s from the first action
+    times = []
+    for r in runs:
+        tf = r.frames.t
+        j = np.searchsorted(r.t, tf, side="right") - 1  # the recorded action in force (-1: none yet)
+        jc = np.clip(j, 0, len(r.t) - 1)
+        nxt = np.minimum(jc + 1, len(r.t) - 1)
+        whole = (j >= 0) & (jc + 1 < len(r.t)) & (r.k[nxt] == r.k[jc] + 1)
+        dur = np.where(whole, r.t[nxt] - r.t[jc], h)
+        tr = np.where(j >= 0, r.k[jc] * h + (tf - r.t[jc]) / dur * h, 0.0)
+        times.append(np.clip(tr, 0.0, grid[-1]))
+    return [[Track(r.frames.t, np.interp(tr, grid, P[d * n + i, :, 0]), np.interp(tr, grid, P[d * n + i, :, 1]),
+                   np.interp(tr, grid, yaw[d * n + i])) for i, (r, tr) in enumerate(zip(runs, times))]
+            for d in range(len(delays))]
 
 
 def replay_distance(fish_model, X, runs, drops) -> np.ndarray:
@@ -54,15 +95,63 @@ def replay_distance(fish_model, X, runs, drops) -> np.ndarray:
     return dist.reshape(len(drops), len(runs)).sum(1)
 
 
+LAG_GRID = np.array([0.0, 0.04, 0.1, 0.15, 0.2, 0.3, 0.45])
+"""Command delays (s) the runs are also replayed at: an `actuation_delay` is then the physics fish's
+own (its command reaching the CPG late, the beat going on), interpolated between these."""
+
+
 def reference_steps(steps: Steps, table, fish_model) -> Steps:
-    """`steps` with the physics fish's replayed motion as each step's simulator."""
-    rep = replay(fish_model, table.X, steps.runs)
-    n = len(steps)
+    """`steps` with the physics fish's replayed motion, read as the recording is read
+    (`replay_tracks` and `data.fit_pose` at the same times), as each step's simulator: the arc
+    length and turn of the step and of the one before it (`data.with_reference`), the chord's
+    direction, and the replay's own path within the step (`Steps.shape`: where the replay is at
+    each of `data.TAUS` off the arc its start, arc length and turn draw, in the start's body frame).
+    The same for the fish with each command delay of `LAG_GRID` (`Steps.lag_grid`, `lag_refs`)."""
+    per_lag = [_reference(steps, table, tracks) for tracks in replay_tracks(fish_model, table.X, steps.runs, LAG_GRID)]
+    out = per_lag[0]
+    out.lag_grid = LAG_GRID.copy()
+    out.lag_refs = tuple(np.stack([getattr(o, f) for o in per_lag]) for f in ("D", "A", "rot", "shape"))
+    return out
+
+
+def _reference(steps: Steps, table, tracks: list[Track]) -> Steps:
+    """`steps` with the replayed `tracks` (one per run) as their simulator (reference_steps)."""
+    from koi.services.mismatch.model import Fitter
+
+    n, S = len(steps), len(TAUS)
     s_ref, a_ref, rot = np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n)
-    for i in range(n):
-        arc, turn, r = rep[steps.run[i]]
-        k = steps.k[i]
-        s_ref[i, 0], a_ref[i, 0], rot[i] = arc[k], turn[k], r[k]
-        if k > 0:
-            s_ref[i, 1], a_ref[i, 1] = arc[k - 1], turn[k - 1]
-    return with_reference(steps, table, s_ref, a_ref, rot)
+    start = np.zeros((n, 3))
+    along = np.zeros((n, S, 3))
+    for ri, (r, track) in enumerate(zip(steps.runs, tracks)):
+        sel = np.flatnonzero(steps.run == ri)
+        if len(sel) == 0:
+            continue
+        # the replay's fitted pose at every stamp of the run, and its steps k -> k + 1
+        x, y, yaw, _ = fit_pose(track, r.t)
+        at = {int(k): i for i, k in enumerate(r.k)}
+        for col, dk in ((0, 0), (1, -1)):
+            k = steps.k[sel] + dk
+            i0 = np.array([at.get(int(kk), -1) for kk in k])
+            i1 = np.array([at.get(int(kk) + 1, -1) for kk in k])
+            good = (k >= 0) & (i0 >= 0) & (i1 >= 0)
+            i0, i1 = np.where(good, i0, 0), np.where(good, i1, 0)
+            turn = yaw[i1] - yaw[i0]
+            dx, dy = x[i1] - x[i0], y[i1] - y[i0]
+            arc = np.hypot(dx, dy) / _sinc(turn / 2.0, np)
+            s_ref[sel, col] = np.where(good, arc, 0.0)
+            a_ref[sel, col] = np.where(good, turn, 0.0)
+            if col == 0:
+                rot[sel] = np.where(good, np.angle(np.exp(1j * (np.arctan2(dy, dx) - (yaw[i0] + turn / 2.0)))), 0.0)
+                start[sel] = np.stack([x[i0], y[i0], yaw[i0]], -1)
+        t0 = steps.t0[sel] + r.t_session0
+        xs, ys, yaws, _ = fit_pose(track, t0[:, None] + TAUS[None, :] * steps.dt[sel, None])
+        along[sel] = np.stack([xs, ys, yaws], -1)
+    out = with_reference(steps, table, s_ref, a_ref, rot)
+    # the replay's own steps, drawn by the arc from its own start: what the arc leaves out is the shape
+    rs = out.take(np.ones(n, dtype=bool))
+    rs.x0, rs.y0, rs.yaw0 = start[:, 0], start[:, 1], start[:, 2]
+    px, py, pyaw = Fitter(table, rs, 0.0).predict({})
+    ex, ey = along[..., 0] - px, along[..., 1] - py
+    c, s_ = np.cos(start[:, 2])[:, None], np.sin(start[:, 2])[:, None]
+    out.shape = np.stack([c * ex + s_ * ey, -s_ * ex + c * ey, along[..., 2] - pyaw], -1)
+    return out

@@ -49,19 +49,30 @@ def surrogate_runs(model: SurrogateModel, actions: np.ndarray) -> np.ndarray:
     return out
 
 
-def physics_runs(fish_model: FishModel, X, actions: np.ndarray, amplitude=None) -> np.ndarray:
+def physics_runs(fish_model: FishModel, X, actions: np.ndarray, amplitude=None, every_substep: bool = False,
+                 delay=None) -> np.ndarray:
     """Poses [N, K+1, 3] of N physics fish from rest at the origin (heading +x) under actions
     [N, K] (indices into the inputs X, rad), all in one batch. amplitude: the CPG's amplitude
-    target of each fish [N] (1 = full, as by default; a battery's drop d is 1 - d)."""
+    target of each fish [N] (1 = full, as by default; a battery's drop d is 1 - d). delay: each
+    fish's command delay [N] (s; default the model's effects.delay). every_substep: the poses after every integration substep dt instead, [N, K S + 1, 3] with
+    S = h / dt substeps a step (index k S is step k's start)."""
     n, K = actions.shape
     fish = PhysicsFish(n, fish_model)
     if amplitude is not None:
         fish.amplitude = fish.amplitude * np.asarray(amplitude, dtype=np.float64)
-    out = np.zeros((n, K + 1, 3))
+    if delay is not None:
+        fish.delay = np.asarray(delay, dtype=np.float64)
+    h, dt = fish_model.cpg.h, fish_model.dt
+    S = int(round(h / dt)) if every_substep else 1
+    out = np.zeros((n, K * S + 1, 3))
     out[:, 0] = np.stack(fish.pose(), -1)
     for k in range(K):
-        fish.step(np.asarray(X)[actions[:, k]])
-        out[:, k + 1] = np.stack(fish.pose(), -1)
+        u = np.asarray(X)[actions[:, k]]
+        for s in range(1, S):
+            fish.advance(u, s * dt)
+            out[:, k * S + s] = np.stack(fish.pose(), -1)
+        fish.step(u)
+        out[:, (k + 1) * S] = np.stack(fish.pose(), -1)
     out[..., 2] = wrap_angle(out[..., 2])
     return out
 

@@ -69,3 +69,38 @@ def test_physics_session_with_a_current(tmp_path):
     fm = FishModel.load(doc["corrected_model"])  # a fish-model file, loadable by koi sim --fish-model
     assert fm.effects.current is not None and fm.effects.current.velocity[1] > 0.01
     assert doc["fit"]["one_step"]["after"]["position_m"]["median"] < doc["fit"]["one_step"]["before"]["position_m"]["median"]
+
+
+def test_physics_runs_every_substep_holds_the_step_boundaries():
+    acts = np.stack([r.m for r in RUNS])[:, :4]
+    every = physics_runs(FISH, X, acts, every_substep=True)
+    S = int(round(FISH.cpg.h / FISH.dt))
+    assert every.shape == (3, 4 * S + 1, 3)
+    np.testing.assert_allclose(every[:, ::S], physics_runs(FISH, X, acts), atol=1e-12)
+
+
+def test_the_replay_is_read_as_the_recording_is(tmp_path):
+    """On a noise-free effect-free session the replay, seen at the recorded frames and fitted as
+    they are, predicts the measured poses through every step: the head's yaw with the beat and the
+    turn's bend within a step are the replay's too (read off its step boundaries and drawn as arcs,
+    the heading missed by 60-90 mrad mid-step and 5-17 mrad per action at the steps' ends)."""
+    from koi.services.mismatch.data import load, steps_of
+    from koi.services.mismatch.main import clean_fish
+    from koi.services.mismatch.model import Fitter
+    from koi.services.mismatch.reference import reference_steps
+    from koi.services.sim.camera import CameraSpec
+
+    f = tmp_path / "clean.mcap"
+    generate(SessionSpec(runs=4, seed=5, engine="physics", fish_model=FISH, filter_lag=0.0,
+                         camera=CameraSpec(pos_sigma=0.0, yaw_sigma=0.0, latency=0.04, drop=0.0)), f)
+    runs, _, _ = load([f])
+    table = SurrogateModel.default()
+    steps = reference_steps(steps_of(runs, table.h), table, clean_fish(FISH))
+    x, y, yaw = Fitter(table, steps, 100.0).predict({})
+    ok = steps.ok
+    assert ok.mean() > 0.9
+    pos = np.hypot(steps.X - x, steps.Y - y)[ok]
+    hd = np.abs(steps.YAW - yaw)[ok]
+    # what is left is the recording's own rounding of a frame to the fish's 10 ms substeps
+    assert np.sqrt(np.mean(pos ** 2)) < 0.002 and np.sqrt(np.mean(hd ** 2)) < 0.008
+    assert np.abs(hd).max() < 0.03
