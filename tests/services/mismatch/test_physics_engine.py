@@ -104,3 +104,17 @@ def test_the_replay_is_read_as_the_recording_is(tmp_path):
     # what is left is the recording's own rounding of a frame to the fish's 10 ms substeps
     assert np.sqrt(np.mean(pos ** 2)) < 0.002 and np.sqrt(np.mean(hd ** 2)) < 0.008
     assert np.abs(hd).max() < 0.03
+
+
+def test_a_late_command_on_the_physics_fish_is_a_delay_not_yaw_inertia(tmp_path):
+    """The confusable pair on the physics fish: its command reaching the CPG 0.15 s late is named
+    actuation_delay (the replay's own at that lag), not a turn carried across steps."""
+    f = tmp_path / "delay.mcap"
+    generate(SessionSpec(runs=8, seed=4, engine="physics", fish_model=FISH.with_effects(delay=0.15)), f)
+    out = tmp_path / "out"
+    assert main([str(f), "--engine", "physics", "--out", str(out), "--no-report"]) == 0
+    doc = json.loads((out / "mismatch.json").read_text())
+    names = [e["name"] for e in doc["effects"]]
+    assert names[:1] == ["actuation_delay"] and "yaw_inertia" not in names
+    assert doc["effects"][0]["params"]["lag_s"] == pytest.approx(0.15, abs=0.07)
+    assert FishModel.load(doc["corrected_model"]).effects.delay == pytest.approx(0.15, abs=0.07)
