@@ -179,7 +179,7 @@ class PhysicsFish:
         self.eye3 = c(np.eye(3))
         self.t_session = self._zeros(n)
         self.amplitude = self._zeros(n) + 1.0  # the CPG's amplitude target, a share of R (0: stop swimming)
-        self.delay = float(e.delay)  # the command delay, s: the model's, or one per fish [N]
+        self.delay = None  # a command delay per fish [N] (s) in place of the model's effects.delay, or None
         self.reset()
 
     # --- arrays -----------------------------------------------------------------------------------
@@ -499,7 +499,7 @@ class PhysicsFish:
         step. It sees u(k) from tau = d to d + h/2; before d, the previous step's late tail."""
         xp = self.xp
         h = self.model.cpg.h
-        d = self.delay
+        d = self.model.effects.delay if self.delay is None else self.delay
         s = tau - d
         prev = (s + h) < h / 2
         zero = xp.zeros_like(u)
