@@ -17,6 +17,8 @@ from the measured steps by 5-17 mrad per action on noise-free effect-free sessio
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from koi.services.mismatch.data import TAUS, RunData, Steps, Track, fit_pose, with_reference
@@ -47,12 +49,17 @@ def replay(fish_model, X, runs, amplitude=None) -> list[tuple[np.ndarray, np.nda
     of each run's fish [len(runs)] (1 = full, as by default; a battery's drop d is 1 - d)."""
     poses = physics_runs(fish_model, X, run_actions(runs), amplitude)
     yaw = np.unwrap(poses[..., 2], axis=1)
-    chord = np.hypot(np.diff(poses[..., 0], axis=1), np.diff(poses[..., 1], axis=1))
-    turn = np.diff(yaw, axis=1)
-    arc = chord / _sinc(turn / 2.0, np)
-    direction = np.arctan2(np.diff(poses[..., 1], axis=1), np.diff(poses[..., 0], axis=1))
-    rot = np.angle(np.exp(1j * (direction - (yaw[:, :-1] + turn / 2.0))))
+    arc, turn, rot = arc_turn_rot(poses[:, :-1, 0], poses[:, :-1, 1], yaw[:, :-1], poses[:, 1:, 0], poses[:, 1:, 1], yaw[:, 1:])
     return [(arc[i], turn[i], rot[i]) for i in range(len(runs))]
+
+
+def arc_turn_rot(x0, y0, yaw0, x1, y1, yaw1):
+    """A step from pose 0 to pose 1 (m, continuous heading rad) as the table draws it: its arc
+    length (m), turn (rad), and how far (rad) the chord points off the arc's chord direction."""
+    turn = yaw1 - yaw0
+    dx, dy = x1 - x0, y1 - y0
+    arc = np.hypot(dx, dy) / _sinc(turn / 2.0, np)
+    return arc, turn, np.angle(np.exp(1j * (np.arctan2(dy, dx) - (yaw0 + turn / 2.0))))
 
 
 def replay_tracks(fish_model, X, runs: list[RunData], delays=(0.0,)) -> list[list[Track]]:
@@ -135,21 +142,18 @@ def _reference(steps: Steps, table, tracks: list[Track]) -> Steps:
             i1 = np.array([at.get(int(kk) + 1, -1) for kk in k])
             good = (k >= 0) & (i0 >= 0) & (i1 >= 0)
             i0, i1 = np.where(good, i0, 0), np.where(good, i1, 0)
-            turn = yaw[i1] - yaw[i0]
-            dx, dy = x[i1] - x[i0], y[i1] - y[i0]
-            arc = np.hypot(dx, dy) / _sinc(turn / 2.0, np)
+            arc, turn, r_ = arc_turn_rot(x[i0], y[i0], yaw[i0], x[i1], y[i1], yaw[i1])
             s_ref[sel, col] = np.where(good, arc, 0.0)
             a_ref[sel, col] = np.where(good, turn, 0.0)
             if col == 0:
-                rot[sel] = np.where(good, np.angle(np.exp(1j * (np.arctan2(dy, dx) - (yaw[i0] + turn / 2.0)))), 0.0)
+                rot[sel] = np.where(good, r_, 0.0)
                 start[sel] = np.stack([x[i0], y[i0], yaw[i0]], -1)
         t0 = steps.t0[sel] + r.t_session0
         xs, ys, yaws, _ = fit_pose(track, t0[:, None] + TAUS[None, :] * steps.dt[sel, None])
         along[sel] = np.stack([xs, ys, yaws], -1)
     out = with_reference(steps, table, s_ref, a_ref, rot)
     # the replay's own steps, drawn by the arc from its own start: what the arc leaves out is the shape
-    rs = out.take(np.ones(n, dtype=bool))
-    rs.x0, rs.y0, rs.yaw0 = start[:, 0], start[:, 1], start[:, 2]
+    rs = replace(out, x0=start[:, 0], y0=start[:, 1], yaw0=start[:, 2])
     px, py, pyaw = Fitter(table, rs, 0.0).predict({})
     ex, ey = along[..., 0] - px, along[..., 1] - py
     c, s_ = np.cos(start[:, 2])[:, None], np.sin(start[:, 2])[:, None]

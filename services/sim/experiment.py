@@ -54,8 +54,9 @@ def physics_runs(fish_model: FishModel, X, actions: np.ndarray, amplitude=None, 
     """Poses [N, K+1, 3] of N physics fish from rest at the origin (heading +x) under actions
     [N, K] (indices into the inputs X, rad), all in one batch. amplitude: the CPG's amplitude
     target of each fish [N] (1 = full, as by default; a battery's drop d is 1 - d). delay: each
-    fish's command delay [N] (s; default the model's effects.delay). every_substep: the poses after every integration substep dt instead, [N, K S + 1, 3] with
-    S = h / dt substeps a step (index k S is step k's start)."""
+    fish's command delay [N] (s; default the model's effects.delay). every_substep: the poses
+    after every integration substep dt instead, [N, K S + 1, 3] with S = h / dt substeps a step
+    (index k S is step k's start)."""
     n, K = actions.shape
     fish = PhysicsFish(n, fish_model)
     if amplitude is not None:
