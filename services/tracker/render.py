@@ -4,13 +4,20 @@ Draws, through a calibration's homography (so a tilted camera is a calibration w
 are not a rectangle) and its lens distortion if it has one, the tank floor with uneven lighting and vignetting, the walls around it,
 moving caustic ripples, window glare, the robot (a rigid head, two servo links and the
 peduncle with its caudal fin, bent by the joint angles as the physics fish is: link i points
-along yaw - phi_1 - ... - phi_i), its red head marker and yellow tail marker, then sensor noise
-and lens blur. Ground truth is the pose it was given: (x, y) the point the calibration's
+along yaw - phi_1 - ... - phi_i), its red head marker and yellow tail marker, then lens blur and
+sensor noise. Ground truth is the pose it was given: (x, y) the point the calibration's
 `cog_behind_head_marker_m` puts behind the head marker, yaw the head's heading.
 
 Every random choice (lighting field, glare spots, ripple directions, noise) comes from the seed;
 `Look` holds the magnitudes, so a benchmark can render with seeds and magnitudes not used while
 developing.
+
+A 1280x720 frame takes a few ms, so the lab in a box's camera keeps 25 Hz on a small machine
+beside the tracker and the rest: the blur is applied once to the static floor and, per frame,
+only round the fish (the ripples and glare it would also smooth are smooth already); the sensor
+noise is one seeded Gaussian field drawn at start, a window of it at a fresh random offset per
+frame (every pixel a different draw from frame to frame). With a lens distortion the whole
+picture is warped and blurred per frame, as before.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ _WIDTH = ((0.0, 0.012), (0.03, 0.040), (0.08, 0.052), (0.15, 0.048), (0.2, 0.040
           (0.33, 0.024), (0.37, 0.016), (0.40, 0.014))  # (s, full width), m; the fin beyond
 BODY_BGR = (58, 62, 70)
 MARKER_BGR = {"head": (30, 30, 215), "tail": (30, 210, 235)}
+NOISE_PAD = 48  # px: the noise field's margin, the range of a frame's random offset into it
 
 
 ARUCO_LAYOUT = {"dictionary": "DICT_4X4_50", "size_m": 0.12,
@@ -138,7 +146,23 @@ class Renderer:
             img = self._draw_aruco(img, gain)
         self.inside = inside
         self.base_u8 = np.clip(img, 0, 255).astype(np.uint8)
-        self.noise_buf = np.zeros((h, w, 3), np.int16)
+        self.base_blur = self._blur(self.base_u8)
+        self._noise_setup()
+
+    def _noise_setup(self) -> None:
+        """The sensor noise field, (h + NOISE_PAD) x (w + NOISE_PAD) x 3 grey levels rounded, kept as
+        its positive and negative parts (uint8), so that adding one and subtracting the other
+        saturates as adding the signed noise would."""
+        w, h = self.size
+        self.noise_pos = self.noise_neg = None
+        if self.look.noise <= 0:
+            return
+        n = np.rint(self.rng.standard_normal((h + NOISE_PAD, w + NOISE_PAD, 3), dtype=np.float32) * self.look.noise)
+        self.noise_pos = np.clip(n, 0, 255).astype(np.uint8)
+        self.noise_neg = np.clip(-n, 0, 255).astype(np.uint8)
+
+    def _blur(self, img: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(img, (0, 0), self.look.blur) if self.look.blur > 0 else img.copy()
 
     def _draw_aruco(self, img, gain):
         """The layout's ArUco markers printed on the floor (black on white, a white margin round
@@ -213,23 +237,64 @@ class Renderer:
         """One frame with the fish at pose (x, y, yaw) (m, rad; the calibration's point and the
         head's heading) and joint angles `joints` [3] (rad), at time t (s)."""
         look = self.look
-        img = self.base_u8.copy()
-        if look.ripples > 0:
-            cv2.add(img, cv2.cvtColor(self.ripples(t), cv2.COLOR_GRAY2BGR), dst=img)
-        if fish:
-            self._draw_fish(img, x, y, yaw, joints)
-        if look.glare_spots:
-            cv2.add(img, self.glare_u8, dst=img)
-        if self.lens_map is not None:
-            img = cv2.remap(img, *self.lens_map, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        if look.blur > 0:
-            img = cv2.GaussianBlur(img, (0, 0), look.blur)
-        if look.noise > 0:
-            cv2.randn(self.noise_buf, 0.0, look.noise)
-            img = cv2.add(img, self.noise_buf, dtype=cv2.CV_8U)
+        rip = cv2.cvtColor(self.ripples(t), cv2.COLOR_GRAY2BGR) if look.ripples > 0 else None
+        if self.lens_map is not None:  # the whole picture through the lens, then blurred
+            img = self.base_u8.copy()
+            if rip is not None:
+                cv2.add(img, rip, dst=img)
+            if fish:
+                self._fill(img, self._fish_polys(x, y, yaw, joints), (0, 0))
+            if look.glare_spots:
+                cv2.add(img, self.glare_u8, dst=img)
+            img = self._blur(cv2.remap(img, *self.lens_map, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+        else:
+            img = self.base_blur.copy()
+            if rip is not None:
+                cv2.add(img, rip, dst=img)
+            if fish:
+                self._fish_sharp_then_blurred(img, self._fish_polys(x, y, yaw, joints), rip)
+            if look.glare_spots:
+                cv2.add(img, self.glare_u8, dst=img)
+        if self.noise_pos is not None:
+            w, h = self.size
+            dy, dx = (int(v) for v in self.rng.integers(0, NOISE_PAD + 1, 2))
+            cv2.add(img, self.noise_pos[dy:dy + h, dx:dx + w], dst=img)
+            cv2.subtract(img, self.noise_neg[dy:dy + h, dx:dx + w], dst=img)
         return img
 
-    def _draw_fish(self, img, x, y, yaw, joints) -> None:
+    def _fish_sharp_then_blurred(self, img: np.ndarray, polys, rip) -> None:
+        """Draw the fish on the sharp floor and ripples `rip` (BGR, or None) within its bounding box
+        (plus the blur's reach), blur that patch and put its inside, where the blur saw the whole
+        kernel, in `img`."""
+        w, h = self.size
+        allpts = np.concatenate([p for p, _ in polys]) / 16.0
+        reach = int(math.ceil(3 * self.look.blur)) + 2 if self.look.blur > 0 else 1
+        x0, y0 = np.floor(allpts.min(0)).astype(int) - 2 * reach
+        x1, y1 = np.ceil(allpts.max(0)).astype(int) + 2 * reach + 1
+        x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+        if x1 <= x0 or y1 <= y0:
+            return  # the fish is outside the picture
+        patch = self.base_u8[y0:y1, x0:x1].copy()
+        if rip is not None:
+            cv2.add(patch, rip[y0:y1, x0:x1], dst=patch)
+        self._fill(patch, polys, (x0, y0))
+        patch = self._blur(patch)
+        # the patch's border (one reach wide) saw the patch's edge, not the picture: keep img's there
+        # unless the patch reaches the picture's own edge (the blur's border rule is the same)
+        ix0 = x0 if x0 == 0 else x0 + reach
+        iy0 = y0 if y0 == 0 else y0 + reach
+        ix1 = x1 if x1 == w else x1 - reach
+        iy1 = y1 if y1 == h else y1 - reach
+        img[iy0:iy1, ix0:ix1] = patch[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0]
+
+    def _fill(self, img: np.ndarray, polys, origin) -> None:
+        off = np.array([origin[0] * 16, origin[1] * 16], np.int32)
+        for poly, colour in polys:
+            cv2.fillPoly(img, [poly - off], colour, cv2.LINE_AA, shift=4)
+
+    def _fish_polys(self, x, y, yaw, joints) -> list:
+        """The robot's outlines in the picture, [(points [n, 2] int32 in 1/16 px, BGR)]: the body,
+        the caudal fin, then the markers if drawn."""
         pts, ss, dirs = spine(x, y, yaw, joints, self.cal.cog_behind_head_marker_m)
         wid = np.interp(ss, [s for s, _ in _WIDTH], [w for _, w in _WIDTH])
         nrm = np.stack([-np.sin(dirs), np.cos(dirs)], -1)
@@ -241,14 +306,14 @@ class Renderer:
         fin_root = point_at(pts, ss, ss[-1] - 0.05)
         fin = np.array([fin_root + 0.008 * n, tip - 0.03 * d + 0.055 * n, tip - 0.012 * d, tip - 0.03 * d - 0.055 * n,
                         fin_root - 0.008 * n])
-        for poly in (body, fin):
-            cv2.fillPoly(img, [self._int(poly)], BODY_BGR, cv2.LINE_AA, shift=4)
+        polys = [(self._int(body), BODY_BGR), (self._int(fin), BODY_BGR)]
         for name, s in (("head", HEAD_MARKER_FROM_NOSE), ("tail", TAIL_MARKER_FROM_NOSE)) if self.markers else ():
             c = point_at(pts, ss, s)
             r = MARKER_RADIUS[name]
             ang = np.linspace(0, 2 * math.pi, 24, endpoint=False)
             ring = c + r * np.stack([np.cos(ang), np.sin(ang)], -1)
-            cv2.fillPoly(img, [self._int(ring)], MARKER_BGR[name], cv2.LINE_AA, shift=4)
+            polys.append((self._int(ring), MARKER_BGR[name]))
+        return polys
 
     def _int(self, xy) -> np.ndarray:
         return np.round(self.to_px(xy) * 16).astype(np.int32)

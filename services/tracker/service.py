@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
-import time
 
 from koi.proto import Pose
 from koi.services.helpfmt import HelpFormatter
@@ -115,9 +114,11 @@ class PoseOut:
 
 class SyntheticService:
     """`--source synthetic:[WxH]`: each truth frame of the sim (`<prefix>/<fish>/truth`, with the
-    joint angles) is rendered by the synthetic camera and tracked like a camera's frame; frames
-    more than 0.2 s old when their turn comes are skipped (`synthetic.skipped`), as a camera that
-    cannot keep up drops frames."""
+    joint angles) is rendered by the synthetic camera and tracked like a camera's frame. The
+    newest frame is the one taken: a frame still waiting when a newer one has come is skipped
+    (`synthetic.skipped`), as a camera's driver that the tracker cannot keep up with hands over
+    its latest frame and drops the rest. A late sim (truth frames arriving after their stamp)
+    costs no frames by itself."""
 
     def __init__(self, node: Node, cal: Calibration, bridge_s: float, seed: int, mode: str = "marker",
                  background=None):
@@ -130,14 +131,22 @@ class SyntheticService:
             background = self.renderer.render(0.0, 0.0, 0.0, fish=False)
         self.tracker = FrameTracker(cal, bridge_s, mode, background)
         self.out = PoseOut(node, self.tracker)
+        self.waiting = None  # the newest truth frame not yet rendered
         node.subscribe("truth", self.on_truth)
 
     def state(self) -> dict:
         return {"source": "synthetic", "kind": "synthetic", "state": "up", "fps": round(self.out.fps, 2)}
 
     def on_truth(self, msg, _key) -> None:
-        if time.time() - msg.stamp > 0.2:
+        if self.waiting is not None:
             self.node.counters["synthetic.skipped"] += 1
+        else:  # the frame is taken after the messages already queued on the loop: a newer one replaces it
+            self.node.call_soon(self._take)
+        self.waiting = msg
+
+    def _take(self) -> None:
+        msg, self.waiting = self.waiting, None
+        if msg is None:
             return
         frame = self.renderer.render(msg.x, msg.y, msg.yaw, msg.joints, t=msg.t or 0.0)
         pose = self.tracker.step(frame, msg.stamp)
