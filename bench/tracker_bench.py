@@ -12,12 +12,17 @@ published poses against the truth, the share of frames with a detection, and the
 latency from a decoded frame to its pose (median, p95, ms). The MJPG decode (what a USB camera
 sends) is printed beside it.
 
+`--part render`: the synthetic camera (`koi tracker --source synthetic:WxH`, the lab in a box's
+camera) drawing a bent, swimming fish with the default look at each size: ms per frame (median
+and p95 over 100 frames), the share of a 25 Hz frame period it takes.
+
 `--part latency`: a router and `koi tracker --source VIDEO` (the live service, the video played at
 its 25 fps) as processes on loopback and a subscriber here: for every pose, its arrival time here
 minus its `stamp` (the frame's capture time) - capture -> decode -> detect -> filter -> publish ->
 router -> subscriber, for each detector at 1280x720 (median, p95, p99, max, ms).
 
     taskset -c 0 python bench/tracker_bench.py --part fps [--seconds 20]
+    taskset -c 0 python bench/tracker_bench.py --part render
     python bench/tracker_bench.py --part latency
 
 (one core for the frame rate: OpenCV's own threads are set to 1 here and taskset pins the
@@ -151,9 +156,26 @@ def bus_latency(video: Path, detector: str, logs: Path) -> dict:
             c.proc.wait(5)
 
 
+def render_ms(size: str, frames: int = 100) -> tuple[float, float]:
+    """The synthetic camera's time per frame at `size` (median, p95, ms)."""
+    from koi.services.tracker.render import Renderer, default_calibration
+
+    w, h = (int(v) for v in size.split("x"))
+    ren = Renderer(default_calibration((w, h)), seed=11)
+    times = []
+    for i in range(frames):
+        t = 0.04 * i
+        joints = [0.3 * np.sin(2 * np.pi * t + 0.6 * j) for j in range(3)]
+        t0 = time.perf_counter()
+        ren.render(0.6 + 0.01 * i, 1.0 + 0.2 * np.sin(t), 0.3 * np.sin(t), joints, t=t)
+        times.append(time.perf_counter() - t0)
+    ms = np.asarray(times) * 1000
+    return float(np.median(ms)), float(np.percentile(ms, 95))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--part", choices=["fps", "latency", "all"], default="all")
+    ap.add_argument("--part", choices=["fps", "render", "latency", "all"], default="all")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--sizes", nargs="+", default=["1280x720", "1920x1080"])
     ap.add_argument("--detectors", nargs="+", default=["marker", "markerless"])
@@ -174,6 +196,11 @@ def main() -> int:
                           f"deg, p95 {r['yaw_deg'][1]:.2f} deg; detected in {100 * r['detected']:.1f} % of frames; "
                           f"frame-to-pose processing median {r['latency_ms'][0]:.2f} ms, p95 {r['latency_ms'][1]:.2f} ms",
                           flush=True)
+        if a.part in ("render", "all"):
+            for size in a.sizes:
+                med, p95 = render_ms(size)
+                print(f"synthetic camera {size}: {med:.2f} ms per frame (median; p95 {p95:.2f}), "
+                      f"{100 * med / 40:.0f} % of a 25 Hz frame period", flush=True)
         if a.part in ("latency", "all"):
             for det in a.detectors:
                 video = render("1280x720", 12.0, Path(tmp), det)
