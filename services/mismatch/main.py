@@ -93,9 +93,11 @@ def describe(name: str, p: dict, table: SurrogateModel) -> tuple[str, dict]:
         return (f"{what} by {100 * p['fraction_lost']:.0f} % over the session "
                 f"({p['t0']:.0f} to {p['t1']:.0f} s): the battery runs down", {"time": [p["t0"], p["t1"]]})
     if name == "actuator_bias":
-        r = p["rad_per_step"]
+        r, slip = p["rad_per_step"], p.get("slip_rad", 0.0)
+        track = (f", and the fish swims {abs(math.degrees(slip)):.1f} deg to the "
+                 f"{'left' if slip > 0 else 'right'} of its heading (a bent body)" if abs(slip) >= 0.005 else "")
         return (f"Every step turns {abs(r):.3f} rad ({abs(math.degrees(r)):.1f} deg) more to the "
-                f"{'left (counter-clockwise)' if r > 0 else 'right (clockwise)'} than the table says", {})
+                f"{'left (counter-clockwise)' if r > 0 else 'right (clockwise)'} than the table says{track}", {})
     if name == "table_misfit":
         parts = [f"the fish swims {100 * p['speed_factor']:.0f} % of the table's distance per step"]
         parts += [f"action m={a['m']} turns {100 * a['turn_factor']:.0f} % of its table turn" for a in p["actions"]]
@@ -110,7 +112,7 @@ def params_of(name: str, p: dict) -> dict:
             "actuation_delay": ("lag_s",),
             "yaw_inertia": ("carry",), "turn_speed_loss": ("loss_per_rad",), "speed_dependent_turning": ("gain",),
             "wall_effect": ("band_m", "slowdown", "push_speed"), "battery_fade": ("fraction_lost", "turn_share"),
-            "actuator_bias": ("rad_per_step",), "table_misfit": ("speed_factor", "actions")}[name]
+            "actuator_bias": ("rad_per_step", "slip_rad"), "table_misfit": ("speed_factor", "actions")}[name]
     return {k: p.get(k, PARAMS[name].get(k)) for k in keep}
 
 

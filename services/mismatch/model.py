@@ -87,7 +87,7 @@ class Candidate:
             return {n: {"fraction_lost": th[0], "t0": 0.0, "t1": ctx["t_end"],
                         "turn_share": 0.0 if self.variant == "speed" else 1.0}}
         if n == "actuator_bias":
-            return {n: {"rad_per_step": th[0]}}
+            return {n: {"rad_per_step": th[0], "slip_rad": th[1] if self.variant == "slip" else 0.0}}
         if n == "table_misfit":
             if self.variant == "speed":
                 return {n: {"speed_factor": th[0], "actions": []}}
@@ -120,6 +120,8 @@ def candidates() -> list[Candidate]:
     # a weaker beat that keeps its turns (they come from the beat's offset, which it keeps)
     c.append(Candidate("battery_fade", "speed", ["fraction_lost"], [0.0], [0.9], [0.05]))
     c.append(Candidate("actuator_bias", "", ["rad_per_step"], [-0.3], [0.3], [0.0]))
+    # a biased joint also bends the body, so the head points off the way the fish goes
+    c.append(Candidate("actuator_bias", "slip", ["rad_per_step", "slip_rad"], [-0.3, -0.3], [0.3, 0.3], [0.0, 0.0]))
     c.append(Candidate("table_misfit", "speed", ["speed_factor"], [0.3], [2.0], [1.0]))
     c.append(Candidate("table_misfit", "turns", ["speed_factor"] + [f"turn_factor_{m}" for m in range(7)],
                        [0.3] + [-1.0] * 7, [2.0] + [3.0] * 7, [1.0] * 8))

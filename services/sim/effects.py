@@ -13,7 +13,7 @@ each value holds the effect's parameters (SI units, tank frame, heading counter-
 | `speed_dependent_turning` | `gain` | the turn scales with (v/V_max)^gain: a fish still speeding up turns less |
 | `wall_effect` | `band_m` (m), `slowdown` (0..1), `push_speed` (m/s) | within `band_m` of a wall the arc shrinks by up to `slowdown` (at the wall, linearly to 0 at the band's edge) and the fish is pushed away from it at up to `push_speed` |
 | `battery_fade` | `fraction_lost` (0..1), `t0`, `t1` (s of session), `turn_share` (default 1) | the arc falls linearly by `fraction_lost` from session time t0 to t1, then stays; the turn falls by `turn_share` x `fraction_lost` (1: turns fade with the speed; 0: they keep their size, as where turning comes from the beat's offset, which a weaker beat keeps) |
-| `actuator_bias` | `rad_per_step` (rad per step) | every step turns this much more |
+| `actuator_bias` | `rad_per_step` (rad per step), `slip_rad` (rad, default 0) | every step turns this much more; with `slip_rad` the fish also swims that far off its heading (its track's chord turned by `slip_rad` about the step's start, + counter-clockwise: a body bent by a biased joint points its head off the way it goes) |
 | `table_misfit` | `speed_factor`, `actions` [{`m`, `turn_factor`}] | every arc is scaled by speed_factor, action m's turn by its turn_factor |
 
 A fish is released at rest in the tank at each reset, so the water has to speed it up before it
@@ -52,7 +52,7 @@ PARAMS = {
     "speed_dependent_turning": {"gain": 0.0},
     "wall_effect": {"band_m": 0.2, "slowdown": 0.0, "push_speed": 0.0},
     "battery_fade": {"fraction_lost": 0.0, "t0": 0.0, "t1": 600.0, "turn_share": 1.0},
-    "actuator_bias": {"rad_per_step": 0.0},
+    "actuator_bias": {"rad_per_step": 0.0, "slip_rad": 0.0},
     "table_misfit": {"speed_factor": 1.0, "actions": []},
 }
 """Each effect's parameters and the value that leaves the step unchanged."""
@@ -138,6 +138,8 @@ class Effects:
         for name in ("current", "pump_current"):
             if name in self.on and g(name)["pickup_s"] < 0:
                 p.append(f"{name}.pickup_s must be >= 0")
+        if "actuator_bias" in self.on and not abs(g("actuator_bias")["slip_rad"]) < math.pi / 2:
+            p.append("actuator_bias.slip_rad must be within (-pi/2, pi/2) rad")
         if "table_misfit" in self.on and g("table_misfit")["speed_factor"] <= 0:
             p.append("table_misfit.speed_factor must be > 0")
         return p
@@ -282,6 +284,12 @@ def advance(x, y, yaw, m, st: StepState, D, A, ramp_base: float, h: float, eff: 
     else:
         xe, ye, yawe = arc_pose(x, y, yaw, s, a, tau)
         turn = a
+    slip = eff.on.get("actuator_bias", {}).get("slip_rad", 0.0)
+    if slip != 0:
+        # the track's chord turned by the slip about the step's start (a constant crab angle)
+        c, sn = math.cos(slip), math.sin(slip)
+        dx, dy = xe - x, ye - y
+        xe, ye = x + c * dx - sn * dy, y + sn * dx + c * dy
     if any(n in eff.on for n in ("current", "pump_current", "wall_effect")):
         # the water's drift, trapezoidal along the step's path
         dt = tau * h

@@ -118,3 +118,19 @@ def test_a_late_command_on_the_physics_fish_is_a_delay_not_yaw_inertia(tmp_path)
     assert names[:1] == ["actuation_delay"] and "yaw_inertia" not in names
     assert doc["effects"][0]["params"]["lag_s"] == pytest.approx(0.15, abs=0.07)
     assert FishModel.load(doc["corrected_model"]).effects.delay == pytest.approx(0.15, abs=0.07)
+
+
+def test_a_joint_bias_is_a_turn_and_a_slip_not_a_pump(tmp_path):
+    """A joint bias on the physics fish turns every step and bends the body, so the head points off
+    the track (its chord about 0.04 rad clockwise of the unbiased fish's for a 0.03 rad bias): named
+    actuator_bias with that slip, and the slip is not left for a circulation cell to absorb."""
+    f = tmp_path / "bias.mcap"
+    generate(SessionSpec(runs=8, seed=6, engine="physics", fish_model=FISH.with_effects(joint_bias=(0.03,) * 3)), f)
+    out = tmp_path / "out"
+    assert main([str(f), "--engine", "physics", "--out", str(out), "--no-report"]) == 0
+    doc = json.loads((out / "mismatch.json").read_text())
+    names = [e["name"] for e in doc["effects"]]
+    assert names[:1] == ["actuator_bias"] and "pump_current" not in names and "current" not in names
+    p = doc["effects"][0]["params"]
+    assert p["rad_per_step"] > 0.015 and -0.07 < p["slip_rad"] < -0.02
+    assert FishModel.load(doc["corrected_model"]).effects.joint_bias[0] == pytest.approx(0.03, rel=0.4)

@@ -67,6 +67,21 @@ def test_bias_inertia_and_misfit_change_the_turn():
     assert out[3] == pytest.approx(0.5 * a)
 
 
+def test_a_bias_with_a_slip_turns_the_track_not_the_heading():
+    """slip_rad: the step's chord turned by it about the start (+ counter-clockwise), the heading
+    and the arc length as without it; within the step the same angle."""
+    for tau in (1.0, 0.4):
+        x0, y0 = 1.5, 1.0
+        bx, by, byaw, ba = one_step({"actuator_bias": {"rad_per_step": 0.03}}, tau=tau)
+        x, y, yaw, a = one_step({"actuator_bias": {"rad_per_step": 0.03, "slip_rad": -0.05}}, tau=tau)
+        assert (yaw, a) == pytest.approx((byaw, ba))
+        assert math.hypot(x - x0, y - y0) == pytest.approx(math.hypot(bx - x0, by - y0))
+        turned = math.atan2(y - y0, x - x0) - math.atan2(by - y0, bx - x0)
+        assert turned == pytest.approx(-0.05)
+    with pytest.raises(EffectsError, match="slip_rad must be within"):
+        Effects.from_dict({"actuator_bias": {"rad_per_step": 0.0, "slip_rad": 2.0}})
+
+
 def test_delay_moves_under_the_previous_command_first():
     lag = 0.1
     eff = {"actuation_delay": {"lag_s": lag}}
@@ -127,7 +142,7 @@ def test_pump_jet_flows_only_in_its_region():
 def test_numpy_and_torch_agree():
     eff = Effects.from_dict({"current": {"vx": 0.01, "pickup_s": 2.0}, "actuation_delay": {"lag_s": 0.08},
                              "yaw_inertia": {"carry": 0.2}, "wall_effect": {"slowdown": 0.3},
-                             "battery_fade": {"fraction_lost": 0.1},
+                             "battery_fade": {"fraction_lost": 0.1}, "actuator_bias": {"rad_per_step": 0.01, "slip_rad": 0.04},
                              "pump_current": {"peak_speed": 0.03, "shape": "cell", "region": [0, 3, 0, 0.5],
                                               "pickup_s": 1.5}})
     rng = np.random.default_rng(0)
@@ -151,7 +166,7 @@ def test_one_fish_on_floats_gives_the_batchs_numbers(shape):
                              "yaw_inertia": {"carry": 0.2}, "turn_speed_loss": {"loss_per_rad": 0.3},
                              "speed_dependent_turning": {"gain": 0.5},
                              "wall_effect": {"slowdown": 0.3, "push_speed": 0.02, "band_m": 0.3},
-                             "battery_fade": {"fraction_lost": 0.1}, "actuator_bias": {"rad_per_step": 0.02},
+                             "battery_fade": {"fraction_lost": 0.1}, "actuator_bias": {"rad_per_step": 0.02, "slip_rad": -0.03},
                              "table_misfit": {"speed_factor": 0.9, "actions": [{"m": 2, "turn_factor": 0.5}]},
                              "pump_current": {"peak_speed": 0.03, "shape": shape, "region": [0, 3, 0, 0.5],
                                               "pickup_s": 1.0}})
