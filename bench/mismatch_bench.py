@@ -198,7 +198,7 @@ def _one(job) -> dict:
 
     rng = np.random.default_rng([seed, 5, zlib.crc32(effect.encode()), int(scale * 10)])  # crc32: str hash() varies per process
     table = SurrogateModel.default()
-    margin = WALL_MARGIN if effect in ("wall_effect", "pump_current", "walls") else 0.3
+    margin = WALL_MARGIN if effect in ("wall_effect", "pump_current", "pump", "walls") else 0.3
     if engine == "surrogate":
         truth = draw_surrogate(effect, scale, rng) if effect != "none" else {}
         spec = SessionSpec(runs=20, seed=seed, model=table.with_effects(truth), margin=margin)

@@ -253,6 +253,12 @@ class Analysis:
                                  "chosen": False})
                 if passes:
                     passing.append({"cand": cand, "fits": fits, "loss": loss, "z": z, "share": share})
+            passed = {key(r["cand"]) for r in passing}
+            for r in [r for r in passing if r["cand"].refines and r["cand"].refines not in passed]:
+                passing.remove(r)
+                for e in self.log:
+                    if e["round"] == rnd + 1 and (e["name"], e["variant"] or "") == key(r["cand"]):
+                        e["passes"] = False
             best = self._parsimonious(passing, groups)
             last = seen
             if best is None:

@@ -53,6 +53,12 @@ class Candidate:
         return self.name == "pump_current" and self.variant.startswith("cell")
 
     @property
+    def refines(self) -> tuple | None:
+        """(name, variant) of the simpler candidate this one only refines: it may be named only
+        where that one passes on its own (a slip is a biased joint's, so the turn must be there)."""
+        return ("actuator_bias", "") if (self.name, self.variant) == ("actuator_bias", "slip") else None
+
+    @property
     def whole_tank_drift(self) -> bool:
         """A drift of the water over the whole tank: a uniform current or the pump's cell."""
         return self.name == "current" or self.is_cell
