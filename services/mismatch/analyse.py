@@ -247,18 +247,14 @@ class Analysis:
                     print(f"  {cand.name}/{cand.variant}: z {z:.1f} share {share:.3f} size {size:.3f}")
                 local = cand.name in LOCAL_EFFECTS and z >= Z_MIN_LARGE[cand.name] and share >= SHARE_LARGE[cand.name]
                 passes = ((z >= Z_MIN and share >= share_min(cand)) or local) and size >= MIN_SIZE[cand.name]
+                if cand.refines is not None:  # candidates() lists it after the one it refines
+                    passes = passes and any(key(r["cand"]) == cand.refines for r in passing)
                 seen[key(cand)] = z
                 self.log.append({"round": rnd + 1, "name": cand.name, "variant": cand.variant or None, "z": round(z, 3),
                                  "share": round(share, 4), "size": round(size, 4), "passes": bool(passes),
                                  "chosen": False})
                 if passes:
                     passing.append({"cand": cand, "fits": fits, "loss": loss, "z": z, "share": share})
-            passed = {key(r["cand"]) for r in passing}
-            for r in [r for r in passing if r["cand"].refines and r["cand"].refines not in passed]:
-                passing.remove(r)
-                for e in self.log:
-                    if e["round"] == rnd + 1 and (e["name"], e["variant"] or "") == key(r["cand"]):
-                        e["passes"] = False
             best = self._parsimonious(passing, groups)
             last = seen
             if best is None:

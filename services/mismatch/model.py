@@ -22,7 +22,7 @@ from scipy.optimize import least_squares
 
 from koi.services.guidance.curves import TANK
 from koi.services.mismatch.data import TAUS, Steps
-from koi.services.sim.effects import Effects, StepState, advance
+from koi.services.sim.effects import Effects, StepState, advance, turn_about
 from koi.services.sim.surrogate import SurrogateModel
 
 SIGMA_POS = 0.01  # m
@@ -126,7 +126,8 @@ def candidates() -> list[Candidate]:
     # a weaker beat that keeps its turns (they come from the beat's offset, which it keeps)
     c.append(Candidate("battery_fade", "speed", ["fraction_lost"], [0.0], [0.9], [0.05]))
     c.append(Candidate("actuator_bias", "", ["rad_per_step"], [-0.3], [0.3], [0.0]))
-    # a biased joint also bends the body, so the head points off the way the fish goes
+    # a biased joint also bends the body, so the head points off the way the fish goes (after the
+    # plain bias: a refinement is judged after the candidate it refines, `Candidate.refines`)
     c.append(Candidate("actuator_bias", "slip", ["rad_per_step", "slip_rad"], [-0.3, -0.3], [0.3, 0.3], [0.0, 0.0]))
     c.append(Candidate("table_misfit", "speed", ["speed_factor"], [0.3], [2.0], [1.0]))
     c.append(Candidate("table_misfit", "turns", ["speed_factor"] + [f"turn_factor_{m}" for m in range(7)],
@@ -238,9 +239,7 @@ def rotate(x, y, x0, y0, rot):
     direction (None: unchanged)."""
     if rot is None:
         return x, y
-    c, s = np.cos(rot), np.sin(rot)
-    dx, dy = x - x0, y - y0
-    return x0 + c * dx - s * dy, y0 + s * dx + c * dy
+    return turn_about(x, y, x0, y0, np.cos(rot), np.sin(rot))
 
 
 def resolve(effects: dict, steps: Steps) -> tuple[dict, Steps]:

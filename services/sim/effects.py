@@ -263,6 +263,13 @@ class StepState:
     t_session: object
 
 
+def turn_about(x, y, x0, y0, c, s):
+    """Positions (x, y) turned about (x0, y0) by the angle whose cosine and sine are c, s (any
+    namespace: plain floats, numpy, torch)."""
+    dx, dy = x - x0, y - y0
+    return x0 + c * dx - s * dy, y0 + s * dx + c * dy
+
+
 def advance(x, y, yaw, m, st: StepState, D, A, ramp_base: float, h: float, eff: Effects, tau=1.0):
     """The pose a fraction tau (scalar or array, 0..1) through step st.k under action m, from the
     step's start pose (x, y, yaw), and the step's whole turn (rad, for the next step's turn_prev).
@@ -285,11 +292,8 @@ def advance(x, y, yaw, m, st: StepState, D, A, ramp_base: float, h: float, eff: 
         xe, ye, yawe = arc_pose(x, y, yaw, s, a, tau)
         turn = a
     slip = eff.on.get("actuator_bias", {}).get("slip_rad", 0.0)
-    if slip != 0:
-        # the track's chord turned by the slip about the step's start (a constant crab angle)
-        c, sn = math.cos(slip), math.sin(slip)
-        dx, dy = xe - x, ye - y
-        xe, ye = x + c * dx - sn * dy, y + sn * dx + c * dy
+    if slip != 0:  # the track's chord turned by the slip about the step's start (a constant crab angle)
+        xe, ye = turn_about(xe, ye, x, y, math.cos(slip), math.sin(slip))
     if any(n in eff.on for n in ("current", "pump_current", "wall_effect")):
         # the water's drift, trapezoidal along the step's path
         dt = tau * h

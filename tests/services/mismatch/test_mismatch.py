@@ -203,3 +203,15 @@ def test_missing_file_and_bad_flags(tmp, capsys):
     f = session(tmp, "clean", {})
     assert main([str(f), "--out", str(tmp / "o"), "--fish-model", "x.json"]) == 2
     assert "--engine physics" in capsys.readouterr().err
+
+
+def test_a_refinement_is_judged_after_the_candidate_it_refines():
+    """select() lets a refinement (the bias's slip) pass only where the candidate it refines passed
+    earlier in the same round, so candidates() must list that one first."""
+    from koi.services.mismatch.model import candidates
+
+    order = [(c.name, c.variant) for c in candidates()]
+    refining = [(i, c.refines) for i, c in enumerate(candidates()) if c.refines is not None]
+    assert refining
+    for i, target in refining:
+        assert target in order[:i]
