@@ -329,7 +329,9 @@ def main(argv=None) -> int:
         for effect in (*effects, "none"):
             if chosen and effect not in chosen:
                 continue
-            for scale in ((1.0, 0.5) if effect != "none" else (0.0,)):
+            # the physics fish's walls have no magnitude: one cell (a half would be the same sessions)
+            scales = (0.0,) if effect == "none" else (1.0,) if (engine, effect) == ("physics", "walls") else (1.0, 0.5)
+            for scale in scales:
                 for i in range(n):
                     jobs.append((engine, effect, scale, a.seed0 + i))
     out = Path(a.out)
