@@ -36,6 +36,29 @@ from koi.services.sim.fishmodel import FishModel
 from koi.services.sim.surrogate import SurrogateModel
 
 LAB_CAMERA = CameraSpec(pos_sigma=0.003, yaw_sigma=0.02, latency=0.04, drop=0.02)
+RELEASE_CLEARANCE = 0.02
+"""How far (m) the physics fish's body is kept from the walls where it is released, beyond its
+contact half width."""
+
+
+def released(start: tuple, spec: "SessionSpec") -> tuple:
+    """Where the fish is put in the water for a run that should start at `start` (x, y, yaw): there,
+    unless it is the physics fish with walls and part of its body (nose to tail tip, straight) would
+    be in a wall; then moved straight away from the wall until the whole body is in the water, as a
+    lab puts a fish in (a start near a wall otherwise had the contact springs throw the fish out)."""
+    walls = spec.fish_model.effects.walls if spec.engine == "physics" and spec.fish_model is not None else None
+    if walls is None:
+        return start
+    from koi.services.sim.physics import PhysicsFish
+
+    body = PhysicsFish(1, spec.fish_model)
+    body.reset(*start)
+    pts = np.asarray(body.points())[0]  # [5, 2] m
+    lo = walls.half_width + RELEASE_CLEARANCE
+    out = list(start)
+    for axis, size in enumerate(spec.fish_model.effects.tank):
+        out[axis] += max(lo - pts[:, axis].min(), 0.0) - max(pts[:, axis].max() - (size - lo), 0.0)
+    return tuple(float(v) for v in out)
 
 
 @dataclass
@@ -110,6 +133,7 @@ def generate(spec: SessionSpec, out: Path) -> dict:
 
     for run in range(spec.runs):
         P, start = episode_curve(spec.curve, spec.seed * 1000 + 17, run, CurveSpec(margin=spec.margin))
+        start = released(start, spec)
         t_reset = t
         put("path", PathMsg(fish=spec.fish, id=f"run{run}", control_points=[list(map(float, c)) for c in P]), t_reset)
         put("reset", Reset(fish=spec.fish, run=run, x=start[0], y=start[1], yaw=start[2]), t_reset)

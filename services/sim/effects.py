@@ -41,6 +41,8 @@ from koi.services.sim.surrogate import arc_pose, step_increments
 VOCABULARY = ("current", "pump_current", "actuation_delay", "yaw_inertia", "turn_speed_loss",
               "speed_dependent_turning", "wall_effect", "battery_fade", "actuator_bias", "table_misfit")
 """The names of the effects, exactly as model files and mismatch.json spell them."""
+TANK_BOUND = ("pump_current", "wall_effect")
+"""The effects that belong to the tank (its pump, its walls): a path in open water has neither."""
 
 PARAMS = {
     "current": {"vx": 0.0, "vy": 0.0, "pickup_s": 0.0},
@@ -115,6 +117,10 @@ class Effects:
         if problems:
             raise EffectsError(f"{where}: " + "; ".join(problems))
         return e
+
+    def without(self, names) -> "Effects":
+        """These effects with `names` off."""
+        return Effects({k: v for k, v in self.on.items() if k not in names})
 
     def check(self, h: float = 0.5) -> list[str]:
         p = []

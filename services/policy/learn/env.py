@@ -20,7 +20,8 @@ entry; `randomize_bias`: one uniform turn per fish added to every entry of A, ra
 taken from the second's, rad: where in the beat the camera catches the head's yaw).
 
 Effects (a schema-2 model's `effects`, e.g. `koi mismatch`'s corrected.json) act on every step as
-they do in `koi sim`; each fish keeps its previous action and turn, and a session clock for the
+they do in `koi sim` (but on the training line, in open water, the tank's `pump_current` and
+`wall_effect` do not); each fish keeps its previous action and turn, and a session clock for the
 battery fade that starts each run at a time drawn uniformly over the fade's [0, t1] (s).
 """
 
@@ -39,7 +40,7 @@ from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
 from koi.services.guidance.geometry import R_E
 from koi.services.guidance.task import TIME_LIMIT
 from koi.services.angles import wrap_angle
-from koi.services.sim.effects import StepState, advance
+from koi.services.sim.effects import TANK_BOUND, StepState, advance
 from koi.services.sim.surrogate import SurrogateModel
 
 CURVES = ("line", "bezier", "bezier6", "bezier8", "bezier10")
@@ -87,7 +88,8 @@ class FishEnv:
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
         if paths is None:
             paths = [LINE] if cfg.curve == "line" else self._curve_pool(cfg)
-        self.end_counts = not (cfg.curve == "line" and len(paths) == 1 and np.array_equal(paths[0], LINE))
+        open_water = cfg.curve == "line" and len(paths) == 1 and np.array_equal(paths[0], LINE)
+        self.end_counts = not open_water
         table = path.build(paths)
         self.table = table.to(xt, self.device, self.dtype)
         B0, dB0 = evaluate(table.P, np.zeros(len(paths)), 1)
@@ -112,7 +114,8 @@ class FishEnv:
         self.m_prev = z(torch.int64) - 1
         self.turn_prev = z()
         self.t_session = z()
-        self.effects = m.effects
+        # the training line is open water, 30 m long: the tank's pump and walls are not there
+        self.effects = m.effects.without(TANK_BOUND) if open_water else m.effects
         bat = m.effects.on.get("battery_fade")
         self.session_span = float(bat["t1"]) if bat else 0.0
         self.i_prev = z(torch.int64)

@@ -134,3 +134,28 @@ def test_a_joint_bias_is_a_turn_and_a_slip_not_a_pump(tmp_path):
     p = doc["effects"][0]["params"]
     assert p["rad_per_step"] > 0.015 and -0.07 < p["slip_rad"] < -0.02
     assert FishModel.load(doc["corrected_model"]).effects.joint_bias[0] == pytest.approx(0.03, rel=0.4)
+
+
+def test_a_physics_fish_with_walls_is_released_with_its_body_in_the_water():
+    """A run that would start with part of the body in a wall (the contact springs would throw the
+    fish out: 0.6 m in the first step) starts moved straight off that wall; elsewhere, and without
+    walls, the start is kept."""
+    from koi.services.mismatch.sessions import RELEASE_CLEARANCE, released
+    from koi.services.sim.fishmodel import Walls
+    from koi.services.sim.physics import PhysicsFish
+
+    walled = FISH.with_effects(walls=Walls())
+    spec = SessionSpec(engine="physics", fish_model=walled)
+    for start in ((0.06, 1.69, -0.34), (0.1, 0.1, 3.0), (2.95, 1.0, 0.0), (1.5, 1.95, 1.2)):
+        moved = released(start, spec)
+        assert moved[2] == start[2]
+        body = PhysicsFish(1, walled)
+        body.reset(*moved)
+        pts = np.asarray(body.points())[0]
+        lo = Walls().half_width + RELEASE_CLEARANCE
+        assert pts.min(axis=0) == pytest.approx(np.maximum(pts.min(axis=0), lo))
+        assert (pts <= np.array([3.0, 2.0]) - lo + 1e-9).all()
+        assert moved != start
+    assert released((1.5, 1.0, 0.3), spec) == (1.5, 1.0, 0.3)
+    assert released((0.06, 1.69, -0.34), SessionSpec(engine="physics", fish_model=FISH)) == (0.06, 1.69, -0.34)
+    assert released((0.06, 1.69, -0.34), SessionSpec()) == (0.06, 1.69, -0.34)

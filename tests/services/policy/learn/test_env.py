@@ -237,3 +237,25 @@ def test_compiled_env_gives_the_eager_numbers_through_resets(curve):
         assert torch.equal(da, db)
         resets += int(da.sum())
     assert resets > 10  # the reset path ran, with several different numbers of fish
+
+
+def test_the_tanks_pump_and_walls_are_not_on_the_open_water_line():
+    """The training line runs 30 m through open water: a corrected model's wall effect and pump
+    (tank frame, walls at y = 0 and x = 3) must not act there, while a uniform current does; on
+    curves, which lie in the tank, they act."""
+    tank = {"wall_effect": {"band_m": 0.3, "slowdown": 0.8, "push_speed": 0.05},
+            "pump_current": {"peak_speed": 0.05, "direction": 0.0, "region": [0.0, 3.0, 0.0, 0.5], "falloff_m": 0.15}}
+    current = {"current": {"vx": 0.0, "vy": 0.03}}
+
+    def poses(curve, effects):
+        env = FishEnv(EnvConfig(n_envs=32, curve=curve, seed=3, dtype="float64",
+                                model=SurrogateModel.default().with_effects(effects)))
+        for _ in range(6):
+            env.step(torch.full((32,), 3))
+        return env.x.clone(), env.y.clone()
+
+    plain = poses("line", {})
+    assert all(torch.equal(a, b) for a, b in zip(poses("line", tank), plain))
+    assert not torch.allclose(poses("line", current)[1], plain[1])
+    on_curves, clean = poses("bezier", tank), poses("bezier", {})
+    assert not torch.allclose(on_curves[0], clean[0])
