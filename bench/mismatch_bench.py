@@ -307,6 +307,12 @@ def summarise(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def read_results(path: Path) -> list[dict]:
+    """The sessions of a results.json (a list) or of a results.jsonl (one per line)."""
+    text = path.read_text()
+    return [json.loads(line) for line in text.splitlines() if line.strip()] if path.suffix == ".jsonl" else json.loads(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sessions", type=int, default=20, help="sessions per cell (default 20)")
@@ -316,10 +322,11 @@ def main(argv=None) -> int:
     ap.add_argument("--effects", default=None, help="comma-separated subset of effects (default: all, and none)")
     ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     ap.add_argument("--out", default="runs/mismatch-bench")
-    ap.add_argument("--summarise", nargs="+", metavar="results.json", help="only print the table of earlier runs")
+    ap.add_argument("--summarise", nargs="+", metavar="results.json",
+                    help="only print the table of earlier runs (results.json, or the results.jsonl a run writes as it goes)")
     a = ap.parse_args(argv)
     if a.summarise:
-        print(summarise([r for f in a.summarise for r in json.loads(Path(f).read_text())]))
+        print(summarise([r for f in a.summarise for r in read_results(Path(f))]))
         return 0
     jobs = []
     chosen = set(a.effects.split(",")) if a.effects else None
@@ -336,11 +343,14 @@ def main(argv=None) -> int:
                     jobs.append((engine, effect, scale, a.seed0 + i))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "results.jsonl").unlink(missing_ok=True)
     t0 = time.time()
     results = []
     with ProcessPoolExecutor(a.workers) as ex:
         for r in ex.map(one, jobs, chunksize=1):
             results.append(r)
+            with open(out / "results.jsonl", "a") as f:  # as they come: a stopped run keeps what it did
+                f.write(json.dumps(r) + "\n")
             print(f"[{len(results)}/{len(jobs)}] {r['engine']} {r['effect']} x{r['scale']} seed {r['seed']}: "
                   f"found {r['found']} named {r['named']} located {r['located']}", flush=True)
     (out / "results.json").write_text(json.dumps(results, indent=1))
