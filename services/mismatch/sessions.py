@@ -9,7 +9,9 @@ on (the surrogate's arc for that step, or the physics fish). The overhead camera
 reported pose blends `filter_lag` of the previous one); the surrogate fish's head yaws with the
 tail beat (`wobble_rad`, a sine of period 2h in step with the beat). A run ends as guidance ends it
 (off the path, end of the path, time out); the fish is then carried to the next run's start: the
-camera sees it at rest for a second, then nothing until the reset `gap_s` later.
+camera sees it at rest for a second, then nothing until the reset `gap_s` later. The physics fish
+with walls is put in the water whole: a start that would leave part of its body in a wall is moved
+straight off that wall (`released`).
 
 The MCAP file has the recorder's layout (channel per key, msgpack, Koi metadata) with pose, obs,
 action, path and reset; poses carry no k, run or t and have source "camera-sim", as a tracker's.
