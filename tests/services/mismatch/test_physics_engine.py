@@ -153,8 +153,7 @@ def test_a_physics_fish_with_walls_is_released_with_its_body_in_the_water():
         body.reset(*moved)
         pts = np.asarray(body.points())[0]
         lo = Walls().half_width + RELEASE_CLEARANCE
-        assert pts.min(axis=0) == pytest.approx(np.maximum(pts.min(axis=0), lo))
-        assert (pts <= np.array([3.0, 2.0]) - lo + 1e-9).all()
+        assert (pts >= lo - 1e-9).all() and (pts <= np.array(walled.effects.tank) - lo + 1e-9).all()
         assert moved != start
     assert released((1.5, 1.0, 0.3), spec) == (1.5, 1.0, 0.3)
     assert released((0.06, 1.69, -0.34), SessionSpec(engine="physics", fish_model=FISH)) == (0.06, 1.69, -0.34)
