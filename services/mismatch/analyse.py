@@ -53,7 +53,13 @@ MIN_SIZE = {
     "turn_speed_loss": 0.15,  # per rad
     "speed_dependent_turning": 0.3,
     "wall_effect": 0.1,  # slowdown, or push in m/s * 10
-    "battery_fade": 0.05,
+    # fraction of the forward speed lost over the session. A fade's fit on the physics fish reads
+    # low: half-magnitude fades (the beat's amplitude down 0.2-0.3, 4.5-7 % of the speed lost) were
+    # fitted at 0.040-0.070 on tuning seeds 0-11 (z 5.5-8.8, shares 7-15 %): a bar of 5 % missed one
+    # and passed five by under 0.01. Effect-free sessions fitted at most 0.014 (surrogate, z <= 3) and 0.007
+    # (physics); the largest fade beside another effect with z >= 4 and a 1 % share, 0.028 (a
+    # surrogate current session), is under this bar.
+    "battery_fade": 0.035,
     "actuator_bias": 0.006,  # rad per step
     "table_misfit": 0.04,  # |speed_factor - 1|, or a turn changed by 0.02 rad per step
 }
