@@ -63,7 +63,8 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
     torch for the trainer's teacher): poses x, y, yaw [N] (m, rad) starting step k [N], the
     previous action m_prev and turn turn_prev (rad) [N], the progress sample i_prev [N] and the path
     row of each fish in `table` [N]; model_D/model_A: the [7, 2] tables, or [N, 7, 2] with one per
-    fish (the trainer's teacher knows each fish's randomised table). The sequences are a tree:
+    fish (the trainer's teacher knows each fish's randomised table); `effects` likewise may hold a
+    parameter per fish ([N], e.g. the trainer's randomised recoil). The sequences are a tree:
     step j simulates 7^(j+1) branches per fish, each step once (7 + 49 poses for 2 steps)."""
     xp = array_namespace(x)
     n = x.shape[0]
@@ -73,6 +74,7 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
         return xp.reshape(xp.broadcast_to(xp.reshape(a, (n * width, 1)), (n * width, N_ACTIONS)), (-1,))
 
     per_fish = model_D.ndim == 3
+    per_fish_effects = effects.per_fish  # e.g. the trainer's randomised recoil: one value per fish
     fid = xp.arange(n, dtype=xp.int64, device=device(x))
     xs, ys, yaws, kk, m_last, turn_last, i_last, rows_e = x, y, yaw, k, m_prev, turn_prev, i_prev, rows
     cost = xp.zeros_like(x)
@@ -86,7 +88,8 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
         width *= N_ACTIONS
         st = StepState(kk, m_last, turn_last, xp.astype(kk, xs.dtype) * h)
         D, A = (model_D[fid], model_A[fid]) if per_fish else (model_D, model_A)
-        x1, y1, yaw1, turn = advance(xs, ys, yaws, m, st, D, A, ramp_base, h, effects)
+        eff = effects.take(fid) if per_fish_effects else effects
+        x1, y1, yaw1, turn = advance(xs, ys, yaws, m, st, D, A, ramp_base, h, eff)
         yaw1 = wrap_angle(yaw1)
         cost, alive, d, alpha, i1 = score_pose(table, cost, alive, x1, y1, yaw1, i_last, rows_e, j, cfg)
         xs, ys, yaws, m_last, turn_last, i_last, kk = x1, y1, yaw1, m, turn, i1, kk + 1

@@ -8,7 +8,7 @@ each value holds the effect's parameters (SI units, tank frame, heading counter-
 | `current` | `vx`, `vy` (m/s), `pickup_s` (s, default 0) | a uniform water current drifts the fish; a fish released at rest takes it up over `pickup_s` (below) |
 | `pump_current` | `peak_speed` (m/s), `direction` (rad), `region` [xmin, xmax, ymin, ymax] (m), `falloff_m`, `shape` ("jet" or "cell"), `pickup_s` (s, default 0) | a jet: flow of `peak_speed` towards `direction` inside `region`, fading over `falloff_m` outside it; a cell: the tank's circulation cell (stream function sin(pi x/Lx) sin(pi y/Ly)) whose strongest flow, `peak_speed`, is in `region` going towards `direction`; taken up over `pickup_s` as `current` |
 | `actuation_delay` | `lag_s` (s, < h) | a command acts `lag_s` late: the step's first `lag_s` moves under the previous command |
-| `yaw_inertia` | `carry` (0..1) | the step turns (1 - carry) of its own turn plus carry of the previous step's turn |
+| `yaw_inertia` | `carry` (-1..1) | the step turns (1 - carry) of its own turn plus carry of the previous step's turn; a negative carry is a recoil: the step turns more than its own entry and gives part of the previous step's turn back (either way a held input turns its table entry per step) |
 | `turn_speed_loss` | `loss_per_rad` (1/rad) | the step's arc shrinks by the factor 1 - loss_per_rad |turn| |
 | `speed_dependent_turning` | `gain` | the turn scales with (v/V_max)^gain: a fish still speeding up turns less |
 | `wall_effect` | `band_m` (m), `slowdown` (0..1), `push_speed` (m/s) | within `band_m` of a wall the arc shrinks by up to `slowdown` (at the wall, linearly to 0 at the band's edge) and the fish is pushed away from it at up to `push_speed` |
@@ -122,13 +122,25 @@ class Effects:
         """These effects with `names` off."""
         return Effects({k: v for k, v in self.on.items() if k not in names})
 
+    @property
+    def per_fish(self) -> bool:
+        """Whether some parameter is held per fish (an array over the batch, as the batched trainer's
+        randomised recoil) instead of one number for every fish."""
+        return any(getattr(v, "ndim", 0) > 0 for p in self.on.values() for v in p.values())
+
+    def take(self, idx) -> "Effects":
+        """These effects for a batch re-indexed by idx (an index array into the fish): every
+        parameter held per fish is taken at idx, the others stay."""
+        return Effects({n: {k: v[idx] if getattr(v, "ndim", 0) > 0 else v for k, v in p.items()}
+                        for n, p in self.on.items()})
+
     def check(self, h: float = 0.5) -> list[str]:
         p = []
         g = self.on.get
         if "actuation_delay" in self.on and not 0 <= g("actuation_delay")["lag_s"] < h:
             p.append(f"actuation_delay.lag_s must be in [0, {h}) s")
-        if "yaw_inertia" in self.on and not 0 <= g("yaw_inertia")["carry"] < 1:
-            p.append("yaw_inertia.carry must be in [0, 1)")
+        if "yaw_inertia" in self.on and not -1 < g("yaw_inertia")["carry"] < 1:
+            p.append("yaw_inertia.carry must be in (-1, 1) (negative: a recoil)")
         if "battery_fade" in self.on:
             b = g("battery_fade")
             if not 0 <= b["fraction_lost"] < 1 or b["t1"] <= b["t0"]:

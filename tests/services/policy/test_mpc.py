@@ -77,3 +77,38 @@ def test_mpc_with_the_models_effects_uses_them():
     blind = run_episode(biased, P, start, MPCPolicy(base))
     assert knows["e_bar"] < blind["e_bar"]
 
+
+
+def test_the_batched_plan_takes_each_fishs_own_effects():
+    """Effects held per fish (the trainer's randomised recoil, a torch tensor) plan each fish as the
+    one-fish plan with that fish's own number does: the same actions and costs to 1e-9."""
+    from koi.services.guidance.geometry import locate
+    from koi.services.sim.effects import Effects
+
+    model = SurrogateModel.default()
+    rng = np.random.default_rng(8)
+    curves = [random_curve(rng, d) for d in (6, 10)]
+    table = path.build(curves)
+    n = 10
+    rows = np.arange(n) % 2
+    (B0,) = bezier.evaluate(table.P[rows], np.full(n, 0.1))
+    x, y = B0[:, 0] + rng.uniform(-0.1, 0.1, n), B0[:, 1] + rng.uniform(-0.1, 0.1, n)
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    k, m_prev, turn_prev = rng.integers(0, 50, n), rng.integers(0, 7, n), rng.uniform(-0.3, 0.3, n)
+    i_prev = locate(table, x, y, rows).i
+    carry = np.linspace(-0.45, 0.3, n)
+    cfg = MPCConfig()
+    tt = table.to(__import__("array_api_compat.torch", fromlist=["x"]), "cpu", torch.float64)
+    T = lambda a: torch.as_tensor(a)  # noqa: E731
+    best_t, cost_t = plan(tt, T(model.D), T(model.A), model.ramp_base, model.h, Effects({"yaw_inertia": {"carry": T(carry)}}),
+                          T(x), T(y), T(yaw), T(k), T(m_prev), T(turn_prev), T(i_prev), T(rows), cfg)
+    plain = plan(tt, T(model.D), T(model.A), model.ramp_base, model.h, model.effects, T(x), T(y), T(yaw), T(k),
+                 T(m_prev), T(turn_prev), T(i_prev), T(rows), cfg)[1]
+    assert float((cost_t - plain).abs().max()) > 1e-3  # the carries act
+    for j in range(n):
+        one = path.build([curves[rows[j]]])
+        s = slice(j, j + 1)
+        best, cost = plan(one, model.D, model.A, model.ramp_base, model.h, Effects({"yaw_inertia": {"carry": float(carry[j])}}),
+                          x[s], y[s], yaw[s], k[s], m_prev[s], turn_prev[s], i_prev[s], np.zeros(1, dtype=np.int64), cfg)
+        assert int(best[0]) == int(best_t[j])
+        np.testing.assert_allclose(cost[0], cost_t[j].numpy(), atol=1e-9)

@@ -67,6 +67,20 @@ def test_bias_inertia_and_misfit_change_the_turn():
     assert out[3] == pytest.approx(0.5 * a)
 
 
+def test_a_negative_carry_is_a_recoil_and_a_held_input_still_turns_its_entry():
+    """yaw_inertia with carry -r: a step turns (1 + r) x its entry and gives back r of the previous
+    step's turn; a held input settles on the table's turn per step; carry -1 or below is refused."""
+    a = plain(m=5)[3]
+    assert one_step({"yaw_inertia": {"carry": -0.3}}, turn_prev=0.2)[3] == pytest.approx(1.3 * a - 0.3 * 0.2)
+    turn = 0.0
+    for _ in range(60):  # held input m = 5 at a k far into the run (no ramp)
+        turn = one_step({"yaw_inertia": {"carry": -0.4}}, m=5, k=40, m_prev=5, turn_prev=turn)[3]
+    assert turn == pytest.approx(plain(m=5, k=40)[3], abs=1e-9)
+    for bad in (-1.0, 1.0):
+        with pytest.raises(EffectsError, match="carry must be in"):
+            Effects.from_dict({"yaw_inertia": {"carry": bad}})
+
+
 def test_a_bias_with_a_slip_turns_the_track_not_the_heading():
     """slip_rad: the step's chord turned by it about the start (+ counter-clockwise), the heading
     and the arc length as without it; within the step the same angle."""
