@@ -17,7 +17,11 @@ units, applied to what the policy sees, not to the reward) and per-fish randomis
 tables (`randomize_D`: relative spread of D, `randomize_A`: spread of A in rad, both uniform per
 entry; `randomize_bias`: one uniform turn per fish added to every entry of A, rad per step;
 `randomize_split`: one uniform turn per fish added to the first half beat's entries (t_a = 0) and
-taken from the second's, rad: where in the beat the camera catches the head's yaw).
+taken from the second's, rad: where in the beat the camera catches the head's yaw); and a per-fish
+recoil (`randomize_recoil` (lo, hi): drawn uniformly at each reset, the share of the previous
+step's turn the fish gives back, `yaw_inertia` with carry = the model's own carry (0 without one)
+minus the recoil, held per fish in the effects, so a teacher that plans with `env.effects` knows
+each fish's).
 
 Effects (a schema-2 model's `effects`, e.g. `koi mismatch`'s corrected.json) act on every step as
 they do in `koi sim` (but on the training line, in open water, the tank's `pump_current` and
@@ -40,7 +44,7 @@ from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
 from koi.services.guidance.geometry import R_E
 from koi.services.guidance.task import TIME_LIMIT
 from koi.services.angles import wrap_angle
-from koi.services.sim.effects import TANK_BOUND, StepState, advance
+from koi.services.sim.effects import TANK_BOUND, Effects, StepState, advance
 from koi.services.sim.surrogate import SurrogateModel
 
 CURVES = ("line", "bezier", "bezier6", "bezier8", "bezier10")
@@ -66,6 +70,7 @@ class EnvConfig:
     randomize_A: float = 0.0  # half-width of the uniform spread of A per fish, rad
     randomize_bias: float = 0.0  # half-width of a per-fish turn added to every entry of A, rad per step
     randomize_split: float = 0.0  # half-width of a per-fish turn moved from the second half beat to the first, rad
+    randomize_recoil: tuple[float, float] = (0.0, 0.0)  # per-fish recoil, uniform in [lo, hi] (share of the last turn given back)
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"  # float32 for training speed; float64 reproduces the services bit for bit
@@ -116,6 +121,16 @@ class FishEnv:
         self.t_session = z()
         # the training line is open water, 30 m long: the tank's pump and walls are not there
         self.effects = m.effects.without(TANK_BOUND) if open_water else m.effects
+        lo, hi = cfg.randomize_recoil
+        if not 0.0 <= lo <= hi < 1.0:
+            raise ValueError(f"randomize_recoil must be (lo, hi) with 0 <= lo <= hi < 1, got {cfg.randomize_recoil}")
+        self.carry = None
+        if hi > 0:
+            self.carry0 = float(self.effects.on.get("yaw_inertia", {}).get("carry", 0.0))
+            if self.carry0 - hi <= -1.0:
+                raise ValueError(f"the model's yaw_inertia carry {self.carry0} less a recoil of {hi} is not above -1")
+            self.carry = z() + self.carry0  # drawn per fish at each reset; the effects hold this very tensor
+            self.effects = Effects({**self.effects.on, "yaw_inertia": {"carry": self.carry}})
         bat = m.effects.on.get("battery_fade")
         self.session_span = float(bat["t1"]) if bat else 0.0
         self.i_prev = z(torch.int64)
@@ -187,6 +202,8 @@ class FishEnv:
             if cfg.randomize_split > 0:  # the beat's turn split differently between its halves (t_a 0 and 1)
                 split = cfg.randomize_split * (2 * torch.rand(n, 1, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
                 self.A[ids] = self.A[ids] + torch.stack([split, -split], dim=-1)
+        if self.carry is not None:  # in place: self.effects holds this tensor
+            self.carry[ids] = self.carry0 - self._uniform(n, *self.cfg.randomize_recoil)
         args = (x, y, yaw, self.k[ids], self.i_prev[ids], rows)
         if self.cfg.compile:
             for a in args:
@@ -274,6 +291,8 @@ class PhysicsFishEnv(FishEnv):
 
         if cfg.compile:
             raise ValueError("the physics fish's environment is not compiled")
+        if cfg.randomize_recoil[1] > 0:
+            raise ValueError("randomize_recoil is the surrogate's: the physics fish's recoil comes from its body")
         self.fish = PhysicsFish(cfg.n_envs, fish_model, xp=xt, device=cfg.device)
         self.X = torch.as_tensor(cfg.model.X, dtype=torch.float64, device=cfg.device)
         super().__init__(dataclasses.replace(cfg, dtype="float64"), paths)

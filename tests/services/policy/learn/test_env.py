@@ -259,3 +259,34 @@ def test_the_tanks_pump_and_walls_are_not_on_the_open_water_line():
     assert not torch.allclose(poses("line", current)[1], plain[1])
     on_curves, clean = poses("bezier", tank), poses("bezier", {})
     assert not torch.allclose(on_curves[0], clean[0])
+
+
+def test_a_randomised_recoil_is_drawn_per_fish_at_each_reset_and_steps_each_fish_by_its_own():
+    """randomize_recoil: each fish's yaw_inertia carry is the model's own less a recoil drawn in
+    [lo, hi] at its reset, and its step is the effects' step with that fish's carry."""
+    from koi.services.sim.effects import Effects, StepState, advance
+
+    T = SurrogateModel.default()
+    for base, model in ((0.0, T), (0.1, T.with_effects({"yaw_inertia": {"carry": 0.1}}))):
+        env = FishEnv(EnvConfig(n_envs=64, curve="line", dtype="float64", seed=2, randomize_recoil=(0.1, 0.3),
+                                model=model))
+        assert env.effects.per_fish
+        c = env.carry.clone()
+        assert float(c.max()) <= base - 0.1 + 1e-12 and float(c.min()) >= base - 0.3 - 1e-12
+        assert float(c.std()) > 0.03  # drawn per fish, not one for all
+        m = torch.randint(0, 7, (64,), generator=torch.Generator().manual_seed(0))
+        for _ in range(3):
+            x0, y0, yaw0, k0, mp, tp = (v.clone() for v in (env.x, env.y, env.yaw, env.k, env.m_prev, env.turn_prev))
+            env.step(m)
+            for i in range(0, 64, 9):
+                st = StepState(int(k0[i]), int(mp[i]), float(tp[i]), 0.0)
+                ref = advance(float(x0[i]), float(y0[i]), float(yaw0[i]), int(m[i]), st, T.D, T.A, T.ramp_base, T.h,
+                              Effects({"yaw_inertia": {"carry": float(c[i])}}))
+                assert float(env.turn_prev[i]) == pytest.approx(ref[3], abs=1e-12)
+                assert float(env.x[i]) == pytest.approx(ref[0], abs=1e-12)
+        env.reset(torch.arange(8))
+        assert not torch.equal(env.carry[:8], c[:8]) and torch.equal(env.carry[8:], c[8:])
+    with pytest.raises(ValueError, match="randomize_recoil"):
+        FishEnv(EnvConfig(n_envs=4, randomize_recoil=(0.3, 0.1)))
+    plain = FishEnv(EnvConfig(n_envs=4))
+    assert plain.carry is None and not plain.effects.per_fish
