@@ -18,10 +18,20 @@ Why each choice (the figures are in the README and on the learning issue):
   model, as the physics fish and the robot are not. A per-fish drift (`--randomize-bias`) and a
   per-fish split of the beat's turn between its halves (`--randomize-split`) are available but
   off: with them the student did worse, not better, on the physics fish (README).
+- A recoil drawn per fish is there but off (`recoil`, `--recoil LO HI`: uniform in [LO, HI] per
+  fish, `yaw_inertia` with carry -r, a step turning (1 + r) x its table entry and giving back r of
+  the previous step's turn, so a held input still turns its entry; the privileged teacher knows
+  each fish's). Table 1 was measured with held inputs, which hide how a body that has just turned
+  swings back: the physics fish under random inputs turns about twice its table entry and gives
+  back 0.84 of the previous one's (least squares; carry -0.40 fitted on its measured turns), and
+  `koi mismatch` on its sessions finds each step's heading falling against the previous step's
+  command. With `--recoil 0 0.4` the student followed the physics fish at 1.026 x LOS's e_bar
+  instead of 1.174, the surrogate at 0.892 instead of 0.864 (bench/deploy_bench.py, README): off
+  while it spends most of the surrogate's margin and still does not beat LOS on the physics fish.
 - Network: two hidden layers of 64 (tanh); the one ONNX input `obs` [batch, 5] is unchanged
   (the observation carries what the student needs: no action history).
 Explicit flags override the recipe (`--envs`, `--hidden`, `--lr`, `--obs-noise`, `--randomize-D`,
-`--randomize-A`, `--d0`, `--alpha0`, `--curve`, `--max-seconds`, `--teacher-horizon`, ...);
+`--randomize-A`, `--d0`, `--alpha0`, `--curve`, `--max-seconds`, `--teacher-horizon`, `--recoil`, ...);
 train.json records the recipe and what was overridden. SIGINT or SIGTERM ends the round in
 progress and writes the policy so far (train.json: `"complete": false`; exit status 128 + signal).
 """
@@ -60,6 +70,7 @@ DEPLOY = {
     "hidden": [64, 64],
     "lr": 3e-3,
     "teacher_horizon": 3,
+    "recoil": [0.0, 0.0],
     "max_seconds": 600.0,
 }
 """The deploy recipe's settings (see the module docstring for why)."""
@@ -67,7 +78,7 @@ DEPLOY = {
 OVERRIDABLE = {"envs": "envs", "curve": "curve", "d0": "d0", "alpha0": "alpha0", "obs_noise": "obs_noise",
                "randomize_D": "randomize_D", "randomize_A": "randomize_A", "randomize_bias": "randomize_bias",
                "randomize_split": "randomize_split", "hidden": "hidden", "lr": "lr",
-               "teacher_horizon": "teacher_horizon", "max_seconds": "max_seconds"}
+               "teacher_horizon": "teacher_horizon", "recoil": "recoil", "max_seconds": "max_seconds"}
 """Recipe setting -> the koi train flag (argparse dest) that overrides it."""
 NOT_APPLICABLE = ("algo", "rollout", "entropy", "gamma", "compile", "resume", "window", "threshold", "max_episodes")
 """Flags of the RL protocols that mean nothing to the deploy recipe: given with it, they are an error."""
@@ -94,7 +105,7 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     n_curve = max(1, rec["envs"] - n_line)
     common = dict(obs_noise=tuple(rec["obs_noise"]), randomize_D=rec["randomize_D"], randomize_A=rec["randomize_A"],
                   randomize_bias=rec["randomize_bias"], randomize_split=rec["randomize_split"],
-                  device=a.device, model=model, alpha0=tuple(rec["alpha0"]))
+                  randomize_recoil=tuple(rec["recoil"]), device=a.device, model=model, alpha0=tuple(rec["alpha0"]))
     envs = [FishEnv(EnvConfig(n_envs=n_curve, curve=rec["curve"], curve_d0=tuple(rec["d0"]), n_curves=rec["n_curves"],
                               seed=a.seed * 1000, **common))]
     if n_line:

@@ -55,15 +55,15 @@ DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue
 }
 
 
-def _number(kind, lo=None, hi=None, lo_open=False, what=""):
-    """An argparse type: `kind` (int or float) within [lo, hi] ((lo, hi] with lo_open)."""
+def _number(kind, lo=None, hi=None, lo_open=False, what="", hi_open=False):
+    """An argparse type: `kind` (int or float) within [lo, hi] (open at lo with lo_open, at hi with hi_open)."""
 
     def parse(text: str):
         try:
             v = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not {'a whole number' if kind is int else 'a number'}") from None
-        if v != v or (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi):
+        if v != v or (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and (v >= hi if hi_open else v > hi)):
             raise argparse.ArgumentTypeError(f"{text} is out of range: {what}")
         return v
 
@@ -88,6 +88,9 @@ def parser() -> argparse.ArgumentParser:
                     "randomised tables, 64x64; see services/policy/learn/recipe.py); explicit flags override it")
     ap.add_argument("--teacher-horizon", type=POSITIVE_INT, help="--recipe deploy: the MPC teacher's look-ahead, "
                     "steps (default 3)")
+    ap.add_argument("--recoil", type=_number(float, 0.0, 1.0, hi_open=True, what="must be in [0, 1)"), nargs=2,
+                    metavar=("LO", "HI"), help="--recipe deploy: the share of the previous step's turn a training "
+                    "fish gives back, drawn per fish uniformly in [LO, HI] (default 0 0: none; e.g. 0 0.4)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the fish and the networks (default 0)")
     ap.add_argument("--envs", type=POSITIVE_INT, help="fish stepped together (default: a2c 256, ppo 128)")
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
@@ -187,8 +190,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.recipe:
         return _main_recipe(ap, a, argv)
-    if a.teacher_horizon is not None:
-        ap.error("--teacher-horizon belongs to --recipe deploy")
+    for flag in ("teacher_horizon", "recoil"):
+        if getattr(a, flag) is not None:
+            ap.error(f"--{flag.replace('_', '-')} belongs to --recipe deploy")
     d = DEFAULTS[a.algo]
     for name in ("envs", "lr", "rollout", "entropy", "gamma"):
         if getattr(a, name) is None:
@@ -422,6 +426,13 @@ def _main_recipe(ap: argparse.ArgumentParser, a, argv) -> int:
         model = SurrogateModel.load(a.model) if a.model else SurrogateModel.default()
     except ModelError as exc:
         ap.exit(2, f"koi train: error: {exc}\n")
+    lo, hi = a.recoil if a.recoil is not None else recipe.DEPLOY["recoil"]
+    if lo > hi:
+        ap.error(f"--recoil {lo} {hi}: LO must not exceed HI")
+    carry = model.effects.on.get("yaw_inertia", {}).get("carry", 0.0)
+    if hi > 0 and carry - hi <= -1.0:
+        ap.error(f"a recoil of up to {hi} (--recoil) on the model's own yaw_inertia carry {carry} leaves a carry of "
+                 "-1 or less")
     out = Path(a.out or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     doc = recipe.run(a, explicit, model, out)

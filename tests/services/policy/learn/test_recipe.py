@@ -57,10 +57,29 @@ def test_flags_of_the_rl_protocols_are_refused(flag, tmp_path, capsys):
     assert f"{flag[0]} does not apply to --recipe deploy" in capsys.readouterr().err
 
 
-def test_the_teacher_horizon_belongs_to_the_recipe(tmp_path, capsys):
+@pytest.mark.parametrize("flag", [["--teacher-horizon", "2"], ["--recoil", "0", "0.3"]])
+def test_the_recipes_own_flags_belong_to_the_recipe(flag, tmp_path, capsys):
     with pytest.raises(SystemExit):
-        train.main(["--teacher-horizon", "2", "--out", str(tmp_path)])
-    assert "--teacher-horizon belongs to --recipe deploy" in capsys.readouterr().err
+        train.main([*flag, "--out", str(tmp_path)])
+    assert f"{flag[0]} belongs to --recipe deploy" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag, msg", [(["--recoil", "0.3", "0.1"], "LO must not exceed HI"),
+                                       (["--recoil", "0", "1.0"], "must be in [0, 1)")])
+def test_a_recoil_range_that_cannot_be_is_refused(flag, msg, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main(["--recipe", "deploy", *flag, "--out", str(tmp_path)])
+    assert e.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_the_recipes_recoil_is_off_unless_asked_for(short_recipe):
+    from koi.services.policy.learn import recipe
+
+    _, doc = short_recipe
+    assert doc["config"]["settings"]["recoil"] == [0.0, 0.0]
+    assert all(e["randomize_recoil"] == [0.0, 0.0] for e in doc["env"])
+    rec, over = recipe.settings({"recoil": [0.0, 0.4]})
+    assert rec["recoil"] == [0.0, 0.4] and over == ["recoil"]
 
 
 def test_soft_labels_prefer_the_cheaper_action():
