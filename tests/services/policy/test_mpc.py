@@ -32,24 +32,31 @@ def test_mpc_needs_the_path_and_the_pose():
         MPCPolicy(cfg=MPCConfig(horizon=0))
 
 
-def test_the_batched_plan_decides_as_the_one_fish_plan():
-    """The trainer's teacher (torch, many fish on many paths) and the loop's MPC (numpy, one fish)
-    are one function: the same actions and costs to 1e-9 in float64."""
-    model = SurrogateModel.default()
-    rng = np.random.default_rng(4)
-    curves = [random_curve(rng, d) for d in (6, 8, 10)]
+def fish_near_curves(seed: int, degrees, n: int, m_lo: int, turn: float):
+    """n fish near the starts of random curves of these degrees (fish i on curve i mod len), with a
+    random heading, step, previous action (m_lo..6) and previous turn (within +-turn rad), and
+    their progress samples: (curves, table, rows, x, y, yaw, k, m_prev, turn_prev, i_prev)."""
+    from koi.services.guidance.geometry import locate
+
+    rng = np.random.default_rng(seed)
+    curves = [random_curve(rng, d) for d in degrees]
     table = path.build(curves)
-    n = 12
-    rows = np.arange(n) % 3
+    rows = np.arange(n) % len(curves)
     (B0,) = bezier.evaluate(table.P[rows], np.full(n, 0.1))
     x, y = B0[:, 0] + rng.uniform(-0.1, 0.1, n), B0[:, 1] + rng.uniform(-0.1, 0.1, n)
     yaw = rng.uniform(-math.pi, math.pi, n)
     k = rng.integers(0, 50, n)
-    m_prev = rng.integers(-1, 7, n)
-    turn_prev = rng.uniform(-0.2, 0.2, n)
-    from koi.services.guidance.geometry import locate
+    m_prev = rng.integers(m_lo, 7, n)
+    turn_prev = rng.uniform(-turn, turn, n)
+    return curves, table, rows, x, y, yaw, k, m_prev, turn_prev, locate(table, x, y, rows).i
 
-    i_prev = locate(table, x, y, rows).i
+
+def test_the_batched_plan_decides_as_the_one_fish_plan():
+    """The trainer's teacher (torch, many fish on many paths) and the loop's MPC (numpy, one fish)
+    are one function: the same actions and costs to 1e-9 in float64."""
+    model = SurrogateModel.default()
+    curves, table, rows, x, y, yaw, k, m_prev, turn_prev, i_prev = fish_near_curves(4, (6, 8, 10), 12, -1, 0.2)
+    n = 12
     cfg = MPCConfig()
     tt = table.to(__import__("array_api_compat.torch", fromlist=["x"]), "cpu", torch.float64)
     T = lambda a: torch.as_tensor(a)  # noqa: E731
@@ -82,20 +89,11 @@ def test_mpc_with_the_models_effects_uses_them():
 def test_the_batched_plan_takes_each_fishs_own_effects():
     """Effects held per fish (the trainer's randomised recoil, a torch tensor) plan each fish as the
     one-fish plan with that fish's own number does: the same actions and costs to 1e-9."""
-    from koi.services.guidance.geometry import locate
     from koi.services.sim.effects import Effects
 
     model = SurrogateModel.default()
-    rng = np.random.default_rng(8)
-    curves = [random_curve(rng, d) for d in (6, 10)]
-    table = path.build(curves)
     n = 10
-    rows = np.arange(n) % 2
-    (B0,) = bezier.evaluate(table.P[rows], np.full(n, 0.1))
-    x, y = B0[:, 0] + rng.uniform(-0.1, 0.1, n), B0[:, 1] + rng.uniform(-0.1, 0.1, n)
-    yaw = rng.uniform(-math.pi, math.pi, n)
-    k, m_prev, turn_prev = rng.integers(0, 50, n), rng.integers(0, 7, n), rng.uniform(-0.3, 0.3, n)
-    i_prev = locate(table, x, y, rows).i
+    curves, table, rows, x, y, yaw, k, m_prev, turn_prev, i_prev = fish_near_curves(8, (6, 10), n, 0, 0.3)
     carry = np.linspace(-0.45, 0.3, n)
     cfg = MPCConfig()
     tt = table.to(__import__("array_api_compat.torch", fromlist=["x"]), "cpu", torch.float64)
