@@ -54,6 +54,21 @@ LINE_START_S = 1.0
 """Where along the line starts are placed, metres."""
 
 
+def recoil_problem(effects, recoil) -> str | None:
+    """Why a per-fish recoil range (lo, hi) cannot be drawn for fish with these effects, or None:
+    the range must lie in [0, 1) with lo <= hi, and the model's own yaw_inertia carry less hi must
+    stay above -1."""
+    lo, hi = recoil
+    if not (0.0 <= lo and hi < 1.0):
+        return f"LO and HI must lie in [0, 1), got {lo} {hi}"
+    if lo > hi:
+        return f"LO must not exceed HI, got {lo} {hi}"
+    carry = effects.on.get("yaw_inertia", {}).get("carry", 0.0)
+    if hi > 0 and carry - hi <= -1.0:
+        return f"a recoil of up to {hi} on the model's own yaw_inertia carry {carry} leaves a carry of -1 or less"
+    return None
+
+
 @dataclass
 class EnvConfig:
     """Configuration of the batched environment (units in each field's comment)."""
@@ -121,14 +136,12 @@ class FishEnv:
         self.t_session = z()
         # the training line is open water, 30 m long: the tank's pump and walls are not there
         self.effects = m.effects.without(TANK_BOUND) if open_water else m.effects
-        lo, hi = cfg.randomize_recoil
-        if not 0.0 <= lo <= hi < 1.0:
-            raise ValueError(f"randomize_recoil must be (lo, hi) with 0 <= lo <= hi < 1, got {cfg.randomize_recoil}")
+        problem = recoil_problem(self.effects, cfg.randomize_recoil)
+        if problem:
+            raise ValueError(f"randomize_recoil: {problem}")
         self.carry = None
-        if hi > 0:
+        if cfg.randomize_recoil[1] > 0:
             self.carry0 = float(self.effects.on.get("yaw_inertia", {}).get("carry", 0.0))
-            if self.carry0 - hi <= -1.0:
-                raise ValueError(f"the model's yaw_inertia carry {self.carry0} less a recoil of {hi} is not above -1")
             self.carry = z() + self.carry0  # drawn per fish at each reset; the effects hold this very tensor
             self.effects = Effects({**self.effects.on, "yaw_inertia": {"carry": self.carry}})
         bat = m.effects.on.get("battery_fade")

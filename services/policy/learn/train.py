@@ -39,7 +39,7 @@ import torch
 
 import koi.services
 from koi.services.policy.learn.a2c import A2C, A2CConfig, greedy_eval
-from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv, PhysicsFishEnv
+from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv, PhysicsFishEnv, recoil_problem
 from koi.services.policy.learn.nets import (CheckpointError, PolicyNet, ValueNet, load_checkpoint, make_checkpoint,
                                            weights_version)
 from koi.services.policy.learn.stoprule import StopRule
@@ -426,13 +426,9 @@ def _main_recipe(ap: argparse.ArgumentParser, a, argv) -> int:
         model = SurrogateModel.load(a.model) if a.model else SurrogateModel.default()
     except ModelError as exc:
         ap.exit(2, f"koi train: error: {exc}\n")
-    lo, hi = a.recoil if a.recoil is not None else recipe.DEPLOY["recoil"]
-    if lo > hi:
-        ap.error(f"--recoil {lo} {hi}: LO must not exceed HI")
-    carry = model.effects.on.get("yaw_inertia", {}).get("carry", 0.0)
-    if hi > 0 and carry - hi <= -1.0:
-        ap.error(f"a recoil of up to {hi} (--recoil) on the model's own yaw_inertia carry {carry} leaves a carry of "
-                 "-1 or less")
+    problem = recoil_problem(model.effects, a.recoil if a.recoil is not None else recipe.DEPLOY["recoil"])
+    if problem:
+        ap.error(f"--recoil: {problem}")
     out = Path(a.out or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     doc = recipe.run(a, explicit, model, out)
