@@ -89,7 +89,7 @@ def main() -> int:
             acc = {n: {m: [] for m in ("e_bar", "e_max", "k_o", "completion")} for n in ("policy", "los", "mpc")}
             for es in a.eval_seeds:
                 curves = eval_curves(es, 1, a.repeats, (0.05, 0.2), 0.3)
-                res = evaluate({"policy": lambda: pol, "los": lambda: LOSPolicy(model=model),
+                res = evaluate({"policy": pol.fresh, "los": lambda: LOSPolicy(model=model),
                                 "mpc": lambda: MPCPolicy(model)}, model, curves, fm, cam, camera_seed=es)
                 for n in acc:
                     for m in acc[n]:

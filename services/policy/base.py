@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from typing import Protocol
 
+M_PREV_DEFAULT = 3
+"""The previous action a policy that sees it (`last_action`) is given before a run's first step:
+X^4, the straight command u = 0."""
+
 
 class Policy(Protocol):
     """A policy decides action m (0..6, index into X^1..X^7) from s_k = [t_a, v, d, alpha, beta]."""

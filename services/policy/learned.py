@@ -1,16 +1,24 @@
 """Learned policies behind the Policy interface: a Koi checkpoint (torch) or an ONNX model
 (onnxruntime). Both decide greedily: the action of highest probability (the argmax of the logits).
 
+A policy trained with `last_action` also reads the action its fish swam in the previous step: the
+policy keeps it (its own last decision, or the action the caller says it sent instead:
+`see_action`), starting each run (`reset`) from M_PREV_DEFAULT. Such a policy has state per fish,
+so a caller running several fish at once gives each its own (`fresh`).
+
 torch and onnxruntime are imported only when such a policy is loaded, so a service serving the
 LOS baseline does not pay for them.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from pathlib import Path
 
 import numpy as np
+
+from koi.services.policy.base import M_PREV_DEFAULT
 
 TEST_OBS = np.array([[0, 0.0, 0.0, 0.0, 0.0], [1, 0.3, 0.2, -0.5, 0.3], [0, 0.2, -0.6, 3.0, -3.0]], dtype=np.float32)
 
@@ -20,25 +28,44 @@ class PolicyLoadError(ValueError):
 
 
 class LearnedPolicy:
-    """Greedy policy over a logits function obs [B, 5] -> [B, 7]."""
+    """Greedy policy over a logits function (obs [B, 5], m_prev [B, 1] or None) -> [B, 7]; with
+    `last_action` it feeds the previous step's action as m_prev."""
 
-    def __init__(self, logits_fn, name: str, fmt: str):
-        self.logits_fn, self.name, self.format = logits_fn, name, fmt
+    def __init__(self, logits_fn, name: str, fmt: str, last_action: bool = False):
+        self.logits_fn, self.name, self.format, self.last_action = logits_fn, name, fmt, bool(last_action)
         self.version = name.split("/", 1)[-1]
+        self.m_prev = M_PREV_DEFAULT
 
     def reset(self) -> None:
-        pass
+        self.m_prev = M_PREV_DEFAULT
 
-    def logits(self, obs: np.ndarray) -> np.ndarray:
-        return np.asarray(self.logits_fn(np.asarray(obs, dtype=np.float32)))
+    def fresh(self) -> "LearnedPolicy":
+        """The same policy (weights shared) with its own per-run state, reset."""
+        other = copy.copy(self)
+        other.reset()
+        return other
+
+    def logits(self, obs: np.ndarray, m_prev=None) -> np.ndarray:
+        """Logits [B, 7] for obs [B, 5]; m_prev [B, 1] (action indices) or None: the default."""
+        m = None if m_prev is None or not self.last_action else np.asarray(m_prev, dtype=np.float32)
+        return np.asarray(self.logits_fn(np.asarray(obs, dtype=np.float32), m))
+
+    def see_action(self, m: int) -> None:
+        """The action that was sent this step, when it was not this policy's (a stand-in decided)."""
+        self.m_prev = int(m)
 
     def act(self, t_a: int, v: float, d: float, alpha: float, beta: float) -> int:
-        return int(np.argmax(self.logits(np.array([[t_a, v, d, alpha, beta]], dtype=np.float32))[0]))
+        obs = np.array([[t_a, v, d, alpha, beta]], dtype=np.float32)
+        m = int(np.argmax(self.logits(obs, np.array([[self.m_prev]], dtype=np.float32))[0]))
+        self.m_prev = m
+        return m
 
 
 def _check(policy: LearnedPolicy) -> LearnedPolicy:
     try:
         out = policy.logits(TEST_OBS)
+        if policy.last_action:  # and with a previous action per row
+            policy.logits(TEST_OBS, np.array([[0], [3], [6]], dtype=np.float32))
     except Exception as exc:
         raise PolicyLoadError(f"test forward pass failed ({type(exc).__name__}: {str(exc)[:200]})") from None
     if out.shape != (3, 7):
@@ -60,11 +87,11 @@ def load_policy_bytes(blob: bytes, fmt: str) -> LearnedPolicy:
         except CheckpointError as exc:
             raise PolicyLoadError(str(exc)) from None
 
-        def logits(obs):
+        def logits(obs, m_prev=None):
             with torch.no_grad():
-                return actor(torch.from_numpy(obs)).numpy()
+                return actor(torch.from_numpy(obs), None if m_prev is None else torch.from_numpy(m_prev)).numpy()
 
-        return _check(LearnedPolicy(logits, f"{ck['algo']}/{ck['version']}", fmt))
+        return _check(LearnedPolicy(logits, f"{ck['algo']}/{ck['version']}", fmt, actor.last_action))
     if fmt == "onnx":
         try:
             from koi.services.policy.learn.export import OnnxPolicyRunner
@@ -73,7 +100,7 @@ def load_policy_bytes(blob: bytes, fmt: str) -> LearnedPolicy:
         except Exception as exc:
             raise PolicyLoadError(f"not a usable ONNX policy ({type(exc).__name__}: {str(exc)[:200]})") from None
         name = runner.metadata.get("koi_policy") or f"onnx/{hashlib.sha256(blob).hexdigest()[:12]}"
-        return _check(LearnedPolicy(runner, name, fmt))
+        return _check(LearnedPolicy(runner, name, fmt, runner.last_action))
     raise PolicyLoadError(f"unknown policy format {fmt!r}")
 
 

@@ -222,6 +222,8 @@ class PolicyService:
 
     def _switch(self, policy, msg) -> None:
         old = self.policy.name
+        if self.last_action is not None and hasattr(policy, "see_action"):
+            policy.see_action(self.last_action.m)  # mid-run: the fish swims the action sent last
         self.policy = policy
         self.node.counters["swapped.policy"] += 1
         self.node.config["policy"] = policy.name

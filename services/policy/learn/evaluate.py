@@ -178,7 +178,7 @@ def main(argv=None) -> int:
             learned = load_policy_file(a.policy)
         except PolicyLoadError as exc:
             ap.exit(2, f"koi eval: error: {exc}\n")
-        policies[learned.name] = lambda: learned
+        policies[learned.name] = learned.fresh  # a policy per run: one that sees its last action keeps it
     policies["los"] = lambda: LOSPolicy(model=model)
     policies["mpc"] = lambda: MPCPolicy(model, MPCConfig(horizon=a.mpc_horizon))
     if a.policy == "mpc":

@@ -3,7 +3,11 @@
 PolicyNet maps s_k = [t_a, v, d, alpha, beta] (raw units) to 7 logits; the fixed observation
 scaling is its first operation, so it travels inside the checkpoint and the ONNX graph. Its
 layers are laid out like rsl-rl's MLP (Linear, activation, ..., Linear, numbered from 0), so a
-PPO actor trained with rsl-rl loads into it unchanged.
+PPO actor trained with rsl-rl loads into it unchanged. A PolicyNet built with `last_action`
+also sees m_prev, the action index (0..6) the fish swam in the previous step (M_PREV_DEFAULT,
+the straight action, before the first): its own weights `prev` (Linear(1, first hidden), no
+bias) add (m_prev - 3) / 3 to the first layer, so the observation input stays [B, 5] and a
+single default m_prev [1, 1] broadcasts over any batch (the ONNX input's initializer default).
 
 A checkpoint (`policy.pt`, torch.save of a dict of plain types and tensors, loadable with
 weights_only=True) holds: format "koi-policy", format_version, algo, net (hidden sizes,
@@ -24,6 +28,7 @@ from torch import nn
 
 from koi.services.guidance.geometry import R_E
 from koi.services.guidance.task import OBS_ORDER
+from koi.services.policy.base import M_PREV_DEFAULT
 
 OBS_SCALE = (1.0, 0.3, R_E, math.pi, math.pi)
 """Each observation is divided by this before the first layer: t_a, v (m/s), d (m), alpha, beta (rad)."""
@@ -44,21 +49,34 @@ def mlp(n_in: int, n_out: int, hidden: tuple[int, ...], activation: str) -> nn.S
 
 
 class PolicyNet(nn.Module):
-    """Actor: obs [B, 5] -> logits [B, 7]. The paper's network: one hidden layer of 20 units."""
+    """Actor: obs [B, 5] (and, with `last_action`, m_prev [B, 1] or [1, 1]) -> logits [B, 7]. The
+    paper's network: one hidden layer of 20 units, no last action."""
 
-    def __init__(self, hidden: tuple[int, ...] = (20,), activation: str = "tanh"):
+    def __init__(self, hidden: tuple[int, ...] = (20,), activation: str = "tanh", last_action: bool = False):
         super().__init__()
-        self.hidden, self.activation = tuple(hidden), activation
+        self.hidden, self.activation, self.last_action = tuple(hidden), activation, bool(last_action)
         self.register_buffer("obs_scale", torch.tensor(OBS_SCALE, dtype=torch.float32))
         self.mlp = mlp(5, N_ACTIONS, self.hidden, activation)
+        if self.last_action:
+            if not self.hidden:
+                raise ValueError("a policy with last_action needs a hidden layer")
+            self.prev = nn.Linear(1, self.hidden[0], bias=False)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.mlp(obs / self.obs_scale)
+    def forward(self, obs: torch.Tensor, m_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """m_prev (action indices as floats, [B, 1] or [1, 1]; default M_PREV_DEFAULT) is used only by
+        a net with `last_action`; the others ignore it."""
+        x = obs / self.obs_scale
+        if not self.last_action:
+            return self.mlp(x)
+        if m_prev is None:
+            m_prev = torch.full((1, 1), float(M_PREV_DEFAULT), dtype=x.dtype, device=x.device)
+        h = self.mlp[0](x) + self.prev((m_prev.to(x.dtype) - 3.0) / 3.0)
+        return self.mlp[1:](h)
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor) -> torch.Tensor:
+    def act(self, obs: torch.Tensor, m_prev: torch.Tensor | None = None) -> torch.Tensor:
         """Greedy action indices [B] (the deployment rule: highest probability)."""
-        return torch.argmax(self(obs), dim=-1)
+        return torch.argmax(self(obs, m_prev), dim=-1)
 
 
 class ValueNet(nn.Module):
@@ -86,7 +104,7 @@ def make_checkpoint(actor: PolicyNet, algo: str, actions, model: dict, config: d
                     critic: nn.Module | None = None, optimizer=None) -> dict:
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION, "algo": algo,
-        "net": {"hidden": list(actor.hidden), "activation": actor.activation},
+        "net": {"hidden": list(actor.hidden), "activation": actor.activation, "last_action": actor.last_action},
         "actor": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
         "critic": {k: v.detach().cpu() for k, v in critic.state_dict().items()} if critic is not None else None,
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
@@ -116,7 +134,7 @@ def load_checkpoint(source) -> tuple[PolicyNet, dict]:
         raise CheckpointError(f"checkpoint observation order {ck.get('obs_order')} is not {list(OBS_ORDER)}")
     try:
         net = ck["net"]
-        actor = PolicyNet(tuple(net["hidden"]), net["activation"])
+        actor = PolicyNet(tuple(net["hidden"]), net["activation"], bool(net.get("last_action", False)))
         actor.load_state_dict(ck["actor"])
     except Exception as exc:
         raise CheckpointError(f"checkpoint weights do not fit the network ({str(exc)[:200]})") from None
