@@ -90,7 +90,7 @@ def greedy_eval(actor: nn.Module, env: FishEnv) -> float:
     result = torch.full((env.n,), float("nan"))
     with torch.no_grad():
         for _ in range(env.cfg.k_max + 1):
-            a = torch.argmax(actor(obs.float()), dim=-1)
+            a = torch.argmax(actor(obs.float(), env.last_actions()), dim=-1)
             obs, _, done, info = env.step(a)
             first = done & torch.isnan(result)
             result[first] = info["episode_reward"][first].float().cpu()

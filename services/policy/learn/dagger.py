@@ -2,8 +2,9 @@
 
 The teacher is the look-ahead controller of `koi.services.policy.mpc` (its `plan`, batched in
 torch over every fish of the batched environment): it knows the pose, the path and the table, the
-student sees only s_k = [t_a, v, d, alpha, beta] (with the camera-like noise of the recipe). Each
-round the fish swim `steps_per_round` steps; the teacher labels every state they visit; the
+student sees only s_k = [t_a, v, d, alpha, beta] (with the camera-like noise of the recipe) and,
+if its net has `last_action`, the action its fish swam in the previous step (exact: the policy
+service knows what it sent). Each round the fish swim `steps_per_round` steps; the teacher labels every state they visit; the
 student is fitted to all labels so far (cross-entropy against soft labels: the softmin of the
 teacher's least cost of each first action, temperature `tau` metres, so near-ties between actions
 teach a near-even choice instead of an arbitrary one). Round 0 is driven by the teacher, the later
@@ -81,11 +82,12 @@ class Dagger:
         for _ in range(self.cfg.steps_per_round):
             for j, env in enumerate(envs):
                 m_t, cost = teacher(env, self.mpc)
-                self.obs.append(obs[j].float().cpu())
+                seen = torch.cat([obs[j].float(), env.last_actions()], dim=1)  # [N, 6]: s_k, m_prev
+                self.obs.append(seen.cpu())
                 self.labels.append(soft_labels(cost, self.cfg.tau).float().cpu())
                 if student_drives:
                     with torch.no_grad():
-                        m = torch.argmax(self.actor(obs[j].float()), dim=-1)
+                        m = torch.argmax(self._logits(seen), dim=-1)
                 else:
                     m = m_t
                 obs[j], _, done, info = env.step(m)
@@ -98,6 +100,12 @@ class Dagger:
                     self.episodes += int(ep.numel())
         return [s / c if c else math.nan for s, c in zip(sums, counts)]
 
+    def _logits(self, seen: torch.Tensor) -> torch.Tensor:
+        """The student's logits for stored inputs [B, 6] (s_k, m_prev; a net without
+        `last_action` reads only s_k)."""
+        seen = seen.to(next(self.actor.parameters()).device)
+        return self.actor(seen[:, :5], seen[:, 5:6])
+
     def fit(self, updates: int) -> float:
         """`updates` minibatch steps of cross-entropy on all labels so far; the last minibatch's loss."""
         X, Y = torch.cat(self.obs), torch.cat(self.labels)
@@ -105,7 +113,7 @@ class Dagger:
         loss = torch.zeros(())
         for _ in range(updates):
             idx = torch.randint(0, X.shape[0], (self.cfg.batch,), generator=self.gen)
-            logits = self.actor(X[idx].to(dev))
+            logits = self._logits(X[idx])
             loss = -(Y[idx].to(dev) * torch.log_softmax(logits, dim=-1)).sum(dim=-1).mean()
             self.optimizer.zero_grad()
             loss.backward()
@@ -116,7 +124,7 @@ class Dagger:
         """Share of (the last n) labelled states where the student's greedy action is the teacher's."""
         X, Y = torch.cat(self.obs)[-n:], torch.cat(self.labels)[-n:]
         with torch.no_grad():
-            a = torch.argmax(self.actor(X.to(next(self.actor.parameters()).device)), dim=-1).cpu()
+            a = torch.argmax(self._logits(X), dim=-1).cpu()
         return float((a == torch.argmax(Y, dim=-1)).float().mean())
 
     def train(self, envs: list[FishEnv], max_seconds: float, log=None, interrupted=lambda: False) -> dict:
@@ -150,3 +158,26 @@ class Dagger:
                 break
         return {"rounds": rounds, "stopped_by": reason, "best_student_return": best,
                 "wall_s": time.perf_counter() - t0}
+
+    def fine_tune(self, envs: list[FishEnv], rounds: int, max_seconds: float, log=None,
+                  interrupted=lambda: False) -> dict:
+        """`rounds` more student-driven rounds over envs (e.g. the training envs and the physics
+        fish's), each followed by `updates` gradient steps on all labels so far; stops early at
+        max_seconds or interrupted() after a round. Returns {"rounds", "stopped_by", "wall_s"}."""
+        t0 = time.perf_counter()
+        rows, reason = [], "rounds"
+        for r in range(rounds):
+            returns = self.collect(envs, student_drives=True)
+            loss = self.fit(self.cfg.updates)
+            row = {"round": r, "driver": "student", "returns": returns, "loss": loss, "agreement": self.agreement(),
+                   "labels": sum(o.shape[0] for o in self.obs), "wall_s": time.perf_counter() - t0}
+            rows.append(row)
+            if log:
+                log(row)
+            if interrupted():
+                reason = "interrupted"
+                break
+            if time.perf_counter() - t0 > max_seconds:
+                reason = "max_seconds"
+                break
+        return {"rounds": rows, "stopped_by": reason, "wall_s": time.perf_counter() - t0}

@@ -17,7 +17,9 @@ units, applied to what the policy sees, not to the reward) and per-fish randomis
 tables (`randomize_D`: relative spread of D, `randomize_A`: spread of A in rad, both uniform per
 entry; `randomize_bias`: one uniform turn per fish added to every entry of A, rad per step;
 `randomize_split`: one uniform turn per fish added to the first half beat's entries (t_a = 0) and
-taken from the second's, rad: where in the beat the camera catches the head's yaw); and a per-fish
+taken from the second's, rad: where in the beat the camera catches the head's yaw; `randomize_speed`
+(lo, hi): one factor per fish, uniform, on every entry of D: a fish faster or slower than its
+table as a whole, as the physics fish, 1.2 x Table 1's speed, is); and a per-fish
 recoil (`randomize_recoil` (lo, hi): drawn uniformly at each reset, the share of the previous
 step's turn the fish gives back, `yaw_inertia` with carry = the model's own carry (0 without one)
 minus the recoil, held per fish in the effects, so a teacher that plans with `env.effects` knows
@@ -44,6 +46,7 @@ from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
 from koi.services.guidance.geometry import R_E
 from koi.services.guidance.task import TIME_LIMIT
 from koi.services.angles import wrap_angle
+from koi.services.policy.base import M_PREV_DEFAULT
 from koi.services.sim.effects import TANK_BOUND, Effects, StepState, advance
 from koi.services.sim.surrogate import SurrogateModel
 
@@ -85,6 +88,7 @@ class EnvConfig:
     randomize_A: float = 0.0  # half-width of the uniform spread of A per fish, rad
     randomize_bias: float = 0.0  # half-width of a per-fish turn added to every entry of A, rad per step
     randomize_split: float = 0.0  # half-width of a per-fish turn moved from the second half beat to the first, rad
+    randomize_speed: tuple[float, float] = (1.0, 1.0)  # per-fish factor on all of D, uniform in [lo, hi]
     randomize_recoil: tuple[float, float] = (0.0, 0.0)  # per-fish recoil, uniform in [lo, hi] (share of the last turn given back)
     seed: int = 0
     device: str = "cpu"
@@ -123,7 +127,10 @@ class FishEnv:
         self.h = m.h
         self.D0 = torch.as_tensor(m.D, dtype=self.dtype, device=self.device)
         self.A0 = torch.as_tensor(m.A, dtype=self.dtype, device=self.device)
-        self.randomized = any(v > 0 for v in (cfg.randomize_D, cfg.randomize_A, cfg.randomize_bias, cfg.randomize_split))
+        if not 0 < cfg.randomize_speed[0] <= cfg.randomize_speed[1]:
+            raise ValueError(f"randomize_speed needs 0 < lo <= hi, got {tuple(cfg.randomize_speed)}")
+        self.randomized = any(v > 0 for v in (cfg.randomize_D, cfg.randomize_A, cfg.randomize_bias, cfg.randomize_split)) \
+            or tuple(cfg.randomize_speed) != (1.0, 1.0)
         self.D = self.D0.expand(self.n, 7, 2).clone() if self.randomized else self.D0
         self.A = self.A0.expand(self.n, 7, 2).clone() if self.randomized else self.A0
         self.noise = torch.tensor([0.0, *cfg.obs_noise], dtype=self.dtype, device=self.device)
@@ -209,6 +216,8 @@ class FishEnv:
             cfg = self.cfg
             self.D[ids] = self.D0 * (1.0 + cfg.randomize_D * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1))
             self.A[ids] = self.A0 + cfg.randomize_A * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
+            if tuple(cfg.randomize_speed) != (1.0, 1.0):  # one speed factor per fish on all of its D
+                self.D[ids] = self.D[ids] * self._uniform(n, *cfg.randomize_speed)[:, None, None]
             if cfg.randomize_bias > 0:  # one bias per fish on every action: a fish that drifts to one side
                 bias = cfg.randomize_bias * (2 * torch.rand(n, 1, 1, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
                 self.A[ids] = self.A[ids] + bias
@@ -231,6 +240,11 @@ class FishEnv:
         if bool(torch.any(self.noise > 0)):
             return self.obs_raw + self.noise * torch.randn(self.obs_raw.shape, generator=self.gen, device=self.device, dtype=self.dtype)
         return self.obs_raw
+
+    def last_actions(self):
+        """What a policy with `last_action` is given beside s_k: each fish's previous action index
+        as a float [N, 1], M_PREV_DEFAULT (the straight action) before its first step."""
+        return torch.where(self.m_prev < 0, M_PREV_DEFAULT, self.m_prev).to(torch.float32)[:, None]
 
     # --- step -----------------------------------------------------------------------------------
     def _motion(self, x0, y0, yaw0, k0, m, D, A, m_prev, turn_prev, t_session):

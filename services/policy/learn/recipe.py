@@ -28,10 +28,23 @@ Why each choice (the figures are in the README and on the learning issue):
   command. With `--recoil 0 0.4` the student followed the physics fish at 1.026 x LOS's e_bar
   instead of 1.174, the surrogate at 0.892 instead of 0.864 (bench/deploy_bench.py, README): off
   while it spends most of the surrogate's margin and still does not beat LOS on the physics fish.
-- Network: two hidden layers of 64 (tanh); the one ONNX input `obs` [batch, 5] is unchanged
-  (the observation carries what the student needs: no action history).
+- A speed factor per fish on its whole table (`randomize_speed`, `--randomize-speed LO HI`, off:
+  1 1): the physics fish swims 1.2 x Table 1's speed (`koi mismatch`), and a student that never
+  saw so fast a fish reads its v outside what it learned. With `--randomize-speed 1.0 1.4
+  --recoil 0 0.4` the student followed the physics fish at 1.015 x LOS (recoil alone 1.026), the
+  surrogate at 0.894: it now swims the physics fish as its teacher does (the MPC: 1.019), so what
+  is left is the teacher's (README, "Measured").
+- Network: two hidden layers of 64 (tanh); the one ONNX input `obs` [batch, 5]. `--last-action on`
+  gives the student the action its fish swam in the previous step too (a second ONNX input
+  `m_prev` with an initializer default; the policy service keeps it): off, since with it the
+  student did no better on either fish (README).
+- Physics rounds (`physics_rounds`, `--physics-rounds N`, off: 0): after the stop rule, N more
+  student-driven rounds with `physics_envs` physics fish (the torch port, `--fish-model`) beside
+  the surrogate's, the teacher labelling their states too (planning with Table 1 from the
+  physics fish's true pose). A round of 256 physics fish takes about 140 s on this 2-core VM.
 Explicit flags override the recipe (`--envs`, `--hidden`, `--lr`, `--obs-noise`, `--randomize-D`,
-`--randomize-A`, `--d0`, `--alpha0`, `--curve`, `--max-seconds`, `--teacher-horizon`, `--recoil`, ...);
+`--randomize-A`, `--randomize-speed`, `--d0`, `--alpha0`, `--curve`, `--max-seconds`,
+`--teacher-horizon`, `--recoil`, `--last-action`, `--physics-rounds`, `--physics-envs`, ...);
 train.json records the recipe and what was overridden. SIGINT or SIGTERM ends the round in
 progress and writes the policy so far (train.json: `"complete": false`; exit status 128 + signal).
 """
@@ -67,20 +80,26 @@ DEPLOY = {
     "randomize_A": 0.05,
     "randomize_bias": 0.0,
     "randomize_split": 0.0,
+    "randomize_speed": [1.0, 1.0],
     "hidden": [64, 64],
     "lr": 3e-3,
     "teacher_horizon": 3,
     "recoil": [0.0, 0.0],
+    "last_action": False,
+    "physics_rounds": 0,
+    "physics_envs": 256,
     "max_seconds": 600.0,
 }
 """The deploy recipe's settings (see the module docstring for why)."""
 
 OVERRIDABLE = {"envs": "envs", "curve": "curve", "d0": "d0", "alpha0": "alpha0", "obs_noise": "obs_noise",
                "randomize_D": "randomize_D", "randomize_A": "randomize_A", "randomize_bias": "randomize_bias",
-               "randomize_split": "randomize_split", "hidden": "hidden", "lr": "lr",
-               "teacher_horizon": "teacher_horizon", "recoil": "recoil", "max_seconds": "max_seconds"}
+               "randomize_split": "randomize_split", "randomize_speed": "randomize_speed", "hidden": "hidden", "lr": "lr",
+               "teacher_horizon": "teacher_horizon", "recoil": "recoil", "last_action": "last_action",
+               "physics_rounds": "physics_rounds", "physics_envs": "physics_envs", "max_seconds": "max_seconds"}
 """Recipe setting -> the koi train flag (argparse dest) that overrides it."""
-NOT_APPLICABLE = ("algo", "rollout", "entropy", "gamma", "compile", "resume", "window", "threshold", "max_episodes")
+NOT_APPLICABLE = ("algo", "rollout", "entropy", "gamma", "compile", "resume", "window", "threshold", "max_episodes",
+                  "engine")
 """Flags of the RL protocols that mean nothing to the deploy recipe: given with it, they are an error."""
 
 
@@ -95,23 +114,29 @@ def settings(explicit: dict) -> tuple[dict, list[str]]:
     return rec, over
 
 
-def run(a, explicit: dict, model, out: Path, log=print) -> dict:
-    """Train by the deploy recipe into `out`; returns the train.json document."""
+def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict:
+    """Train by the deploy recipe into `out`; returns the train.json document. fish_model: the
+    physics fish of the physics rounds (default the shipped one)."""
     from koi.services.policy.learn.train import _cpu_copy, write_outputs
 
     rec, over = settings(explicit)
+    if isinstance(rec["last_action"], str):  # the flag's on / off
+        rec["last_action"] = rec["last_action"] == "on"
     torch.manual_seed(a.seed)
     n_line = max(1, round(rec["envs"] * rec["line_share"])) if rec["line_share"] > 0 else 0
     n_curve = max(1, rec["envs"] - n_line)
     common = dict(obs_noise=tuple(rec["obs_noise"]), randomize_D=rec["randomize_D"], randomize_A=rec["randomize_A"],
                   randomize_bias=rec["randomize_bias"], randomize_split=rec["randomize_split"],
-                  randomize_recoil=tuple(rec["recoil"]), device=a.device, model=model, alpha0=tuple(rec["alpha0"]))
-    envs = [FishEnv(EnvConfig(n_envs=n_curve, curve=rec["curve"], curve_d0=tuple(rec["d0"]), n_curves=rec["n_curves"],
-                              seed=a.seed * 1000, **common))]
+                  randomize_speed=tuple(rec["randomize_speed"]), randomize_recoil=tuple(rec["recoil"]), device=a.device,
+                  model=model, alpha0=tuple(rec["alpha0"]))
+    curve_cfg = EnvConfig(n_envs=n_curve, curve=rec["curve"], curve_d0=tuple(rec["d0"]), n_curves=rec["n_curves"],
+                          seed=a.seed * 1000, **common)
+    pool = FishEnv._curve_pool(curve_cfg)  # the training curves (the physics rounds swim them too)
+    envs = [FishEnv(curve_cfg, paths=pool)]
     if n_line:
         envs.append(FishEnv(EnvConfig(n_envs=n_line, curve="line", d0=tuple(rec["line_d0"]), seed=a.seed * 1000 + 1,
                                       **common)))
-    actor = PolicyNet(tuple(rec["hidden"])).to(a.device)
+    actor = PolicyNet(tuple(rec["hidden"]), last_action=rec["last_action"]).to(a.device)
     cfg = DaggerConfig(horizon=rec["teacher_horizon"], lr=rec["lr"])
     mpc = MPCConfig(horizon=cfg.horizon)
     trainer = Dagger(actor, cfg, mpc, a.seed)
@@ -119,7 +144,8 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     def progress(row):
         if not a.no_progress:
             rets = " ".join(f"{x:.4f}" for x in row["returns"])
-            print(f"round {row['round']} ({row['driver']} drives): mean episode reward {rets} (curves, line); "
+            where = "curves, line, physics fish" if len(row["returns"]) > len(envs) else "curves, line"
+            print(f"round {row['round']} ({row['driver']} drives): mean episode reward {rets} ({where}); "
                   f"agreement with the teacher {row['agreement']:.3f}; {row['labels']} labels; {row['wall_s']:.0f} s",
                   file=sys.stderr, flush=True)
 
@@ -134,6 +160,13 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
         signal.signal(sig, on_signal)
     t0 = time.perf_counter()
     figures = trainer.train(envs, rec["max_seconds"], progress, lambda: bool(asked))
+    physics = None
+    if rec["physics_rounds"] > 0 and figures["stopped_by"] in ("converged", "max_rounds"):
+        physics_env = _physics_env(rec, a, model, fish_model, common, pool)
+        physics = trainer.fine_tune(envs + [physics_env], rec["physics_rounds"],
+                                    rec["max_seconds"] - (time.perf_counter() - t0), progress, lambda: bool(asked))
+        if physics["stopped_by"] != "rounds":
+            figures["stopped_by"] = physics["stopped_by"]
     wall = time.perf_counter() - t0
     actor_cpu = _cpu_copy(actor)
     greedy = greedy_eval(actor_cpu, FishEnv(EnvConfig(n_envs=a.eval_episodes, curve="line", seed=a.seed + 10007,
@@ -141,7 +174,8 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     complete = figures["stopped_by"] != "interrupted"
     train = {"complete": complete, "recipe": "deploy", "stopped_by": figures["stopped_by"],
              "reached_stop_rule": figures["stopped_by"] in ("converged", "max_rounds"),
-             "rounds": figures["rounds"], "episodes": trainer.episodes,
+             "rounds": figures["rounds"], "physics_rounds": physics["rounds"] if physics else [],
+             "episodes": trainer.episodes,
              "env_steps": sum(e.total_steps for e in envs), "wall_s": wall,
              "greedy_eval": {"episodes": a.eval_episodes, "mean_reward": greedy, "bar": 0.94},
              "seed": a.seed}
@@ -151,9 +185,22 @@ def run(a, explicit: dict, model, out: Path, log=print) -> dict:
     doc = write_outputs(out, ck, actor_cpu, trainer.history, 50, a.threshold,
                   f"deploy recipe (DAgger from the MPC): {len(figures['rounds'])} rounds, {wall:.0f} s",
                   {"env": [{k: v for k, v in asdict(e.cfg).items() if k != "model"} for e in envs]}, model)
-    log(f"deploy recipe: {figures['stopped_by']} after {len(figures['rounds'])} rounds, {trainer.episodes} episodes, "
+    more = f" and {len(physics['rounds'])} on the physics fish" if physics else ""
+    log(f"deploy recipe: {figures['stopped_by']} after {len(figures['rounds'])} rounds{more}, {trainer.episodes} episodes, "
         f"{wall:.1f} s; greedy line reward {greedy:.3f} over {a.eval_episodes} fresh episodes (bar 0.94); "
         f"version {ck['version']}; outputs in {out}/")
     doc["signal"] = asked[0] if asked else None
     return doc
 
+
+def _physics_env(rec: dict, a, model, fish_model, common: dict, pool: list):
+    """The physics fish's environment of the physics rounds: on the recipe's curve pool (the
+    training seed's), with its starts and camera-like noise; no randomised tables (its motion is
+    the body's, and the teacher plans with the nominal one)."""
+    from koi.services.policy.learn.env import PhysicsFishEnv
+    from koi.services.sim.fishmodel import FishModel
+
+    cfg = EnvConfig(n_envs=rec["physics_envs"], curve=rec["curve"], curve_d0=tuple(rec["d0"]), n_curves=rec["n_curves"],
+                    seed=a.seed * 1000 + 2, obs_noise=common["obs_noise"], device=a.device, model=model,
+                    alpha0=common["alpha0"])
+    return PhysicsFishEnv(cfg, fish_model or FishModel.default(), paths=pool)

@@ -91,6 +91,14 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--recoil", type=_number(float, 0.0, 1.0, hi_open=True, what="must be in [0, 1)"), nargs=2,
                     metavar=("LO", "HI"), help="--recipe deploy: the share of the previous step's turn a training "
                     "fish gives back, drawn per fish uniformly in [LO, HI] (default 0 0: none; e.g. 0 0.4)")
+    ap.add_argument("--last-action", choices=("on", "off"), help="--recipe deploy: on: the policy also sees the "
+                    "action its fish swam in the previous step (a second ONNX input, m_prev, with a default; the "
+                    "policy service keeps it) (default off)")
+    ap.add_argument("--physics-rounds", type=COUNT, metavar="N", help="--recipe deploy: N more "
+                    "student-driven rounds after its stop rule with the physics fish's torch port beside the "
+                    "surrogate's fish (the MPC teacher labels its states too; --fish-model picks the fish) (default 0)")
+    ap.add_argument("--physics-envs", type=POSITIVE_INT, metavar="N", help="--recipe deploy: physics fish of those "
+                    "rounds (default 256)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the fish and the networks (default 0)")
     ap.add_argument("--envs", type=POSITIVE_INT, help="fish stepped together (default: a2c 256, ppo 128)")
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
@@ -117,6 +125,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--obs-noise", type=float, nargs=4, default=[0.0, 0.0, 0.0, 0.0], metavar=("V", "D", "ALPHA", "BETA"),
                     help="std of Gaussian noise on v (m/s), d (m), alpha, beta (rad) seen by the policy")
     ap.add_argument("--randomize-D", type=float, default=0.0, help="per-fish relative spread of the table's D")
+    ap.add_argument("--randomize-speed", type=_number(float, 0.0, lo_open=True, what="must be > 0"), nargs=2,
+                    default=[1.0, 1.0], metavar=("LO", "HI"), help="per-fish factor on all of the table's D, uniform "
+                    "in [LO, HI] (default 1 1: none)")
     ap.add_argument("--randomize-A", type=float, default=0.0, help="per-fish spread of the table's A, rad")
     ap.add_argument("--randomize-bias", type=float, default=0.0,
                     help="per-fish turn added to every entry of A (a fish that drifts), half-width, rad per step")
@@ -188,9 +199,11 @@ def main(argv=None) -> int:
     ap = parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     a = ap.parse_args(argv)
+    if a.randomize_speed[0] > a.randomize_speed[1]:
+        ap.error("--randomize-speed: LO must not exceed HI")
     if a.recipe:
         return _main_recipe(ap, a, argv)
-    for flag in ("teacher_horizon", "recoil"):
+    for flag in ("teacher_horizon", "recoil", "last_action", "physics_rounds", "physics_envs"):
         if getattr(a, flag) is not None:
             ap.error(f"--{flag.replace('_', '-')} belongs to --recipe deploy")
     d = DEFAULTS[a.algo]
@@ -221,7 +234,7 @@ def main(argv=None) -> int:
     if a.alpha0:
         starts["alpha0"] = tuple(a.alpha0)
     env_cfg = EnvConfig(n_envs=a.envs, curve=a.curve, **starts, obs_noise=tuple(a.obs_noise), randomize_D=a.randomize_D,
-                        randomize_A=a.randomize_A, randomize_bias=a.randomize_bias,
+                        randomize_A=a.randomize_A, randomize_bias=a.randomize_bias, randomize_speed=tuple(a.randomize_speed),
                         randomize_split=a.randomize_split, seed=a.seed * 1000 + ranks.rank, device=device, model=model,
                         compile=a.compile)
     if a.engine == "physics":
@@ -429,9 +442,19 @@ def _main_recipe(ap: argparse.ArgumentParser, a, argv) -> int:
     problem = recoil_problem(model.effects, a.recoil if a.recoil is not None else recipe.DEPLOY["recoil"])
     if problem:
         ap.error(f"--recoil: {problem}")
+    fish_model = None
+    if a.fish_model:
+        if (a.physics_rounds if a.physics_rounds is not None else recipe.DEPLOY["physics_rounds"]) == 0:
+            ap.error("--fish-model with --recipe deploy needs --physics-rounds N (N > 0)")
+        from koi.services.sim.fishmodel import FishModel, FishModelError
+
+        try:
+            fish_model = FishModel.load(a.fish_model)
+        except FishModelError as exc:
+            ap.exit(2, f"koi train: error: {exc}\n")
     out = Path(a.out or f"runs/train-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
-    doc = recipe.run(a, explicit, model, out)
+    doc = recipe.run(a, explicit, model, out, fish_model=fish_model)
     if doc["signal"]:
         return 128 + doc["signal"]
     if a.publish:
@@ -461,7 +484,7 @@ def write_outputs(out: Path, ck: dict, actor_cpu: PolicyNet, history: list[float
 
 def _cpu_copy(actor: torch.nn.Module) -> PolicyNet:
     """The actor's weights in a PolicyNet on the CPU, in eval mode (training goes on with the original)."""
-    net = PolicyNet(tuple(actor.hidden), actor.activation)
+    net = PolicyNet(tuple(actor.hidden), actor.activation, actor.last_action)
     net.load_state_dict({k: v.detach().cpu() for k, v in actor.state_dict().items()})
     return net.eval()
 

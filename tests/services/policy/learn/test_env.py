@@ -290,3 +290,23 @@ def test_a_randomised_recoil_is_drawn_per_fish_at_each_reset_and_steps_each_fish
         FishEnv(EnvConfig(n_envs=4, randomize_recoil=(0.3, 0.1)))
     plain = FishEnv(EnvConfig(n_envs=4))
     assert plain.carry is None and not plain.effects.per_fish
+
+
+def test_a_randomised_speed_scales_each_fishs_whole_table_by_its_own_factor():
+    """randomize_speed: one factor per fish in [lo, hi] on every entry of D (A untouched), drawn
+    again at the fish's reset only; the motion uses it (a faster fish goes further)."""
+    env = FishEnv(EnvConfig(n_envs=64, curve="line", dtype="float64", seed=3, d0=(0.0, 0.3), randomize_speed=(0.8, 1.3)))
+    factor = env.D / env.D0
+    per_fish = factor[:, :1, :1]
+    assert torch.allclose(factor, per_fish.expand_as(factor))  # one factor for all of a fish's entries
+    assert float(per_fish.min()) >= 0.8 and float(per_fish.max()) <= 1.3 and float(per_fish.std()) > 0.05
+    assert torch.equal(env.A, env.A0.expand_as(env.A))
+    x0, y0 = env.x.clone(), env.y.clone()
+    env.step(torch.full((64,), 3))
+    step = torch.hypot(env.x - x0, env.y - y0) / per_fish[:, 0, 0]  # the first step, over the fish's factor
+    assert float(step.std() / step.mean()) < 1e-9  # the same for every fish: the factor made the differences
+    before = env.D.clone()
+    env.reset(torch.tensor([5]))
+    assert not torch.equal(env.D[5], before[5]) and torch.equal(env.D[6:], before[6:])
+    with pytest.raises(ValueError, match="randomize_speed"):
+        FishEnv(EnvConfig(n_envs=4, randomize_speed=(1.2, 1.0)))

@@ -57,7 +57,7 @@ def test_flags_of_the_rl_protocols_are_refused(flag, tmp_path, capsys):
     assert f"{flag[0]} does not apply to --recipe deploy" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flag", [["--teacher-horizon", "2"], ["--recoil", "0", "0.3"]])
+@pytest.mark.parametrize("flag", [["--teacher-horizon", "2"], ["--recoil", "0", "0.3"], ["--last-action", "on"]])
 def test_the_recipes_own_flags_belong_to_the_recipe(flag, tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main([*flag, "--out", str(tmp_path)])
@@ -65,7 +65,11 @@ def test_the_recipes_own_flags_belong_to_the_recipe(flag, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("flag, msg", [(["--recoil", "0.3", "0.1"], "LO must not exceed HI"),
-                                       (["--recoil", "0", "1.0"], "must be in [0, 1)")])
+                                       (["--recoil", "0", "1.0"], "must be in [0, 1)"),
+                                       (["--randomize-speed", "1.3", "1.0"], "LO must not exceed HI"),
+                                       (["--randomize-speed", "0", "1.0"], "must be > 0"),
+                                       (["--fish-model", "x.json"], "needs --physics-rounds"),
+                                       (["--engine", "physics"], "--engine does not apply")])
 def test_a_recoil_range_that_cannot_be_is_refused(flag, msg, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         train.main(["--recipe", "deploy", *flag, "--out", str(tmp_path)])
@@ -80,6 +84,59 @@ def test_the_recipes_recoil_is_off_unless_asked_for(short_recipe):
     assert all(e["randomize_recoil"] == [0.0, 0.0] for e in doc["env"])
     rec, over = recipe.settings({"recoil": [0.0, 0.4]})
     assert rec["recoil"] == [0.0, 0.4] and over == ["recoil"]
+
+
+def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch, capsys):
+    """With --physics-rounds the student swims the physics fish (beside the surrogate's) for that
+    many more rounds once the surrogate rounds have stopped by their rule: here after one round (a
+    short DaggerConfig), then two rounds of 5 steps with 32 + 16 surrogate fish and 8 physics fish.
+    With --last-action on the policy sees m_prev: in the checkpoint and as the ONNX model's input
+    with a default (onnxruntime lists only obs)."""
+    import onnxruntime as ort
+
+    from koi.services.policy.learn import recipe
+    from koi.services.policy.learn.dagger import DaggerConfig
+    from koi.services.policy.learn.nets import load_checkpoint
+
+    assert short_recipe[1]["config"]["settings"]["last_action"] is False  # off unless asked for
+
+    monkeypatch.setattr(recipe, "DaggerConfig", lambda **kw: DaggerConfig(
+        **kw, steps_per_round=5, first_updates=5, updates=5, max_rounds=1, min_rounds=0))
+    out = tmp_path / "phys"
+    rc = train.main(["--recipe", "deploy", "--envs", "48", "--teacher-horizon", "1", "--physics-rounds", "2",
+                     "--physics-envs", "8", "--last-action", "on", "--seed", "4", "--eval-episodes", "20",
+                     "--out", str(out)])
+    assert rc == 0
+    doc = json.loads((out / "train.json").read_text())
+    tr = doc["train"]
+    assert tr["stopped_by"] == "max_rounds" and len(tr["rounds"]) == 1
+    assert len(tr["physics_rounds"]) == 2 and all(r["driver"] == "student" for r in tr["physics_rounds"])
+    assert [r["labels"] for r in tr["physics_rounds"]] == [5 * 48 + 5 * 56, 5 * 48 + 10 * 56]
+    assert all(len(r["returns"]) == 3 for r in tr["physics_rounds"])
+    assert doc["config"]["settings"]["physics_rounds"] == 2
+    assert "curves, line, physics fish" in capsys.readouterr().err
+    assert doc["config"]["settings"]["last_action"] is True and "last_action" in doc["config"]["overridden"]
+    actor, ck = load_checkpoint(out / "policy.pt")
+    assert actor.last_action and ck["net"]["last_action"] is True
+    sess = ort.InferenceSession(str(out / "policy.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["obs"]
+    assert [i.name for i in sess.get_overridable_initializers()] == ["m_prev"]
+    assert load_policy_file(out / "policy.onnx").last_action and load_policy_file(out / "policy.pt").last_action
+
+
+def test_the_physics_rounds_swim_the_recipes_curves():
+    from types import SimpleNamespace
+
+    from koi.services.policy.learn import recipe
+    from koi.services.policy.learn.env import EnvConfig, FishEnv, PhysicsFishEnv
+
+    rec = {**recipe.DEPLOY, "physics_envs": 4, "n_curves": 6}
+    pool = FishEnv._curve_pool(EnvConfig(curve="bezier", n_curves=6, seed=2000))
+    env = recipe._physics_env(rec, SimpleNamespace(seed=2, device="cpu"), SurrogateModel.default(), None,
+                              {"obs_noise": (0.0, 0.0, 0.0, 0.0), "alpha0": (-0.1, 0.1)}, pool)
+    curves = FishEnv(EnvConfig(n_envs=4, curve="bezier", n_curves=6, seed=2000, dtype="float64"))
+    assert isinstance(env, PhysicsFishEnv) and env.n == 4 and env.table.n_paths == 6
+    assert np.array_equal(np.asarray(env.table.P), np.asarray(curves.table.P))  # the curve env's own pool
 
 
 def test_soft_labels_prefer_the_cheaper_action():
