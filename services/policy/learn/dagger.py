@@ -127,6 +127,26 @@ class Dagger:
             a = torch.argmax(self._logits(X), dim=-1).cpu()
         return float((a == torch.argmax(Y, dim=-1)).float().mean())
 
+    def one_round(self, envs: list[FishEnv], r: int, student_drives: bool, updates: int, t0: float, log=None) -> dict:
+        """Round r: swim (`collect`), then `updates` gradient steps; its train.json row (wall_s since t0)."""
+        returns = self.collect(envs, student_drives)
+        loss = self.fit(updates)
+        row = {"round": r, "driver": "student" if student_drives else "teacher", "returns": returns, "loss": loss,
+               "agreement": self.agreement(), "labels": sum(o.shape[0] for o in self.obs),
+               "wall_s": time.perf_counter() - t0}
+        if log:
+            log(row)
+        return row
+
+    @staticmethod
+    def _cut(t0: float, max_seconds: float, interrupted) -> str | None:
+        """Why to stop after this round, if the caller asked to (interrupted) or the time is up."""
+        if interrupted():
+            return "interrupted"
+        if time.perf_counter() - t0 > max_seconds:
+            return "max_seconds"
+        return None
+
     def train(self, envs: list[FishEnv], max_seconds: float, log=None, interrupted=lambda: False) -> dict:
         """Rounds until the stop rule (or max_seconds, or interrupted() after a round); returns the
         figures for train.json."""
@@ -134,27 +154,19 @@ class Dagger:
         t0 = time.perf_counter()
         rounds, best, since_best, reason = [], -math.inf, 0, "max_rounds"
         for r in range(cfg.max_rounds):
-            returns = self.collect(envs, student_drives=r > 0)
-            loss = self.fit(cfg.first_updates if r == 0 else cfg.updates)
-            row = {"round": r, "driver": "student" if r > 0 else "teacher", "returns": returns, "loss": loss,
-                   "agreement": self.agreement(), "labels": sum(o.shape[0] for o in self.obs),
-                   "wall_s": time.perf_counter() - t0}
+            row = self.one_round(envs, r, r > 0, cfg.first_updates if r == 0 else cfg.updates, t0, log)
             rounds.append(row)
-            if log:
-                log(row)
             if r > 0:
-                if returns[0] > best + cfg.min_gain:
-                    best, since_best = returns[0], 0
+                if row["returns"][0] > best + cfg.min_gain:
+                    best, since_best = row["returns"][0], 0
                 else:
                     since_best += 1
                 if r >= cfg.min_rounds and since_best >= cfg.patience:
                     reason = "converged"
                     break
-            if interrupted():
-                reason = "interrupted"
-                break
-            if time.perf_counter() - t0 > max_seconds:
-                reason = "max_seconds"
+            cut = self._cut(t0, max_seconds, interrupted)
+            if cut:
+                reason = cut
                 break
         return {"rounds": rounds, "stopped_by": reason, "best_student_return": best,
                 "wall_s": time.perf_counter() - t0}
@@ -167,17 +179,9 @@ class Dagger:
         t0 = time.perf_counter()
         rows, reason = [], "rounds"
         for r in range(rounds):
-            returns = self.collect(envs, student_drives=True)
-            loss = self.fit(self.cfg.updates)
-            row = {"round": r, "driver": "student", "returns": returns, "loss": loss, "agreement": self.agreement(),
-                   "labels": sum(o.shape[0] for o in self.obs), "wall_s": time.perf_counter() - t0}
-            rows.append(row)
-            if log:
-                log(row)
-            if interrupted():
-                reason = "interrupted"
-                break
-            if time.perf_counter() - t0 > max_seconds:
-                reason = "max_seconds"
+            rows.append(self.one_round(envs, r, True, self.cfg.updates, t0, log))
+            cut = self._cut(t0, max_seconds, interrupted)
+            if cut:
+                reason = cut
                 break
         return {"rounds": rows, "stopped_by": reason, "wall_s": time.perf_counter() - t0}
