@@ -4,8 +4,8 @@ The teacher is the look-ahead controller of `koi.services.policy.mpc` (its `plan
 torch over every fish of the batched environment): it knows the pose, the path and the table, the
 student sees only s_k = [t_a, v, d, alpha, beta] (with the camera-like noise of the recipe) and,
 if its net has `last_action`, the action its fish swam in the previous step (exact: the policy
-service knows what it sent). Each round the fish swim `steps_per_round` steps; the teacher labels every state they visit; the
-student is fitted to all labels so far (cross-entropy against soft labels: the softmin of the
+service knows what it sent). Each round the fish swim `steps_per_round` steps; the teacher labels
+every state they visit; the student is fitted to all labels so far (cross-entropy against soft labels: the softmin of the
 teacher's least cost of each first action, temperature `tau` metres, so near-ties between actions
 teach a near-even choice instead of an arbitrary one). Round 0 is driven by the teacher, the later
 rounds by the student's greedy actions (DAgger, Ross et al. 2011: the student learns to recover

@@ -160,10 +160,10 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
         signal.signal(sig, on_signal)
     t0 = time.perf_counter()
     figures = trainer.train(envs, rec["max_seconds"], progress, lambda: bool(asked))
-    physics = None
+    physics, swum = None, list(envs)
     if rec["physics_rounds"] > 0 and figures["stopped_by"] in ("converged", "max_rounds"):
-        physics_env = _physics_env(rec, a, model, fish_model, common, pool)
-        physics = trainer.fine_tune(envs + [physics_env], rec["physics_rounds"],
+        swum.append(_physics_env(rec, a, model, fish_model, common, pool))
+        physics = trainer.fine_tune(swum, rec["physics_rounds"],
                                     rec["max_seconds"] - (time.perf_counter() - t0), progress, lambda: bool(asked))
         if physics["stopped_by"] != "rounds":
             figures["stopped_by"] = physics["stopped_by"]
@@ -176,7 +176,7 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
              "reached_stop_rule": figures["stopped_by"] in ("converged", "max_rounds"),
              "rounds": figures["rounds"], "physics_rounds": physics["rounds"] if physics else [],
              "episodes": trainer.episodes,
-             "env_steps": sum(e.total_steps for e in envs), "wall_s": wall,
+             "env_steps": sum(e.total_steps for e in swum), "wall_s": wall,
              "greedy_eval": {"episodes": a.eval_episodes, "mean_reward": greedy, "bar": 0.94},
              "seed": a.seed}
     cfg_doc = {"recipe": "deploy", "settings": rec, "overridden": over, "dagger": asdict(cfg), "mpc": asdict(mpc),

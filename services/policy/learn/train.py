@@ -96,7 +96,8 @@ def parser() -> argparse.ArgumentParser:
                     "policy service keeps it) (default off)")
     ap.add_argument("--physics-rounds", type=COUNT, metavar="N", help="--recipe deploy: N more "
                     "student-driven rounds after its stop rule with the physics fish's torch port beside the "
-                    "surrogate's fish (the MPC teacher labels its states too; --fish-model picks the fish) (default 0)")
+                    "surrogate's fish (the MPC teacher labels its states too; --fish-model picks the fish; none if "
+                    "the time cap ended the first rounds) (default 0)")
     ap.add_argument("--physics-envs", type=POSITIVE_INT, metavar="N", help="--recipe deploy: physics fish of those "
                     "rounds (default 256)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the fish and the networks (default 0)")

@@ -112,6 +112,7 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
     assert tr["stopped_by"] == "max_rounds" and len(tr["rounds"]) == 1
     assert len(tr["physics_rounds"]) == 2 and all(r["driver"] == "student" for r in tr["physics_rounds"])
     assert [r["labels"] for r in tr["physics_rounds"]] == [5 * 48 + 5 * 56, 5 * 48 + 10 * 56]
+    assert tr["env_steps"] == 5 * 48 + 10 * 56  # the physics fish's steps counted too
     assert all(len(r["returns"]) == 3 for r in tr["physics_rounds"])
     assert doc["config"]["settings"]["physics_rounds"] == 2
     assert "curves, line, physics fish" in capsys.readouterr().err
