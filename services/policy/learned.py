@@ -2,7 +2,7 @@
 (onnxruntime). Both decide greedily: the action of highest probability (the argmax of the logits).
 
 A policy trained with `last_action` also reads the action its fish swam in the previous step: the
-policy keeps it (its own last decision, or the action the caller says it sent instead:
+policy keeps it (its own last decision, or the action the caller says was sent, after a hot swap:
 `see_action`), starting each run (`reset`) from M_PREV_DEFAULT. Such a policy has state per fish,
 so a caller running several fish at once gives each its own (`fresh`).
 
@@ -51,7 +51,7 @@ class LearnedPolicy:
         return np.asarray(self.logits_fn(np.asarray(obs, dtype=np.float32), m))
 
     def see_action(self, m: int) -> None:
-        """The action that was sent this step, when it was not this policy's (a stand-in decided)."""
+        """The action the fish swims now, when this policy did not decide it (it was swapped in mid-run)."""
         self.m_prev = int(m)
 
     def act(self, t_a: int, v: float, d: float, alpha: float, beta: float) -> int:
