@@ -117,7 +117,10 @@ def test_status_and_echo(bus, koi):
     bus.start("sim", "koi.services.sim", ["--lockstep"])
     s = bus.client()
     bus.wait_alive(s, {"sim", "router"})
-    rows = collect(s, KEYS)
+    for _ in range(3):  # a liveliness query can come back empty on a loaded machine (CI: once); ask again
+        rows = collect(s, KEYS)
+        if {r["service"] for r in rows} >= {"sim", "router"}:
+            break
     assert {r["service"] for r in rows} >= {"sim", "router"}
     p = koi("status", "--connect", bus.endpoint)
     assert p.returncode == 0 and "sim" in p.stdout and "router" in p.stdout, p.stderr
