@@ -57,6 +57,16 @@ LINE_START_S = 1.0
 """Where along the line starts are placed, metres."""
 
 
+def speed_problem(speed) -> str | None:
+    """Why a per-fish speed factor range (lo, hi) cannot be drawn, or None: 0 < lo <= hi."""
+    lo, hi = speed
+    if not (lo > 0 and hi > 0):
+        return f"LO and HI must be > 0, got {lo} {hi}"
+    if lo > hi:
+        return f"LO must not exceed HI, got {lo} {hi}"
+    return None
+
+
 def recoil_problem(effects, recoil) -> str | None:
     """Why a per-fish recoil range (lo, hi) cannot be drawn for fish with these effects, or None:
     the range must lie in [0, 1) with lo <= hi, and the model's own yaw_inertia carry less hi must
@@ -127,10 +137,12 @@ class FishEnv:
         self.h = m.h
         self.D0 = torch.as_tensor(m.D, dtype=self.dtype, device=self.device)
         self.A0 = torch.as_tensor(m.A, dtype=self.dtype, device=self.device)
-        if not 0 < cfg.randomize_speed[0] <= cfg.randomize_speed[1]:
-            raise ValueError(f"randomize_speed needs 0 < lo <= hi, got {tuple(cfg.randomize_speed)}")
-        self.randomized = any(v > 0 for v in (cfg.randomize_D, cfg.randomize_A, cfg.randomize_bias, cfg.randomize_split)) \
-            or tuple(cfg.randomize_speed) != (1.0, 1.0)
+        problem = speed_problem(cfg.randomize_speed)
+        if problem:
+            raise ValueError(f"randomize_speed: {problem}")
+        self.speed_spread = tuple(cfg.randomize_speed) != (1.0, 1.0)
+        self.randomized = self.speed_spread or any(
+            v > 0 for v in (cfg.randomize_D, cfg.randomize_A, cfg.randomize_bias, cfg.randomize_split))
         self.D = self.D0.expand(self.n, 7, 2).clone() if self.randomized else self.D0
         self.A = self.A0.expand(self.n, 7, 2).clone() if self.randomized else self.A0
         self.noise = torch.tensor([0.0, *cfg.obs_noise], dtype=self.dtype, device=self.device)
@@ -216,7 +228,7 @@ class FishEnv:
             cfg = self.cfg
             self.D[ids] = self.D0 * (1.0 + cfg.randomize_D * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1))
             self.A[ids] = self.A0 + cfg.randomize_A * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1)
-            if tuple(cfg.randomize_speed) != (1.0, 1.0):  # one speed factor per fish on all of its D
+            if self.speed_spread:  # one speed factor per fish on all of its D
                 self.D[ids] = self.D[ids] * self._uniform(n, *cfg.randomize_speed)[:, None, None]
             if cfg.randomize_bias > 0:  # one bias per fish on every action: a fish that drifts to one side
                 bias = cfg.randomize_bias * (2 * torch.rand(n, 1, 1, generator=self.gen, device=self.device, dtype=self.dtype) - 1)

@@ -39,7 +39,7 @@ import torch
 
 import koi.services
 from koi.services.policy.learn.a2c import A2C, A2CConfig, greedy_eval
-from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv, PhysicsFishEnv, recoil_problem
+from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv, PhysicsFishEnv, recoil_problem, speed_problem
 from koi.services.policy.learn.nets import (CheckpointError, PolicyNet, ValueNet, load_checkpoint, make_checkpoint,
                                            weights_version)
 from koi.services.policy.learn.stoprule import StopRule
@@ -200,8 +200,9 @@ def main(argv=None) -> int:
     ap = parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     a = ap.parse_args(argv)
-    if a.randomize_speed[0] > a.randomize_speed[1]:
-        ap.error("--randomize-speed: LO must not exceed HI")
+    problem = speed_problem(a.randomize_speed)
+    if problem:
+        ap.error(f"--randomize-speed: {problem}")
     if a.recipe:
         return _main_recipe(ap, a, argv)
     for flag in ("teacher_horizon", "recoil", "last_action", "physics_rounds", "physics_envs"):
