@@ -31,39 +31,32 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from koi.services.loop import run_episodes_physics  # noqa: E402
 from koi.services.policy.learn.evaluate import eval_curves  # noqa: E402
 from koi.services.policy.los import LOSPolicy  # noqa: E402
-from koi.services.policy.mpc import MPCConfig, MPCPolicy, add_terminal_cost, score_pose  # noqa: E402
+from koi.services.policy.mpc import MPCConfig, MPCPolicy  # noqa: E402
+from koi.services.policy.oracle import OraclePlanner  # noqa: E402
 from koi.services.sim.fishmodel import FishModel  # noqa: E402
 from koi.services.sim.physics import PhysicsFish  # noqa: E402
 from koi.services.sim.surrogate import SurrogateModel  # noqa: E402
 
 
 class OracleMPC(MPCPolicy):
-    """The MPC's search and cost with the physics fish as its model (see the module docstring);
-    MPCPolicy's path, pose and progress bookkeeping."""
+    """The oracle planner (`koi.services.policy.oracle`) for one fish of the batch; MPCPolicy's
+    path, pose and progress bookkeeping."""
 
     sees_fish = True
 
     def __init__(self, fish_model: FishModel, model: SurrogateModel, cfg: MPCConfig):
         super().__init__(model, cfg)
-        self.n = 7 ** cfg.horizon
-        self.planner = PhysicsFish(self.n, fish_model)
-        self.seq = np.array(np.unravel_index(np.arange(self.n), (7,) * cfg.horizon)).T  # [n, H], first action slowest
         self.name = "oracle"
 
     def see_fish(self, fish: PhysicsFish, i: int) -> None:
-        self.state = tuple(np.repeat(a[i:i + 1], self.n, axis=0) for a in fish.snapshot())
+        self.fish, self.i = fish, i
 
     def act(self, t_a, v, d, alpha, beta) -> int:
         self.project_pose()
-        self.planner.restore(self.state)
-        i_last = np.full(self.n, self.i_prev)
-        cost, alive = np.zeros(self.n), np.ones(self.n, dtype=bool)
-        for j in range(self.cfg.horizon):
-            self.planner.step(self.model.X[self.seq[:, j]])
-            px, py, pyaw = self.planner.pose()
-            cost, alive, d, alpha, i_last = score_pose(self.table, cost, alive, px, py, pyaw, i_last, None, j, self.cfg)
-        cost = add_terminal_cost(cost, alive, d, alpha, self.cfg)
-        return int(np.argmin(np.min(cost.reshape(7, -1), axis=1)))
+        if getattr(self, "planner", None) is None or self.planner.fish is not self.fish:
+            self.planner = OraclePlanner(self.fish, self.cfg)
+        best, _ = self.planner.plan(self.table, self.model.X, np.array([self.i_prev]), None, np.array([self.i]))
+        return int(best[0])
 
 
 def main() -> int:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from koi.services.policy.learn.env import FishEnv
+from koi.services.policy.learn.env import FishEnv, PhysicsFishEnv
 from koi.services.policy.learn.nets import PolicyNet
 from koi.services.policy.mpc import MPCConfig, plan
 
@@ -54,7 +54,7 @@ def teacher(env: FishEnv, cfg: MPCConfig, privileged: bool = True):
     privileged teacher plans with each fish's own (randomised) table, else with the nominal one."""
     D, A = (env.D, env.A) if privileged else (env.D0, env.A0)
     return plan(env.table, D, A, env.ramp_base, env.h, env.effects, env.x, env.y, env.yaw, env.k,
-                env.m_prev, env.turn_prev, env.i_prev, env.rows, cfg)
+                env.m_prev, env.turn_prev, env.i_prev, env.rows, cfg, env.cfg.model.X)
 
 
 def soft_labels(cost, tau: float):
@@ -65,8 +65,8 @@ def soft_labels(cost, tau: float):
 class Dagger:
     """The student, its optimiser and the aggregated labels; `round(envs, student_drives)`."""
 
-    def __init__(self, actor: PolicyNet, cfg: DaggerConfig, mpc: MPCConfig, seed: int):
-        self.actor, self.cfg, self.mpc = actor, cfg, mpc
+    def __init__(self, actor: PolicyNet, cfg: DaggerConfig, mpc: MPCConfig, seed: int, oracle: MPCConfig | None = None):
+        self.actor, self.cfg, self.mpc, self.oracle = actor, cfg, mpc, oracle
         self.optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
         self.obs: list[torch.Tensor] = []
         self.labels: list[torch.Tensor] = []
@@ -81,7 +81,7 @@ class Dagger:
         obs = [e.observations() for e in envs]
         for _ in range(self.cfg.steps_per_round):
             for j, env in enumerate(envs):
-                m_t, cost = teacher(env, self.mpc)
+                m_t, cost = self.label(env)
                 seen = torch.cat([obs[j].float(), env.last_actions()], dim=1)  # [N, 6]: s_k, m_prev
                 self.obs.append(seen.cpu())
                 self.labels.append(soft_labels(cost, self.cfg.tau).float().cpu())
@@ -99,6 +99,14 @@ class Dagger:
                         self.history.extend(ep.tolist())
                     self.episodes += int(ep.numel())
         return [s / c if c else math.nan for s, c in zip(sums, counts)]
+
+    def label(self, env: FishEnv):
+        """The teacher's (action [N], first actions' costs [N, 7]) for env's fish: on the physics
+        fish with an `oracle` config, the oracle planner's (the physics fish as its model), else the
+        MPC's with the table (`teacher`)."""
+        if self.oracle is not None and isinstance(env, PhysicsFishEnv):
+            return env.oracle(self.oracle).plan(env.table, env.X, env.i_prev, env.rows)
+        return teacher(env, self.mpc)
 
     def _logits(self, seen: torch.Tensor) -> torch.Tensor:
         """The student's logits for stored inputs [B, 6] (s_k, m_prev; a net without

@@ -336,6 +336,14 @@ class PhysicsFishEnv(FishEnv):
         self.X = torch.as_tensor(cfg.model.X, dtype=torch.float64, device=cfg.device)
         super().__init__(dataclasses.replace(cfg, dtype="float64"), paths)
 
+    def oracle(self, cfg):
+        """The oracle planner (`koi.services.policy.oracle`) of these fish with MPC config cfg (kept)."""
+        from koi.services.policy.oracle import OraclePlanner
+
+        if getattr(self, "_oracle", None) is None or self._oracle.cfg != cfg:
+            self._oracle = OraclePlanner(self.fish, cfg)
+        return self._oracle
+
     def reset(self, ids=None, starts=None, rows=None):
         obs = super().reset(ids, starts, rows)
         ids = torch.arange(self.n, device=self.device) if ids is None else ids
@@ -344,6 +352,8 @@ class PhysicsFishEnv(FishEnv):
         return obs
 
     def _motion(self, x0, y0, yaw0, k0, m, D, A, m_prev, turn_prev, t_session):
-        self.fish.step(self.X[m])
+        oracle = getattr(self, "_oracle", None)
+        if oracle is None or not oracle.step_planned(m):  # the oracle teacher may have swum this step already
+            self.fish.step(self.X[m])
         x, y, yaw = self.fish.pose()
         return x, y, yaw, wrap_angle(yaw - yaw0)

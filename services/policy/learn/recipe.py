@@ -67,6 +67,9 @@ from koi.services.policy.learn.nets import PolicyNet, make_checkpoint
 from koi.services.policy.mpc import MPCConfig
 
 RECIPES = ("deploy",)
+ORACLE_HORIZON = 1
+"""The look-ahead of the physics rounds' oracle teacher (`--physics-teacher oracle`), steps: 7 planning
+physics fish per fish and label (49 for 2 steps would cost 7 x as much)."""
 DEPLOY = {
     "envs": 512,
     "line_share": 0.25,
@@ -88,6 +91,7 @@ DEPLOY = {
     "last_action": False,
     "physics_rounds": 0,
     "physics_envs": 256,
+    "physics_teacher": "table",
     "max_seconds": 600.0,
 }
 """The deploy recipe's settings (see the module docstring for why)."""
@@ -96,7 +100,8 @@ OVERRIDABLE = {"envs": "envs", "curve": "curve", "d0": "d0", "alpha0": "alpha0",
                "randomize_D": "randomize_D", "randomize_A": "randomize_A", "randomize_bias": "randomize_bias",
                "randomize_split": "randomize_split", "randomize_speed": "randomize_speed", "hidden": "hidden", "lr": "lr",
                "teacher_horizon": "teacher_horizon", "recoil": "recoil", "last_action": "last_action",
-               "physics_rounds": "physics_rounds", "physics_envs": "physics_envs", "max_seconds": "max_seconds"}
+               "physics_rounds": "physics_rounds", "physics_envs": "physics_envs",
+               "physics_teacher": "physics_teacher", "max_seconds": "max_seconds"}
 """Recipe setting -> the koi train flag (argparse dest) that overrides it."""
 NOT_APPLICABLE = ("algo", "rollout", "entropy", "gamma", "compile", "resume", "window", "threshold", "max_episodes",
                   "engine")
@@ -139,7 +144,8 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
     actor = PolicyNet(tuple(rec["hidden"]), last_action=rec["last_action"]).to(a.device)
     cfg = DaggerConfig(horizon=rec["teacher_horizon"], lr=rec["lr"])
     mpc = MPCConfig(horizon=cfg.horizon)
-    trainer = Dagger(actor, cfg, mpc, a.seed)
+    oracle = MPCConfig(horizon=ORACLE_HORIZON) if rec["physics_teacher"] == "oracle" else None
+    trainer = Dagger(actor, cfg, mpc, a.seed, oracle)
 
     def progress(row):
         if not a.no_progress:
@@ -180,6 +186,7 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
              "greedy_eval": {"episodes": a.eval_episodes, "mean_reward": greedy, "bar": 0.94},
              "seed": a.seed}
     cfg_doc = {"recipe": "deploy", "settings": rec, "overridden": over, "dagger": asdict(cfg), "mpc": asdict(mpc),
+               "oracle": asdict(oracle) if oracle else None,
                "seed": a.seed, "device": a.device, "model": a.model or "embedded"}
     ck = make_checkpoint(actor_cpu, "dagger", model.X, model.to_dict(), cfg_doc, train, None, trainer.optimizer)
     doc = write_outputs(out, ck, actor_cpu, trainer.history, 50, a.threshold,

@@ -100,6 +100,10 @@ def parser() -> argparse.ArgumentParser:
                     "the time cap ended the first rounds) (default 0)")
     ap.add_argument("--physics-envs", type=POSITIVE_INT, metavar="N", help="--recipe deploy: physics fish of those "
                     "rounds (default 256)")
+    ap.add_argument("--physics-teacher", choices=("table", "oracle"), help="--recipe deploy: who labels the physics "
+                    "fish's states in those rounds: table: the MPC teacher planning with the surrogate table; oracle: "
+                    "the MPC's cost with the physics fish itself as the model, one step ahead from the fish's whole "
+                    "state (services/policy/oracle.py) (default table)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the fish and the networks (default 0)")
     ap.add_argument("--envs", type=POSITIVE_INT, help="fish stepped together (default: a2c 256, ppo 128)")
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
@@ -205,7 +209,7 @@ def main(argv=None) -> int:
         ap.error(f"--randomize-speed: {problem}")
     if a.recipe:
         return _main_recipe(ap, a, argv)
-    for flag in ("teacher_horizon", "recoil", "last_action", "physics_rounds", "physics_envs"):
+    for flag in ("teacher_horizon", "recoil", "last_action", "physics_rounds", "physics_envs", "physics_teacher"):
         if getattr(a, flag) is not None:
             ap.error(f"--{flag.replace('_', '-')} belongs to --recipe deploy")
     d = DEFAULTS[a.algo]
