@@ -13,10 +13,6 @@ the predicted distances to the path (m: e_bar is their mean) plus a terminal ter
 last predicted heading against the line-of-sight heading towards the path (rad, times Delta in m,
 so it is a distance too): without it a 2-step horizon happily points the fish across the path.
 A sequence that leaves the path (|d| >= R_E) costs R_E per remaining step on top, the worst case.
-An optional switching term, switch_weight * sum_j |X^{m_j} - X^{m_{j-1}}| (m per rad of change of
-the CPG input u, m_{-1} the action applied last, the straight one before the first), prices a
-change of command the table does not: a body, unlike the table, carries its last command's bend
-and speed into the next step (the physics fish loses speed and turns late after a switch).
 
 The model is exact on the surrogate fish (the same table and effects); on the physics fish or the
 robot it is the controller's model of them, as LOS's table is LOS's. It needs the pose and the
@@ -27,7 +23,6 @@ pose to do the same.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +34,6 @@ from koi.services.angles import wrap_angle
 from koi.services.guidance import path as path_mod
 from koi.services.guidance import geometry
 from koi.services.guidance.geometry import R_E
-from koi.services.policy.base import M_PREV_DEFAULT
 from koi.services.sim.effects import StepState, advance
 from koi.services.sim.surrogate import N_ACTIONS, SurrogateModel
 
@@ -53,17 +47,16 @@ step moves the fish <= 0.17 m, so guidance's wider window (0.3 / 0.8 m) only cos
 @dataclass(frozen=True)
 class MPCConfig:
     """horizon: steps looked ahead (each sequence is `horizon` actions; 7^horizon sequences);
-    heading_weight (-) and Delta (m): the terminal line-of-sight heading term; switch_weight (m per
-    rad): the switching term, off at 0 (see the module docstring)."""
+    heading_weight (-) and Delta (m): the terminal line-of-sight heading term (see the module
+    docstring)."""
 
     horizon: int = 2
     heading_weight: float = 0.25
     Delta: float = 0.2
-    switch_weight: float = 0.0
 
 
 def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float, effects, x, y, yaw, k, m_prev,
-         turn_prev, i_prev, rows, cfg: MPCConfig, model_X=None):
+         turn_prev, i_prev, rows, cfg: MPCConfig):
     """(first action of each fish's least-cost sequence [N], least cost of each first action [N, 7]).
 
     Batched over N fish in any array namespace (numpy for one fish in the loops and the service,
@@ -71,16 +64,11 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
     previous action m_prev and turn turn_prev (rad) [N], the progress sample i_prev [N] and the path
     row of each fish in `table` [N]; model_D/model_A: the [7, 2] tables, or [N, 7, 2] with one per
     fish (the trainer's teacher knows each fish's randomised table); `effects` likewise may hold a
-    parameter per fish ([N], e.g. the trainer's randomised recoil). model_X: the table's inputs X^m
-    [7] (rad), needed by the switching term (cfg.switch_weight > 0). The sequences are a tree:
+    parameter per fish ([N], e.g. the trainer's randomised recoil). The sequences are a tree:
     step j simulates 7^(j+1) branches per fish, each step once (7 + 49 poses for 2 steps)."""
     xp = array_namespace(x)
     n = x.shape[0]
     acts = xp.arange(N_ACTIONS, dtype=xp.int64, device=device(x))
-    if cfg.switch_weight:
-        if model_X is None:
-            raise ValueError("the switching term (switch_weight > 0) needs the table's inputs model_X")
-        u_of = xp.asarray(model_X, dtype=x.dtype, device=device(x))
 
     def grow(a, width):  # [N * width] -> [N * width * 7], each branch followed by its 7 children
         return xp.reshape(xp.broadcast_to(xp.reshape(a, (n * width, 1)), (n * width, N_ACTIONS)), (-1,))
@@ -103,9 +91,6 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
         eff = effects.take(fid) if per_fish_effects else effects
         x1, y1, yaw1, turn = advance(xs, ys, yaws, m, st, D, A, ramp_base, h, eff)
         yaw1 = wrap_angle(yaw1)
-        if cfg.switch_weight:
-            before = xp.where(m_last < 0, xp.full_like(m_last, M_PREV_DEFAULT), m_last)
-            cost = cost + cfg.switch_weight * xp.abs(xp.take(u_of, m, axis=0) - xp.take(u_of, before, axis=0))
         cost, alive, d, alpha, i1 = score_pose(table, cost, alive, x1, y1, yaw1, i_last, rows_e, j, cfg)
         xs, ys, yaws, m_last, turn_last, i_last, kk = x1, y1, yaw1, m, turn, i1, kk + 1
     cost = add_terminal_cost(cost, alive, d, alpha, cfg)
@@ -147,8 +132,6 @@ class MPCPolicy:
     def __init__(self, model: SurrogateModel | None = None, cfg: MPCConfig = MPCConfig()):
         if cfg.horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {cfg.horizon}")
-        if not (cfg.switch_weight >= 0 and math.isfinite(cfg.switch_weight)):
-            raise ValueError(f"switch_weight must be a finite number >= 0 (m per rad), got {cfg.switch_weight}")
         self.model = model or SurrogateModel.default()
         self.cfg = cfg
         self.name = f"mpc/{self.version}"
@@ -185,7 +168,7 @@ class MPCPolicy:
         mod = self.model
         m_prev, turn_prev = np.array([self.m_prev]), np.array([self.turn_prev])
         best, _ = plan(self.table, mod.D, mod.A, mod.ramp_base, mod.h, mod.effects, X, Y, YAW, K, m_prev, turn_prev,
-                       np.array([self.i_prev]), np.zeros(1, dtype=np.int64), self.cfg, mod.X)
+                       np.array([self.i_prev]), np.zeros(1, dtype=np.int64), self.cfg)
         m = int(best[0])
         # what the model says this step turns: the next plan's state (yaw inertia, delay)
         st = StepState(K, m_prev, turn_prev, K * mod.h)

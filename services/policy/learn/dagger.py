@@ -54,7 +54,7 @@ def teacher(env: FishEnv, cfg: MPCConfig, privileged: bool = True):
     privileged teacher plans with each fish's own (randomised) table, else with the nominal one."""
     D, A = (env.D, env.A) if privileged else (env.D0, env.A0)
     return plan(env.table, D, A, env.ramp_base, env.h, env.effects, env.x, env.y, env.yaw, env.k,
-                env.m_prev, env.turn_prev, env.i_prev, env.rows, cfg, env.cfg.model.X)
+                env.m_prev, env.turn_prev, env.i_prev, env.rows, cfg)
 
 
 def soft_labels(cost, tau: float):
