@@ -34,7 +34,8 @@ class DaggerConfig:
     """horizon: the teacher's look-ahead, steps; tau: soft-label temperature, m of cost; lr: Adam's
     rate; batch: minibatch size; first_updates / updates: gradient steps after round 0 / each later
     round; steps_per_round: env steps per round; min_rounds, max_rounds, patience, min_gain: the
-    stop rule (module docstring; min_gain in mean episode reward)."""
+    stop rule (module docstring; min_gain in mean episode reward); physics_share: the share of each
+    minibatch drawn from the physics fish's labels once there are any (None: every label alike)."""
 
     horizon: int = 2
     tau: float = 0.003
@@ -47,6 +48,7 @@ class DaggerConfig:
     max_rounds: int = 12
     patience: int = 2
     min_gain: float = 0.0005
+    physics_share: float | None = None
 
 
 def teacher(env: FishEnv, cfg: MPCConfig, privileged: bool = True):
@@ -70,6 +72,7 @@ class Dagger:
         self.optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
         self.obs: list[torch.Tensor] = []
         self.labels: list[torch.Tensor] = []
+        self.physics: list[bool] = []  # per stored chunk: labelled on the physics fish
         self.gen = torch.Generator().manual_seed(seed)
         self.history: list[float] = []  # mean reward of every finished episode, in order
         self.episodes = 0
@@ -85,6 +88,7 @@ class Dagger:
                 seen = torch.cat([obs[j].float(), env.last_actions()], dim=1)  # [N, 6]: s_k, m_prev
                 self.obs.append(seen.cpu())
                 self.labels.append(soft_labels(cost, self.cfg.tau).float().cpu())
+                self.physics.append(isinstance(env, PhysicsFishEnv))
                 if student_drives:
                     with torch.no_grad():
                         m = torch.argmax(self._logits(seen), dim=-1)
@@ -119,14 +123,32 @@ class Dagger:
         X, Y = torch.cat(self.obs), torch.cat(self.labels)
         dev = next(self.actor.parameters()).device
         loss = torch.zeros(())
+        draw = self._sampler()
         for _ in range(updates):
-            idx = torch.randint(0, X.shape[0], (self.cfg.batch,), generator=self.gen)
+            idx = draw()
             logits = self._logits(X[idx])
             loss = -(Y[idx].to(dev) * torch.log_softmax(logits, dim=-1)).sum(dim=-1).mean()
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()
         return float(loss.detach())
+
+    def _sampler(self):
+        """A function drawing one minibatch's indices into the stored labels: uniformly, or with
+        `physics_share` of them among the physics fish's labels and the rest among the others."""
+        batch, share = self.cfg.batch, self.cfg.physics_share
+        flags = torch.cat([torch.full((o.shape[0],), p) for o, p in zip(self.obs, self.physics)])
+        n = flags.shape[0]
+        if share is None or not bool(flags.any()) or bool(flags.all()):
+            return lambda: torch.randint(0, n, (batch,), generator=self.gen)
+        phys, rest = torch.nonzero(flags)[:, 0], torch.nonzero(~flags)[:, 0]
+        k = round(share * batch)
+
+        def draw():
+            a = phys[torch.randint(0, phys.shape[0], (k,), generator=self.gen)]
+            b = rest[torch.randint(0, rest.shape[0], (batch - k,), generator=self.gen)]
+            return torch.cat([a, b])
+        return draw
 
     def agreement(self, n: int = 50_000) -> float:
         """Share of (the last n) labelled states where the student's greedy action is the teacher's."""

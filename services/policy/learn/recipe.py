@@ -92,6 +92,7 @@ DEPLOY = {
     "physics_rounds": 0,
     "physics_envs": 256,
     "physics_teacher": "table",
+    "physics_share": None,
     "max_seconds": 600.0,
 }
 """The deploy recipe's settings (see the module docstring for why)."""
@@ -101,7 +102,7 @@ OVERRIDABLE = {"envs": "envs", "curve": "curve", "d0": "d0", "alpha0": "alpha0",
                "randomize_split": "randomize_split", "randomize_speed": "randomize_speed", "hidden": "hidden", "lr": "lr",
                "teacher_horizon": "teacher_horizon", "recoil": "recoil", "last_action": "last_action",
                "physics_rounds": "physics_rounds", "physics_envs": "physics_envs",
-               "physics_teacher": "physics_teacher", "max_seconds": "max_seconds"}
+               "physics_teacher": "physics_teacher", "physics_share": "physics_share", "max_seconds": "max_seconds"}
 """Recipe setting -> the koi train flag (argparse dest) that overrides it."""
 NOT_APPLICABLE = ("algo", "rollout", "entropy", "gamma", "compile", "resume", "window", "threshold", "max_episodes",
                   "engine")
@@ -142,7 +143,7 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
         envs.append(FishEnv(EnvConfig(n_envs=n_line, curve="line", d0=tuple(rec["line_d0"]), seed=a.seed * 1000 + 1,
                                       **common)))
     actor = PolicyNet(tuple(rec["hidden"]), last_action=rec["last_action"]).to(a.device)
-    cfg = DaggerConfig(horizon=rec["teacher_horizon"], lr=rec["lr"])
+    cfg = DaggerConfig(horizon=rec["teacher_horizon"], lr=rec["lr"], physics_share=rec["physics_share"])
     mpc = MPCConfig(horizon=cfg.horizon)
     oracle = MPCConfig(horizon=ORACLE_HORIZON) if rec["physics_teacher"] == "oracle" else None
     trainer = Dagger(actor, cfg, mpc, a.seed, oracle)

@@ -104,6 +104,9 @@ def parser() -> argparse.ArgumentParser:
                     "fish's states in those rounds: table: the MPC teacher planning with the surrogate table; oracle: "
                     "the MPC's cost with the physics fish itself as the model, one step ahead from the fish's whole "
                     "state (services/policy/oracle.py) (default table)")
+    ap.add_argument("--physics-share", type=_number(float, 0.0, 1.0, lo_open=True, hi_open=True, what="must be in (0, 1)"),
+                    metavar="P", help="--recipe deploy: the share of each minibatch drawn from the physics fish's "
+                    "labels in those rounds (default: every label alike, so the physics fish's few weigh little)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the fish and the networks (default 0)")
     ap.add_argument("--envs", type=POSITIVE_INT, help="fish stepped together (default: a2c 256, ppo 128)")
     ap.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 ... (default cpu)")
@@ -209,7 +212,8 @@ def main(argv=None) -> int:
         ap.error(f"--randomize-speed: {problem}")
     if a.recipe:
         return _main_recipe(ap, a, argv)
-    for flag in ("teacher_horizon", "recoil", "last_action", "physics_rounds", "physics_envs", "physics_teacher"):
+    for flag in ("teacher_horizon", "recoil", "last_action", "physics_rounds", "physics_envs", "physics_teacher",
+                 "physics_share"):
         if getattr(a, flag) is not None:
             ap.error(f"--{flag.replace('_', '-')} belongs to --recipe deploy")
     d = DEFAULTS[a.algo]
@@ -449,9 +453,11 @@ def _main_recipe(ap: argparse.ArgumentParser, a, argv) -> int:
     if problem:
         ap.error(f"--recoil: {problem}")
     fish_model = None
+    no_rounds = (a.physics_rounds if a.physics_rounds is not None else recipe.DEPLOY["physics_rounds"]) == 0
+    for flag in ("fish_model", "physics_teacher", "physics_share"):
+        if getattr(a, flag) is not None and no_rounds:
+            ap.error(f"--{flag.replace('_', '-')} with --recipe deploy needs --physics-rounds N (N > 0)")
     if a.fish_model:
-        if (a.physics_rounds if a.physics_rounds is not None else recipe.DEPLOY["physics_rounds"]) == 0:
-            ap.error("--fish-model with --recipe deploy needs --physics-rounds N (N > 0)")
         from koi.services.sim.fishmodel import FishModel, FishModelError
 
         try:

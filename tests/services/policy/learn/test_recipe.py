@@ -57,7 +57,8 @@ def test_flags_of_the_rl_protocols_are_refused(flag, tmp_path, capsys):
     assert f"{flag[0]} does not apply to --recipe deploy" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flag", [["--teacher-horizon", "2"], ["--recoil", "0", "0.3"], ["--last-action", "on"]])
+@pytest.mark.parametrize("flag", [["--teacher-horizon", "2"], ["--recoil", "0", "0.3"], ["--last-action", "on"],
+                                  ["--physics-teacher", "oracle"], ["--physics-share", "0.5"]])
 def test_the_recipes_own_flags_belong_to_the_recipe(flag, tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main([*flag, "--out", str(tmp_path)])
@@ -69,6 +70,10 @@ def test_the_recipes_own_flags_belong_to_the_recipe(flag, tmp_path, capsys):
                                        (["--randomize-speed", "1.3", "1.0"], "LO must not exceed HI"),
                                        (["--randomize-speed", "0", "1.0"], "must be > 0"),
                                        (["--fish-model", "x.json"], "needs --physics-rounds"),
+                                       (["--physics-teacher", "oracle"], "needs --physics-rounds"),
+                                       (["--physics-share", "0.5"], "needs --physics-rounds"),
+                                       (["--physics-share", "1", "--physics-rounds", "1"], "must be in (0, 1)"),
+                                       (["--physics-teacher", "best"], "invalid choice"),
                                        (["--engine", "physics"], "--engine does not apply")])
 def test_a_recoil_range_that_cannot_be_is_refused(flag, msg, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
@@ -123,6 +128,66 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
     assert [i.name for i in sess.get_inputs()] == ["obs"]
     assert [i.name for i in sess.get_overridable_initializers()] == ["m_prev"]
     assert load_policy_file(out / "policy.onnx").last_action and load_policy_file(out / "policy.pt").last_action
+
+
+def test_the_oracle_teaches_the_physics_rounds(tmp_path, monkeypatch):
+    """--physics-teacher oracle: the physics fish's states are labelled by the oracle planner (one
+    step ahead on the physics fish itself), the surrogate's by the MPC; train.json records it and
+    the share of the minibatches drawn from the physics fish's labels."""
+    from koi.services.policy.learn import dagger, recipe
+    from koi.services.policy.learn.dagger import DaggerConfig
+    from koi.services.policy.learn.env import PhysicsFishEnv
+    from koi.services.policy.oracle import OraclePlanner
+
+    monkeypatch.setattr(recipe, "DaggerConfig", lambda **kw: DaggerConfig(
+        **kw, steps_per_round=3, first_updates=5, updates=5, max_rounds=1, min_rounds=0))
+    seen = {"oracle": 0, "table": 0}
+    plan, teacher = OraclePlanner.plan, dagger.teacher
+
+    def oracle_plan(self, *args, **kw):
+        seen["oracle"] += 1
+        assert self.cfg.horizon == recipe.ORACLE_HORIZON
+        return plan(self, *args, **kw)
+
+    def table_teacher(env, cfg, *args):
+        assert not isinstance(env, PhysicsFishEnv)
+        seen["table"] += 1
+        return teacher(env, cfg, *args)
+
+    monkeypatch.setattr(OraclePlanner, "plan", oracle_plan)
+    monkeypatch.setattr(dagger, "teacher", table_teacher)
+    draws = []
+    sampler = dagger.Dagger._sampler
+    monkeypatch.setattr(dagger.Dagger, "_sampler", lambda self: draws.append(self.physics[:]) or sampler(self))
+    out = tmp_path / "oracle"
+    rc = train.main(["--recipe", "deploy", "--envs", "24", "--teacher-horizon", "1", "--physics-rounds", "1",
+                     "--physics-envs", "4", "--physics-teacher", "oracle", "--physics-share", "0.5", "--seed", "2",
+                     "--eval-episodes", "10", "--out", str(out)])
+    assert rc == 0
+    doc = json.loads((out / "train.json").read_text())
+    assert len(doc["train"]["physics_rounds"]) == 1
+    assert seen == {"oracle": 3, "table": 3 * 2 + 3 * 2}  # 3 steps of the physics fish; curves and line in both rounds
+    assert doc["config"]["settings"]["physics_teacher"] == "oracle" and doc["config"]["oracle"]["horizon"] == 1
+    assert doc["config"]["dagger"]["physics_share"] == 0.5
+    assert draws[-1].count(True) == 3 and not any(draws[0])
+
+
+def test_a_physics_share_draws_that_share_of_every_minibatch():
+    import torch
+
+    from koi.services.policy.learn.dagger import Dagger, DaggerConfig
+    from koi.services.policy.learn.nets import PolicyNet
+
+    d = Dagger(PolicyNet((8,)), DaggerConfig(batch=40, physics_share=0.25), None, 0)
+    d.obs = [torch.zeros(30, 6), torch.ones(10, 6), torch.zeros(50, 6)]
+    d.physics = [False, True, False]
+    for _ in range(5):
+        idx = d._sampler()()
+        assert idx.shape == (40,) and int(((idx >= 30) & (idx < 40)).sum()) == 10
+    d.cfg = DaggerConfig(batch=40)  # every label alike: the physics fish's 10 of 90 get about 11 %
+    draw = d._sampler()
+    idx = torch.cat([draw() for _ in range(50)])
+    assert 0.07 < float(((idx >= 30) & (idx < 40)).float().mean()) < 0.16 and int(idx.max()) < 90
 
 
 def test_the_physics_rounds_swim_the_recipes_curves():
