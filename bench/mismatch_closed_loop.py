@@ -5,8 +5,8 @@ For each seed: a 20-run session (LOS, the lab's layout) is generated on the surr
 concealed effect (default: an actuator bias of 0.05 rad per step and a current of 2.5 cm/s);
 `koi mismatch` turns it into corrected.json; two policies are trained the same way, one with
 `--model` Table 1 (uncorrected) and one with `--model corrected.json`: by default with
-`koi train --recipe deploy` (each to its own stop rule; its MPC teacher plans with the model it is
-given, effects included), or with `--trainer a2c` by A2C on Bezier curves for `--train-seconds`;
+`koi train --recipe deploy --physics-rounds 0` (each to its own stop rule; its MPC teacher plans with
+the model it is given, effects included; no rounds on the physics fish, which is not this truth), or with `--trainer a2c` by A2C on Bezier curves for `--train-seconds`;
 both are evaluated by `koi eval` (Table 2: curves of degree 6, 10, 8, 5 starts each) on the truth
 (Table 1 with the effect on). Prints Table 2 side by side per seed and the mean e_bar ratio.
 
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
             args = [sys.executable, "-m", "koi.services.cli", "train", "--seed", str(seed), "--no-progress",
                     "--out", str(d / label)]
             if a.trainer == "deploy":
-                args += ["--recipe", "deploy"]
+                args += ["--recipe", "deploy", "--physics-rounds", "0"]  # the truth here is the surrogate's
             else:
                 args += ["--curve", "bezier", "--max-seconds", str(a.train_seconds), "--threshold", "1"]
             if model:

@@ -93,17 +93,17 @@ def parser() -> argparse.ArgumentParser:
                     "fish gives back, drawn per fish uniformly in [LO, HI] (default 0 0: none; e.g. 0 0.4)")
     ap.add_argument("--last-action", choices=("on", "off"), help="--recipe deploy: on: the policy also sees the "
                     "action its fish swam in the previous step (a second ONNX input, m_prev, with a default; the "
-                    "policy service keeps it) (default off)")
+                    "policy service keeps it) (default on)")
     ap.add_argument("--physics-rounds", type=COUNT, metavar="N", help="--recipe deploy: N more "
                     "student-driven rounds after its stop rule with the physics fish's torch port beside the "
                     "surrogate's fish (the MPC teacher labels its states too; --fish-model picks the fish; none if "
-                    "the time cap ended the first rounds) (default 0)")
+                    "the time cap ended the first rounds) (default 3)")
     ap.add_argument("--physics-envs", type=POSITIVE_INT, metavar="N", help="--recipe deploy: physics fish of those "
-                    "rounds (default 256)")
+                    "rounds (default 96)")
     ap.add_argument("--physics-teacher", choices=("table", "oracle"), help="--recipe deploy: who labels the physics "
                     "fish's states in those rounds: table: the MPC teacher planning with the surrogate table; oracle: "
                     "the MPC's cost with the physics fish itself as the model, one step ahead from the fish's whole "
-                    "state (services/policy/oracle.py) (default table)")
+                    "state (services/policy/oracle.py) (default oracle)")
     ap.add_argument("--physics-share", type=_number(float, 0.0, 1.0, lo_open=True, hi_open=True, what="must be in (0, 1)"),
                     metavar="P", help="--recipe deploy: the share of each minibatch drawn from the physics fish's "
                     "labels in those rounds (default: every label alike, so the physics fish's few weigh little)")

@@ -69,9 +69,9 @@ def test_the_recipes_own_flags_belong_to_the_recipe(flag, tmp_path, capsys):
                                        (["--recoil", "0", "1.0"], "must be in [0, 1)"),
                                        (["--randomize-speed", "1.3", "1.0"], "LO must not exceed HI"),
                                        (["--randomize-speed", "0", "1.0"], "must be > 0"),
-                                       (["--fish-model", "x.json"], "needs --physics-rounds"),
-                                       (["--physics-teacher", "oracle"], "needs --physics-rounds"),
-                                       (["--physics-share", "0.5"], "needs --physics-rounds"),
+                                       (["--fish-model", "x.json", "--physics-rounds", "0"], "needs --physics-rounds"),
+                                       (["--physics-teacher", "oracle", "--physics-rounds", "0"], "needs --physics-rounds"),
+                                       (["--physics-share", "0.5", "--physics-rounds", "0"], "needs --physics-rounds"),
                                        (["--physics-share", "1", "--physics-rounds", "1"], "must be in (0, 1)"),
                                        (["--physics-teacher", "best"], "invalid choice"),
                                        (["--engine", "physics"], "--engine does not apply")])
@@ -103,13 +103,13 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
     from koi.services.policy.learn.dagger import DaggerConfig
     from koi.services.policy.learn.nets import load_checkpoint
 
-    assert short_recipe[1]["config"]["settings"]["last_action"] is False  # off unless asked for
+    assert short_recipe[1]["config"]["settings"]["last_action"] is True  # the recipe's default
 
     monkeypatch.setattr(recipe, "DaggerConfig", lambda **kw: DaggerConfig(
         **kw, steps_per_round=5, first_updates=5, updates=5, max_rounds=1, min_rounds=0))
     out = tmp_path / "phys"
     rc = train.main(["--recipe", "deploy", "--envs", "48", "--teacher-horizon", "1", "--physics-rounds", "2",
-                     "--physics-envs", "8", "--last-action", "on", "--seed", "4", "--eval-episodes", "20",
+                     "--physics-envs", "8", "--physics-teacher", "table", "--seed", "4", "--eval-episodes", "20",
                      "--out", str(out)])
     assert rc == 0
     doc = json.loads((out / "train.json").read_text())
@@ -121,7 +121,7 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
     assert all(len(r["returns"]) == 3 for r in tr["physics_rounds"])
     assert doc["config"]["settings"]["physics_rounds"] == 2
     assert "curves, line, physics fish" in capsys.readouterr().err
-    assert doc["config"]["settings"]["last_action"] is True and "last_action" in doc["config"]["overridden"]
+    assert doc["config"]["settings"]["last_action"] is True and "last_action" not in doc["config"]["overridden"]
     actor, ck = load_checkpoint(out / "policy.pt")
     assert actor.last_action and ck["net"]["last_action"] is True
     sess = ort.InferenceSession(str(out / "policy.onnx"), providers=["CPUExecutionProvider"])
