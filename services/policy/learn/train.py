@@ -96,7 +96,7 @@ def parser() -> argparse.ArgumentParser:
                     "policy service keeps it) (default on)")
     ap.add_argument("--physics-rounds", type=COUNT, metavar="N", help="--recipe deploy: N more "
                     "student-driven rounds after its stop rule with the physics fish's torch port beside the "
-                    "surrogate's fish (the MPC teacher labels its states too; --fish-model picks the fish; none if "
+                    "surrogate's fish (--physics-teacher labels its states; --fish-model picks the fish; none if "
                     "the time cap ended the first rounds) (default 3)")
     ap.add_argument("--physics-envs", type=POSITIVE_INT, metavar="N", help="--recipe deploy: physics fish of those "
                     "rounds (default 96)")
