@@ -6,7 +6,8 @@ concealed effect (default: an actuator bias of 0.05 rad per step and a current o
 `koi mismatch` turns it into corrected.json; two policies are trained the same way, one with
 `--model` Table 1 (uncorrected) and one with `--model corrected.json`: by default with
 `koi train --recipe deploy --physics-rounds 0` (each to its own stop rule; its MPC teacher plans with
-the model it is given, effects included; no rounds on the physics fish, which is not this truth), or with `--trainer a2c` by A2C on Bezier curves for `--train-seconds`;
+the model it is given, effects included; no rounds on the physics fish, which is not this truth),
+or with `--trainer a2c` by A2C on Bezier curves for `--train-seconds`;
 both are evaluated by `koi eval` (Table 2: curves of degree 6, 10, 8, 5 starts each) on the truth
 (Table 1 with the effect on). Prints Table 2 side by side per seed and the mean e_bar ratio.
 

@@ -44,7 +44,7 @@ class OracleMPC(MPCPolicy):
 
     sees_fish = True
 
-    def __init__(self, fish_model: FishModel, model: SurrogateModel, cfg: MPCConfig):
+    def __init__(self, model: SurrogateModel, cfg: MPCConfig):
         super().__init__(model, cfg)
         self.name = "oracle"
 
@@ -69,7 +69,7 @@ def main() -> int:
     table, fm = SurrogateModel.default(), FishModel.default()
     cfg = MPCConfig(horizon=a.horizon)
     makers = {"los": lambda: LOSPolicy(), "mpc (Table 1)": lambda: MPCPolicy(table, cfg),
-              "oracle (physics fish)": lambda: OracleMPC(fm, table, cfg)}
+              "oracle (physics fish)": lambda: OracleMPC(table, cfg)}
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}; "
           f"seeds {a.seeds}, {a.curves} curves per degree, {a.repeats} starts, horizon {a.horizon}, no camera")
     res: dict = {k: [] for k in makers}
