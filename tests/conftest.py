@@ -67,11 +67,24 @@ def bus(tmp_path):
 
 @pytest.fixture
 def koi():
-    """Run `koi ...` as a real process; returns the CompletedProcess."""
+    """Run `koi ...` as a real process; returns the CompletedProcess. Past `timeout` it gets SIGTERM
+    (koi up then stops its children, as on Ctrl-C) and 10 s later SIGKILL; the TimeoutExpired
+    raised carries what it printed."""
     import subprocess
 
     def run(*args, timeout=120):
-        return subprocess.run([sys.executable, "-m", "koi.services.cli", *args], capture_output=True, text=True,
-                              timeout=timeout)
+        p = subprocess.Popen([sys.executable, "-m", "koi.services.cli", *args], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        try:
+            out, err = p.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.terminate()
+            try:
+                out, err = p.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                out, err = p.communicate()
+            raise subprocess.TimeoutExpired(p.args, timeout, output=out, stderr=err) from None
+        return subprocess.CompletedProcess(p.args, p.returncode, out, err)
 
     return run

@@ -436,7 +436,7 @@ def box_report(args, out: Path, records: list[dict]) -> int:
     if args.path:
         cmd += ["--path", args.path]
     print("\nthe same episodes on the direct loop: koi up " + " ".join(cmd[4:]), flush=True)
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=procs.die_with_parent())
     if r.returncode != 0:
         print(f"koi up: error: the direct run failed:\n{r.stderr.strip()}", file=sys.stderr)
         return 1
@@ -521,7 +521,7 @@ def compare_with_truth(argv: list[str], out: Path, records: list[dict]) -> int:
     cmd = [sys.executable, "-m", "koi.services.cli", "up", *rest, "--realtime", "--camera-off", "--no-compare",
            "--out", str(out / "truth")]
     print("\nthe same episodes on the sim's truth (no camera): koi up " + " ".join(cmd[4:]), flush=True)
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=procs.die_with_parent())
     if r.returncode != 0:
         print(f"koi up: error: the comparison run failed:\n{r.stderr.strip()}", file=sys.stderr)
         return 1

@@ -141,9 +141,12 @@ def test_the_lab_in_a_box_runs_through_camera_tracker_radio_and_firmware(tmp_pat
     frames the tracker keeps up with and how long the chain takes depend on the machine (a
     loaded CI machine runs slower): their figures are the README's, measured by `koi up --box`
     on a quiet one; here the tracker must see most frames and every stage must have its samples."""
-    r = koi("up", "--box", "--episodes", "1", "--curve", "line", "--out", str(tmp_path / "o"), "--no-plots",
-            "--compose-file", str(COMPOSE), timeout=240)
-    assert r.returncode == 0, r.stderr + r.stdout
+    try:
+        r = koi("up", "--box", "--episodes", "1", "--curve", "line", "--out", str(tmp_path / "o"), "--no-plots",
+                "--compose-file", str(COMPOSE), timeout=240)
+    except subprocess.TimeoutExpired as exc:
+        pytest.fail(f"koi up --box took over 240 s; it printed:\n{exc.stdout}\n{exc.stderr}\n{log_tails(tmp_path / 'o')}")
+    assert r.returncode == 0, r.stderr + r.stdout + log_tails(tmp_path / "o")
     doc = json.loads((tmp_path / "o" / "box.json").read_text())
     assert set(doc["pose_sources"]) == {"tracker"} and doc["truth_frames"] >= 150
     assert doc["telemetry"] >= 5 and doc["tracker_poses"] >= 0.5 * doc["truth_frames"]
@@ -156,7 +159,17 @@ def test_the_lab_in_a_box_runs_through_camera_tracker_radio_and_firmware(tmp_pat
     info = json.loads(koi("info", str(tmp_path / "o" / "recordings" / "session.mcap"), "--json").stdout)
     assert info["messages"].get("koi/fish1/applied", 0) >= 15 and "emulator" in " ".join(info["services"])
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    assert m["episodes"][0]["reason"] == "end_of_path"
+    assert m["episodes"][0]["reason"] == "end_of_path", log_tails(tmp_path / "o")
+
+
+def log_tails(out, lines: int = 4) -> str:
+    """The last lines of every service log under out/ (the services' counters are in their last
+    line): what a failure's message should show."""
+    parts = []
+    for log in sorted(out.glob("**/logs/*.log")):
+        tail = log.read_text(errors="replace").strip().splitlines()[-lines:]
+        parts.append(f"--- {log.relative_to(out)}\n" + "\n".join(tail))
+    return "\n".join(parts)
 
 
 def test_an_open_lab_drops_the_security_and_nothing_else(tmp_path):

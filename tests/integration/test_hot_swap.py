@@ -10,6 +10,7 @@ import torch
 
 from koi.proto import Keys, Path, PolicyUpdate, Reset, decode, encode
 from koi.services.policy.learn.nets import PolicyNet, make_checkpoint
+from koi.services.policy.push import policy_update
 from koi.services.runtime import query_info
 from koi.services.sim.surrogate import SurrogateModel
 
@@ -64,13 +65,11 @@ def test_hot_swap_in_real_time(bus, tmp_path, koi):
     deadline = time.time() + 20
     while 3 not in actions and time.time() < deadline:
         time.sleep(0.05)
-    p = koi("policy", "push", str(b_path), "--connect", bus.endpoint, "--name", "fish1")
-    assert p.returncode == 0, p.stderr
-    while 9 not in actions and time.time() < deadline:
-        time.sleep(0.05)
-    blob = b_path.read_bytes()
     pub = s.declare_publisher(KEYS.policy("fish1"))
-    time.sleep(0.2)
+    pub.put(encode(policy_update(b_path, "fish1")))  # what koi policy push sends (its own test below)
+    while not any(a.policy == b_name for a, _t in list(actions.values())) and time.time() < deadline:
+        time.sleep(0.05)  # the swap is in force before the corrupt updates come
+    blob = b_path.read_bytes()
     pub.put(encode(PolicyUpdate("fish1", "bad1", "koi-checkpoint", "0" * 64, blob, time.time(), "test")))
     while not query_info(s, "koi/svc/policy/*/info")[0].counters.get("rejected.policy") and time.time() < deadline:
         time.sleep(0.05)  # checked before the next comes (two at once: the newest wins, the first is superseded)
@@ -88,8 +87,8 @@ def test_hot_swap_in_real_time(bus, tmp_path, koi):
         assert actions[k][1] < poses[k + 1].stamp, f"action {k} arrived after its step ended"
     names = [actions[k][0].policy for k in range(K)]
     swap = names.index(b_name)
-    # the push starts after action 3 and needs 2-4 s (a process that loads torch): the swap lands mid-run
-    assert names[:swap] == [a_name] * swap and names[swap:] == [b_name] * (K - swap) and 3 <= swap <= 12
+    # the update goes out after action 3; the service checks it (loads it) and switches between two steps
+    assert names[:swap] == [a_name] * swap and names[swap:] == [b_name] * (K - swap) and 4 <= swap <= 12
     assert [actions[k][0].m for k in range(K)] == [3] * swap + [4] * (K - swap)
     (info,) = query_info(s, "koi/svc/policy/*/info")
     assert info.counters.get("swapped.policy") == 1 and info.counters.get("rejected.policy") == 2
@@ -98,6 +97,25 @@ def test_hot_swap_in_real_time(bus, tmp_path, koi):
     assert sim_info.counters.get("ignored.action", 0) == 0
     log = (bus.log_dir / "policy.log").read_text()
     assert "sha256 mismatch" in log and "not a torch checkpoint" in log and "switched policy" in log
+
+
+def test_koi_policy_push_switches_a_running_service(bus, tmp_path, koi):
+    """`koi policy push FILE`: checked here, sent, checked again and served by the policy service."""
+    a_path, a_name = save(tmp_path, "a", 3)
+    b_path, b_name = save(tmp_path, "b", 4)
+    bus.start("policy", "koi.services.policy", ["--checkpoint", str(a_path)])
+    s = bus.client()
+    bus.wait_alive(s, {"policy"})
+    p = koi("policy", "push", str(b_path), "--connect", bus.endpoint, "--name", "fish1")
+    assert p.returncode == 0, p.stderr
+    assert "pushed koi-checkpoint policy version" in p.stderr and b_name.split("/")[-1] in p.stderr
+    deadline = time.time() + 15
+    while query_info(s, "koi/svc/policy/*/info")[0].state["policy"] != b_name and time.time() < deadline:
+        time.sleep(0.1)
+    (info,) = query_info(s, "koi/svc/policy/*/info")
+    assert info.state["policy"] == b_name and info.counters.get("swapped.policy") == 1
+    p = koi("policy", "push", str(tmp_path / "missing.pt"), "--connect", bus.endpoint)
+    assert p.returncode != 0 and "cannot read" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_serving_a_bad_file_fails_clearly(tmp_path, koi):

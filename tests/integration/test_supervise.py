@@ -11,8 +11,10 @@ import sys
 import time
 
 
-def pid_of(instance: str) -> int | None:
-    out = subprocess.run(["pgrep", "-f", "--", f"--instance {instance}"], capture_output=True, text=True).stdout.split()
+def pid_of(instance: str, parent: int) -> int | None:
+    """The pid of `parent`'s child running with `--instance instance` (not another test's)."""
+    out = subprocess.run(["pgrep", "-P", str(parent), "-f", "--", f"--instance {instance}"], capture_output=True,
+                         text=True).stdout.split()
     return int(out[0]) if out else None
 
 
@@ -22,21 +24,31 @@ def start_up(out, *extra, episodes: int = 2):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def wait_pid(instance: str, timeout: float = 20.0) -> int:
+def wait_pid(instance: str, parent: int, timeout: float = 20.0) -> int:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        pid = pid_of(instance)
+        pid = pid_of(instance, parent)
         if pid is not None:
             return pid
         time.sleep(0.1)
     raise AssertionError(f"no process with --instance {instance}")
 
 
+def wait_log(path, text: str, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and text in path.read_text(errors="replace"):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{path.name} did not say {text!r} within {timeout:.0f} s")
+
+
 def test_a_killed_policy_is_restarted_and_the_loop_resumes_with_a_new_run(tmp_path):
     up = start_up(tmp_path, episodes=1)
     try:
-        pid = wait_pid("up-policy")
-        time.sleep(4.0)  # mid-run: the episode is under way
+        pid = wait_pid("up-policy", up.pid)
+        wait_log(tmp_path / "logs" / "sim.log", "reset: run 0 at")  # the lab is up and the run has begun
+        time.sleep(2.0)  # mid-run: the episode (about 11 s) is under way
         os.kill(pid, signal.SIGKILL)
         out, err = up.communicate(timeout=120)
     finally:
@@ -64,8 +76,9 @@ def test_a_stopped_recorder_does_not_stall_the_loop_and_counts_what_it_lost(tmp_
     recorder, running again, counts the gap as lost.seq."""
     up = start_up(tmp_path, "--record")
     try:
-        pid = wait_pid("up-record")
-        time.sleep(3.0)
+        pid = wait_pid("up-record", up.pid)
+        wait_log(tmp_path / "logs" / "sim.log", "reset: run 0 at")  # the lab is up: the stall is in the run
+        time.sleep(1.0)
         t0 = time.monotonic()
         os.kill(pid, signal.SIGSTOP)
         time.sleep(12.0)

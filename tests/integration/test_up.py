@@ -190,6 +190,77 @@ def test_koi_up_leaves_no_process_behind(sig, tmp_path):
     assert left == {}
 
 
+def _children_of(pid: int) -> list[int]:
+    """Direct children of pid (from /proc/*/stat)."""
+    import os
+
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(d))
+            except (OSError, ValueError, IndexError):
+                pass
+    return out
+
+
+def test_a_killed_koi_up_takes_its_second_run_with_it(tmp_path):
+    """SIGKILL koi up while its comparison run (a koi up of its own, with its own router and
+    services) is under way: that run and its services go too, within seconds, not when the run
+    would have ended."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o"
+    p = subprocess.Popen([sys.executable, "-m", "koi.services.cli", "up", "--sim", "--engine", "physics", "--camera",
+                          "tracker", "--episodes", "1", "--curve", "line", "--out", str(out), "--no-plots"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        second = []
+        while time.monotonic() < deadline and p.poll() is None:  # the second run's koi up and its 4 services
+            second = [c for c in _children_of(p.pid) if str(out / "truth").encode() in _cmdline(c)]
+            if second and len(_children_of(second[0])) >= 4 and (out / "truth" / "logs" / "sim.log").exists():
+                break
+            time.sleep(0.2)
+        assert second and p.poll() is None, "the comparison run did not start"
+        tree = second + _children_of(second[0])
+        p.kill()
+        p.wait(10)
+        deadline = time.monotonic() + 8  # the second run's episode alone takes longer than this
+        while any(_running(pid) for pid in tree) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = [pid for pid in tree if _running(pid)]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert left == []
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
+
+
+def _running(pid: int) -> bool:
+    """pid exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def test_up_refuses_bad_numbers_and_places(tmp_path, koi):
     for args, text in ((["--port", "99999"], "--port 99999"), (["--port", "-1"], "--port -1"),
                        (["--timeout", "0"], "--timeout 0"), (["--timeout", "-5"], "--timeout -5")):
