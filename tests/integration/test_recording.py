@@ -13,6 +13,7 @@ import pytest
 from koi.proto import Keys, Pose, decode, encode
 from koi.services.record.mcapfile import McapSink, Recording
 from koi.services.record.replay import replay
+from koi.services.runtime import query_info
 from tests.services.record.test_mcapfile import sample_messages
 
 KEYS = Keys()
@@ -139,14 +140,29 @@ def test_replay_reproduces_the_services(tmp_path, koi, bus):
             for t in ("obs", "action")]
     player = bus.client()
     time.sleep(0.5)  # as koi replay --wait
-    out = replay(player, rec, rate=1.0, keys=["koi/*/path", "koi/*/reset", "koi/*/pose"])
-    deadline = time.time() + 15
-    while len(got["action"]) < len(recorded["action"]) and time.time() < deadline:
-        time.sleep(0.05)
+    # Each episode as the task setter ran it: its path, then (once guidance holds it) its reset and
+    # poses at the recorded pace. Messages of different keys are not ordered among themselves on
+    # the way in (replay.py), and the lockstep session put its next path a millisecond after the
+    # last pose of a run, so one replay of everything would leave that order to the machine's load.
+    t_first = rec.time_range()[0]
+    paths = [(m.log_time, m.decode()) for m in rec.messages(["koi/*/path"])]
+    n = 0
+    for i, (t_path, path) in enumerate(paths):
+        t_next = paths[i + 1][0] if i + 1 < len(paths) else None
+        at = t_path - t_first
+        n += replay(player, rec, keys=["koi/*/path"], start=at - 1e-6, end=at + 1e-6)["messages"]
+        deadline = time.time() + 10
+        while query_info(s, "koi/svc/guidance/*/info")[0].state["path_id"] != path.id and time.time() < deadline:
+            time.sleep(0.02)
+        n += replay(player, rec, rate=1.0, keys=["koi/*/reset", "koi/*/pose"], start=at - 1e-6,
+                    end=None if t_next is None else t_next - t_first - 1e-6)["messages"]
+        deadline = time.time() + 15
+        while not any(o.done and o.path_id == path.id for o in got["obs"]) and time.time() < deadline:
+            time.sleep(0.02)
     time.sleep(0.3)
     for sub in subs:
         sub.undeclare()
-    assert out["messages"] > 40
+    assert n > 40
 
     def strip(msgs):
         return [{k: v for k, v in vars(m).items() if k not in ("stamp", "seq")} for m in msgs]
