@@ -9,6 +9,18 @@ M_PREV_DEFAULT = 3
 X^4, the straight command u = 0."""
 
 
+def obs_delta(obs, obs_prev):
+    """What a policy with `last_obs` sees beside s_k: s_k - s_{k-1} [..., 5] (t_a, v m/s, d m, alpha
+    rad, beta rad), the angles' differences wrapped to (-pi, pi]. At a run's first step there is no
+    s_{k-1}: pass obs itself (zeros, the ONNX input's default). numpy or torch arrays."""
+    from koi.services.angles import wrap_angle
+    from koi.services.arrays import array_namespace
+
+    xp = array_namespace(obs, obs_prev)
+    d = obs - obs_prev
+    return xp.concat([d[..., :3], wrap_angle(d[..., 3:])], axis=-1)
+
+
 class Policy(Protocol):
     """A policy decides action m (0..6, index into X^1..X^7) from s_k = [t_a, v, d, alpha, beta]."""
 

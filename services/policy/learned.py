@@ -3,8 +3,10 @@
 
 A policy trained with `last_action` also reads the action its fish swam in the previous step: the
 policy keeps it (its own last decision, or the action the caller says was sent, after a hot swap:
-`see_action`), starting each run (`reset`) from M_PREV_DEFAULT. Such a policy has state per fish,
-so a caller running several fish at once gives each its own (`fresh`).
+`see_action`), starting each run (`reset`) from M_PREV_DEFAULT. A policy trained with `last_obs` also reads obs_delta = s_k - s_{k-1}
+(`koi.services.policy.base.obs_delta`; zeros at a run's first step; after a hot swap mid-run the
+service hands the new policy the observation it answered last: `see_obs`). Such a policy has state per fish, so a caller running several fish at once gives each
+its own (`fresh`).
 
 torch and onnxruntime are imported only when such a policy is loaded, so a service serving the
 LOS baseline does not pay for them.
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from koi.services.policy.base import M_PREV_DEFAULT
+from koi.services.policy.base import M_PREV_DEFAULT, obs_delta
 
 TEST_OBS = np.array([[0, 0.0, 0.0, 0.0, 0.0], [1, 0.3, 0.2, -0.5, 0.3], [0, 0.2, -0.6, 3.0, -3.0]], dtype=np.float32)
 
@@ -28,16 +30,20 @@ class PolicyLoadError(ValueError):
 
 
 class LearnedPolicy:
-    """Greedy policy over a logits function (obs [B, 5], m_prev [B, 1] or None) -> [B, 7]; with
-    `last_action` it feeds the previous step's action as m_prev."""
+    """Greedy policy over a logits function (obs [B, 5], m_prev [B, 1] or None, obs_delta [B, 5] or
+    None) -> [B, 7]; with `last_action` it feeds the previous step's action as m_prev, with
+    `last_obs` the change of the observation since the previous step as obs_delta."""
 
-    def __init__(self, logits_fn, name: str, fmt: str, last_action: bool = False):
-        self.logits_fn, self.name, self.format, self.last_action = logits_fn, name, fmt, bool(last_action)
+    def __init__(self, logits_fn, name: str, fmt: str, last_action: bool = False, last_obs: bool = False):
+        self.logits_fn, self.name, self.format = logits_fn, name, fmt
+        self.last_action, self.last_obs = bool(last_action), bool(last_obs)
         self.version = name.split("/", 1)[-1]
         self.m_prev = M_PREV_DEFAULT
+        self.obs_prev: np.ndarray | None = None  # s_{k-1} [1, 5], None at a run's first step
 
     def reset(self) -> None:
         self.m_prev = M_PREV_DEFAULT
+        self.obs_prev = None
 
     def fresh(self) -> "LearnedPolicy":
         """The same policy (weights shared) with its own per-run state, reset."""
@@ -45,27 +51,34 @@ class LearnedPolicy:
         other.reset()
         return other
 
-    def logits(self, obs: np.ndarray, m_prev=None) -> np.ndarray:
-        """Logits [B, 7] for obs [B, 5]; m_prev [B, 1] (action indices) or None: the default."""
+    def logits(self, obs: np.ndarray, m_prev=None, delta=None) -> np.ndarray:
+        """Logits [B, 7] for obs [B, 5]; m_prev [B, 1] (action indices) and delta [B, 5] (obs_delta),
+        each or None: the default."""
         m = None if m_prev is None or not self.last_action else np.asarray(m_prev, dtype=np.float32)
-        return np.asarray(self.logits_fn(np.asarray(obs, dtype=np.float32), m))
+        dl = None if delta is None or not self.last_obs else np.asarray(delta, dtype=np.float32)
+        return np.asarray(self.logits_fn(np.asarray(obs, dtype=np.float32), m, dl))
 
     def see_action(self, m: int) -> None:
         """The action the fish swims now, when this policy did not decide it (it was swapped in mid-run)."""
         self.m_prev = int(m)
 
+    def see_obs(self, t_a: int, v: float, d: float, alpha: float, beta: float) -> None:
+        """The observation of the previous step, when this policy did not see it (swapped in mid-run)."""
+        self.obs_prev = np.array([[t_a, v, d, alpha, beta]], dtype=np.float32)
+
     def act(self, t_a: int, v: float, d: float, alpha: float, beta: float) -> int:
         obs = np.array([[t_a, v, d, alpha, beta]], dtype=np.float32)
-        m = int(np.argmax(self.logits(obs, np.array([[self.m_prev]], dtype=np.float32))[0]))
-        self.m_prev = m
+        delta = obs_delta(obs, obs if self.obs_prev is None else self.obs_prev) if self.last_obs else None
+        m = int(np.argmax(self.logits(obs, np.array([[self.m_prev]], dtype=np.float32), delta)[0]))
+        self.m_prev, self.obs_prev = m, obs
         return m
 
 
 def _check(policy: LearnedPolicy) -> LearnedPolicy:
     try:
         out = policy.logits(TEST_OBS)
-        if policy.last_action:  # and with a previous action per row
-            policy.logits(TEST_OBS, np.array([[0], [3], [6]], dtype=np.float32))
+        if policy.last_action or policy.last_obs:  # and with a previous action and a change per row
+            policy.logits(TEST_OBS, np.array([[0], [3], [6]], dtype=np.float32), TEST_OBS[::-1] - TEST_OBS)
     except Exception as exc:
         raise PolicyLoadError(f"test forward pass failed ({type(exc).__name__}: {str(exc)[:200]})") from None
     if out.shape != (3, 7):
@@ -87,11 +100,12 @@ def load_policy_bytes(blob: bytes, fmt: str) -> LearnedPolicy:
         except CheckpointError as exc:
             raise PolicyLoadError(str(exc)) from None
 
-        def logits(obs, m_prev=None):
+        def logits(obs, m_prev=None, delta=None):
             with torch.no_grad():
-                return actor(torch.from_numpy(obs), None if m_prev is None else torch.from_numpy(m_prev)).numpy()
+                return actor(torch.from_numpy(obs), None if m_prev is None else torch.from_numpy(m_prev),
+                             None if delta is None else torch.from_numpy(delta)).numpy()
 
-        return _check(LearnedPolicy(logits, f"{ck['algo']}/{ck['version']}", fmt, actor.last_action))
+        return _check(LearnedPolicy(logits, f"{ck['algo']}/{ck['version']}", fmt, actor.last_action, actor.last_obs))
     if fmt == "onnx":
         try:
             from koi.services.policy.learn.export import OnnxPolicyRunner
@@ -100,7 +114,7 @@ def load_policy_bytes(blob: bytes, fmt: str) -> LearnedPolicy:
         except Exception as exc:
             raise PolicyLoadError(f"not a usable ONNX policy ({type(exc).__name__}: {str(exc)[:200]})") from None
         name = runner.metadata.get("koi_policy") or f"onnx/{hashlib.sha256(blob).hexdigest()[:12]}"
-        return _check(LearnedPolicy(runner, name, fmt, runner.last_action))
+        return _check(LearnedPolicy(runner, name, fmt, runner.last_action, runner.last_obs))
     raise PolicyLoadError(f"unknown policy format {fmt!r}")
 
 

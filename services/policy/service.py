@@ -60,6 +60,7 @@ class PolicyService:
         self.seq = 0
         self.last: tuple[int, int] | None = None
         self.last_action: Action | None = None
+        self.last_obs: tuple | None = None  # s_k of the obs last answered (a swapped-in policy's s_{k-1})
         self._pending = None  # the newest update not yet checked (a queue of one)
         self._pending_lock = threading.Lock()
         self._wake = threading.Event()
@@ -178,7 +179,7 @@ class PolicyService:
             self.fallback.reset()
             self.run = msg.run
         m, by = self._decide(msg)
-        self.last = (msg.run, msg.k)
+        self.last, self.last_obs = (msg.run, msg.k), (msg.t_a, msg.v, msg.d, msg.alpha, msg.beta)
         self.seq += 1
         self.last_action = Action(self.node.fish, msg.run, msg.k, time.time(), m, float(self.model.X[m]), by,
                                   seq=self.seq)
@@ -224,6 +225,8 @@ class PolicyService:
         old = self.policy.name
         if self.last_action is not None and hasattr(policy, "see_action"):
             policy.see_action(self.last_action.m)  # mid-run: the fish swims the action sent last
+        if self.last_obs is not None and hasattr(policy, "see_obs"):
+            policy.see_obs(*self.last_obs)  # and its next change is from the obs answered last
         self.policy = policy
         self.node.counters["swapped.policy"] += 1
         self.node.config["policy"] = policy.name

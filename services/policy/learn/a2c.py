@@ -19,6 +19,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from koi.services.policy.base import obs_delta
 from koi.services.policy.learn.env import FishEnv
 
 
@@ -87,11 +88,13 @@ class A2C:
 def greedy_eval(actor: nn.Module, env: FishEnv) -> float:
     """Mean episode reward of the greedy policy over one fresh episode of each of env's fish."""
     obs = env.reset()
+    prev = obs
     result = torch.full((env.n,), float("nan"))
     with torch.no_grad():
         for _ in range(env.cfg.k_max + 1):
-            a = torch.argmax(actor(obs.float(), env.last_actions()), dim=-1)
-            obs, _, done, info = env.step(a)
+            a = torch.argmax(actor(obs.float(), env.last_actions(), obs_delta(obs, prev).float()), dim=-1)
+            new, _, done, info = env.step(a)
+            prev, obs = torch.where(done[:, None], new, obs), new
             first = done & torch.isnan(result)
             result[first] = info["episode_reward"][first].float().cpu()
             if not bool(torch.isnan(result).any()):

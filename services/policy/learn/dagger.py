@@ -4,7 +4,8 @@ The teacher is the look-ahead controller of `koi.services.policy.mpc` (its `plan
 torch over every fish of the batched environment): it knows the pose, the path and the table, the
 student sees only s_k = [t_a, v, d, alpha, beta] (with the camera-like noise of the recipe) and,
 if its net has `last_action`, the action its fish swam in the previous step (exact: the policy
-service knows what it sent). Each round the fish swim `steps_per_round` steps; the teacher labels
+service knows what it sent), if it has `last_obs`, the change of what it saw since the previous
+step (`obs_delta`, noise and all, as the policy service computes it). Each round the fish swim `steps_per_round` steps; the teacher labels
 every state they visit; the student is fitted to all labels so far (cross-entropy against soft labels: the softmin of the
 teacher's least cost of each first action, temperature `tau` metres, so near-ties between actions
 teach a near-even choice instead of an arbitrary one). Round 0 is driven by the teacher, the later
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
+from koi.services.policy.base import obs_delta
 from koi.services.policy.learn.env import FishEnv, PhysicsFishEnv
 from koi.services.policy.learn.nets import PolicyNet
 from koi.services.policy.mpc import MPCConfig, plan
@@ -82,10 +84,12 @@ class Dagger:
         sums = [0.0] * len(envs)
         counts = [0] * len(envs)
         obs = [e.observations() for e in envs]
+        prev = [o.clone() for o in obs]  # each fish's s_{k-1} as seen (its s_k at a run's first step)
         for _ in range(self.cfg.steps_per_round):
             for j, env in enumerate(envs):
                 m_t, cost = self.label(env)
-                seen = torch.cat([obs[j].float(), env.last_actions()], dim=1)  # [N, 6]: s_k, m_prev
+                # [N, 11]: s_k, m_prev, s_k - s_{k-1}
+                seen = torch.cat([obs[j].float(), env.last_actions(), obs_delta(obs[j], prev[j]).float()], dim=1)
                 self.obs.append(seen.cpu())
                 self.labels.append(soft_labels(cost, self.cfg.tau).float().cpu())
                 self.physics.append(isinstance(env, PhysicsFishEnv))
@@ -94,7 +98,9 @@ class Dagger:
                         m = torch.argmax(self._logits(seen), dim=-1)
                 else:
                     m = m_t
-                obs[j], _, done, info = env.step(m)
+                new, _, done, info = env.step(m)
+                prev[j] = torch.where(done[:, None], new, obs[j])  # a reset fish starts afresh
+                obs[j] = new
                 if bool(done.any()):
                     ep = info["episode_reward"][done].double().cpu()
                     sums[j] += float(ep.sum())
@@ -113,10 +119,10 @@ class Dagger:
         return teacher(env, self.mpc)
 
     def _logits(self, seen: torch.Tensor) -> torch.Tensor:
-        """The student's logits for stored inputs [B, 6] (s_k, m_prev; a net without
-        `last_action` reads only s_k)."""
+        """The student's logits for stored inputs [B, 11] (s_k, m_prev, obs_delta; a net reads
+        what it was built with)."""
         seen = seen.to(next(self.actor.parameters()).device)
-        return self.actor(seen[:, :5], seen[:, 5:6])
+        return self.actor(seen[:, :5], seen[:, 5:6], seen[:, 6:11])
 
     def fit(self, updates: int) -> float:
         """`updates` minibatch steps of cross-entropy on all labels so far; the last minibatch's loss."""

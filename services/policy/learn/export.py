@@ -6,7 +6,8 @@ A net with `last_action` has a second input, `m_prev` float32 [batch or 1, 1] (t
 step's action index, 0..6), with an initializer default [[3]] (M_PREV_DEFAULT): onnxruntime lists
 only `obs` as the model's input and `m_prev` among its overridable initializers, so a caller that
 knows nothing of it still runs the model (as if every step followed the straight action), and the
-policy service feeds the action it sent."""
+policy service feeds the action it sent. A net with `last_obs` has likewise `obs_delta` float32
+[batch or 1, 5] (s_k - s_{k-1}), default zeros [1, 5] (no change: a run's first step)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import logging
 import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from koi.services.policy.base import M_PREV_DEFAULT
@@ -30,9 +32,15 @@ def export_onnx(actor: PolicyNet, path: str | Path, metadata: dict | None = None
     actor = actor.eval().cpu()
     batch = torch.export.Dim("batch")
     args, names, shapes = (torch.zeros(2, 5),), ["obs"], {"obs": {0: batch}}
+    extra = {}  # the inputs beyond obs: their defaults (each gets an initializer of that value)
     if actor.last_action:
-        args, names = (*args, torch.full((2, 1), float(M_PREV_DEFAULT))), [*names, "m_prev"]
-        shapes["m_prev"] = {0: batch}
+        extra["m_prev"] = np.full((1, 1), M_PREV_DEFAULT, np.float32)
+    if actor.last_obs:
+        extra["obs_delta"] = np.zeros((1, 5), np.float32)
+    kwargs = {name: torch.from_numpy(np.repeat(v, 2, axis=0)) for name, v in extra.items()}
+    for name in extra:
+        names.append(name)
+        shapes[name] = {0: batch}
     quiet = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript")]
     levels = [lg.level for lg in quiet]
     for lg in quiet:
@@ -40,25 +48,25 @@ def export_onnx(actor: PolicyNet, path: str | Path, metadata: dict | None = None
     try:
         with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
-            torch.onnx.export(actor, args, str(path), input_names=names, output_names=["logits"],
+            torch.onnx.export(actor, args, str(path), kwargs=kwargs, input_names=names, output_names=["logits"],
                               dynamic_shapes=shapes, opset_version=OPSET, external_data=False)
     finally:
         for lg, lvl in zip(quiet, levels):
             lg.setLevel(lvl)
-    if metadata or actor.last_action:
-        import numpy as np
+    if metadata or extra:
         import onnx
         from onnx import numpy_helper
 
         model = onnx.load(str(path))
-        if actor.last_action:
-            # m_prev gets a default and its own batch symbol (a [1, 1] default beside a batch of obs);
-            # the exporter's intermediate shapes assumed one batch for both and are dropped
+        if extra:
+            # each extra input gets its default and its own batch symbol (a [1, ...] default beside a
+            # batch of obs); the exporter's intermediate shapes assumed one batch for all and are dropped
             del model.graph.value_info[:]
             for i in model.graph.input:
-                if i.name == "m_prev":
-                    i.type.tensor_type.shape.dim[0].dim_param = "m_prev_batch"
-            model.graph.initializer.append(numpy_helper.from_array(np.full((1, 1), M_PREV_DEFAULT, np.float32), "m_prev"))
+                if i.name in extra:
+                    i.type.tensor_type.shape.dim[0].dim_param = f"{i.name}_batch"
+            for name, value in extra.items():
+                model.graph.initializer.append(numpy_helper.from_array(value, name))
             onnx.checker.check_model(model)
         for k, v in (metadata or {}).items():
             entry = model.metadata_props.add()
@@ -67,8 +75,8 @@ def export_onnx(actor: PolicyNet, path: str | Path, metadata: dict | None = None
 
 
 class OnnxPolicyRunner:
-    """Runs a policy.onnx with onnxruntime: obs [B, 5] (and m_prev [B, 1], where the model has that
-    overridable input: `last_action`) -> logits [B, 7] (numpy float32)."""
+    """Runs a policy.onnx with onnxruntime: obs [B, 5] (and m_prev [B, 1], obs_delta [B, 5], where
+    the model has those overridable inputs: `last_action`, `last_obs`) -> logits [B, 7] (numpy float32)."""
 
     def __init__(self, source):
         import onnxruntime as ort
@@ -82,12 +90,13 @@ class OnnxPolicyRunner:
         if [i.name for i in ins] != ["obs"] or [o.name for o in outs] != ["logits"]:
             raise ValueError(f"ONNX policy must map 'obs' to 'logits', has {[i.name for i in ins]} -> {[o.name for o in outs]}")
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
-        self.last_action = any(i.name == "m_prev" for i in self.session.get_overridable_initializers())
+        overridable = {i.name for i in self.session.get_overridable_initializers()}
+        self.last_action, self.last_obs = "m_prev" in overridable, "obs_delta" in overridable
 
-    def __call__(self, obs, m_prev=None):
-        import numpy as np
-
+    def __call__(self, obs, m_prev=None, obs_delta=None):
         feed = {"obs": np.asarray(obs, dtype=np.float32)}
         if m_prev is not None and self.last_action:
             feed["m_prev"] = np.asarray(m_prev, dtype=np.float32)
+        if obs_delta is not None and self.last_obs:
+            feed["obs_delta"] = np.asarray(obs_delta, dtype=np.float32)
         return self.session.run(None, feed)[0]

@@ -8,6 +8,11 @@ also sees m_prev, the action index (0..6) the fish swam in the previous step (M_
 the straight action, before the first): its own weights `prev` (Linear(1, first hidden), no
 bias) add (m_prev - 3) / 3 to the first layer, so the observation input stays [B, 5] and a
 single default m_prev [1, 1] broadcasts over any batch (the ONNX input's initializer default).
+One built with `last_obs` also sees obs_delta = s_k - s_{k-1} (`koi.services.policy.base.obs_delta`,
+zeros at a run's first step), scaled by OBS_DELTA_SCALE, through its own weights `delta`
+(Linear(5, first hidden), no bias): how the fish's heading, distance and speed are changing,
+which a body's turn rate and beat show and one observation does not. Its default, zeros [1, 5],
+adds nothing.
 
 A checkpoint (`policy.pt`, torch.save of a dict of plain types and tensors, loadable with
 weights_only=True) holds: format "koi-policy", format_version, algo, net (hidden sizes,
@@ -32,6 +37,8 @@ from koi.services.policy.base import M_PREV_DEFAULT
 
 OBS_SCALE = (1.0, 0.3, R_E, math.pi, math.pi)
 """Each observation is divided by this before the first layer: t_a, v (m/s), d (m), alpha, beta (rad)."""
+OBS_DELTA_SCALE = (1.0, 0.06, R_E / 5, math.pi / 5, math.pi / 5)
+"""obs_delta is divided by this: a step's changes are a fifth or less of the observation's range."""
 N_ACTIONS = 7
 FORMAT = "koi-policy"
 FORMAT_VERSION = 1
@@ -52,31 +59,43 @@ class PolicyNet(nn.Module):
     """Actor: obs [B, 5] (and, with `last_action`, m_prev [B, 1] or [1, 1]) -> logits [B, 7]. The
     paper's network: one hidden layer of 20 units, no last action."""
 
-    def __init__(self, hidden: tuple[int, ...] = (20,), activation: str = "tanh", last_action: bool = False):
+    def __init__(self, hidden: tuple[int, ...] = (20,), activation: str = "tanh", last_action: bool = False,
+                 last_obs: bool = False):
         super().__init__()
-        self.hidden, self.activation, self.last_action = tuple(hidden), activation, bool(last_action)
+        self.hidden, self.activation = tuple(hidden), activation
+        self.last_action, self.last_obs = bool(last_action), bool(last_obs)
         self.register_buffer("obs_scale", torch.tensor(OBS_SCALE, dtype=torch.float32))
         self.mlp = mlp(5, N_ACTIONS, self.hidden, activation)
+        if (self.last_action or self.last_obs) and not self.hidden:
+            raise ValueError("a policy with last_action or last_obs needs a hidden layer")
         if self.last_action:
-            if not self.hidden:
-                raise ValueError("a policy with last_action needs a hidden layer")
             self.prev = nn.Linear(1, self.hidden[0], bias=False)
+        if self.last_obs:
+            self.register_buffer("delta_scale", torch.tensor(OBS_DELTA_SCALE, dtype=torch.float32))
+            self.delta = nn.Linear(5, self.hidden[0], bias=False)
 
-    def forward(self, obs: torch.Tensor, m_prev: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, m_prev: torch.Tensor | None = None,
+                obs_delta: torch.Tensor | None = None) -> torch.Tensor:
         """m_prev (action indices as floats, [B, 1] or [1, 1]; default M_PREV_DEFAULT) is used only by
-        a net with `last_action`; the others ignore it."""
+        a net with `last_action`, obs_delta ([B, 5] or [1, 5]; default zeros) only by one with
+        `last_obs`; the others ignore them."""
         x = obs / self.obs_scale
-        if not self.last_action:
+        if not (self.last_action or self.last_obs):
             return self.mlp(x)
-        if m_prev is None:
-            m_prev = torch.full((1, 1), float(M_PREV_DEFAULT), dtype=x.dtype, device=x.device)
-        h = self.mlp[0](x) + self.prev((m_prev.to(x.dtype) - 3.0) / 3.0)
+        h = self.mlp[0](x)
+        if self.last_action:
+            if m_prev is None:
+                m_prev = torch.full((1, 1), float(M_PREV_DEFAULT), dtype=x.dtype, device=x.device)
+            h = h + self.prev((m_prev.to(x.dtype) - 3.0) / 3.0)
+        if self.last_obs and obs_delta is not None:
+            h = h + self.delta(obs_delta.to(x.dtype) / self.delta_scale)
         return self.mlp[1:](h)
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, m_prev: torch.Tensor | None = None) -> torch.Tensor:
+    def act(self, obs: torch.Tensor, m_prev: torch.Tensor | None = None,
+            obs_delta: torch.Tensor | None = None) -> torch.Tensor:
         """Greedy action indices [B] (the deployment rule: highest probability)."""
-        return torch.argmax(self(obs, m_prev), dim=-1)
+        return torch.argmax(self(obs, m_prev, obs_delta), dim=-1)
 
 
 class ValueNet(nn.Module):
@@ -104,7 +123,8 @@ def make_checkpoint(actor: PolicyNet, algo: str, actions, model: dict, config: d
                     critic: nn.Module | None = None, optimizer=None) -> dict:
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION, "algo": algo,
-        "net": {"hidden": list(actor.hidden), "activation": actor.activation, "last_action": actor.last_action},
+        "net": {"hidden": list(actor.hidden), "activation": actor.activation, "last_action": actor.last_action,
+                "last_obs": actor.last_obs},
         "actor": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
         "critic": {k: v.detach().cpu() for k, v in critic.state_dict().items()} if critic is not None else None,
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
@@ -134,7 +154,8 @@ def load_checkpoint(source) -> tuple[PolicyNet, dict]:
         raise CheckpointError(f"checkpoint observation order {ck.get('obs_order')} is not {list(OBS_ORDER)}")
     try:
         net = ck["net"]
-        actor = PolicyNet(tuple(net["hidden"]), net["activation"], bool(net.get("last_action", False)))
+        actor = PolicyNet(tuple(net["hidden"]), net["activation"], bool(net.get("last_action", False)),
+                          bool(net.get("last_obs", False)))
         actor.load_state_dict(ck["actor"])
     except Exception as exc:
         raise CheckpointError(f"checkpoint weights do not fit the network ({str(exc)[:200]})") from None

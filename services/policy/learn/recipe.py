@@ -99,6 +99,7 @@ DEPLOY = {
     "teacher_horizon": 3,
     "recoil": [0.0, 0.0],
     "last_action": True,
+    "last_obs": False,
     "physics_rounds": 3,
     "physics_envs": 96,
     "physics_teacher": "oracle",
@@ -111,6 +112,7 @@ OVERRIDABLE = {"envs": "envs", "curve": "curve", "d0": "d0", "alpha0": "alpha0",
                "randomize_D": "randomize_D", "randomize_A": "randomize_A", "randomize_bias": "randomize_bias",
                "randomize_split": "randomize_split", "randomize_speed": "randomize_speed", "hidden": "hidden", "lr": "lr",
                "teacher_horizon": "teacher_horizon", "recoil": "recoil", "last_action": "last_action",
+               "last_obs": "last_obs",
                "physics_rounds": "physics_rounds", "physics_envs": "physics_envs",
                "physics_teacher": "physics_teacher", "physics_share": "physics_share", "max_seconds": "max_seconds"}
 """Recipe setting -> the koi train flag (argparse dest) that overrides it."""
@@ -136,8 +138,9 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
     from koi.services.policy.learn.train import _cpu_copy, write_outputs
 
     rec, over = settings(explicit)
-    if isinstance(rec["last_action"], str):  # the flag's on / off
-        rec["last_action"] = rec["last_action"] == "on"
+    for key in ("last_action", "last_obs"):
+        if isinstance(rec[key], str):  # the flag's on / off
+            rec[key] = rec[key] == "on"
     torch.manual_seed(a.seed)
     n_line = max(1, round(rec["envs"] * rec["line_share"])) if rec["line_share"] > 0 else 0
     n_curve = max(1, rec["envs"] - n_line)
@@ -152,7 +155,7 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
     if n_line:
         envs.append(FishEnv(EnvConfig(n_envs=n_line, curve="line", d0=tuple(rec["line_d0"]), seed=a.seed * 1000 + 1,
                                       **common)))
-    actor = PolicyNet(tuple(rec["hidden"]), last_action=rec["last_action"]).to(a.device)
+    actor = PolicyNet(tuple(rec["hidden"]), last_action=rec["last_action"], last_obs=rec["last_obs"]).to(a.device)
     cfg = DaggerConfig(horizon=rec["teacher_horizon"], lr=rec["lr"], physics_share=rec["physics_share"])
     mpc = MPCConfig(horizon=cfg.horizon)
     oracle = MPCConfig(horizon=ORACLE_HORIZON) if rec["physics_teacher"] == "oracle" else None

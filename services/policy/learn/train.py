@@ -94,6 +94,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--last-action", choices=("on", "off"), help="--recipe deploy: on: the policy also sees the "
                     "action its fish swam in the previous step (a second ONNX input, m_prev, with a default; the "
                     "policy service keeps it) (default on)")
+    ap.add_argument("--last-obs", choices=("on", "off"), help="--recipe deploy: on: the policy also sees how its "
+                    "observation changed since the previous step (a third ONNX input, obs_delta, default zeros; the "
+                    "policy service keeps the previous observation) (default off)")
     ap.add_argument("--physics-rounds", type=COUNT, metavar="N", help="--recipe deploy: N more "
                     "student-driven rounds after its stop rule with the physics fish's torch port beside the "
                     "surrogate's fish (--physics-teacher labels its states; --fish-model picks the fish; none if "
@@ -212,7 +215,7 @@ def main(argv=None) -> int:
         ap.error(f"--randomize-speed: {problem}")
     if a.recipe:
         return _main_recipe(ap, a, argv)
-    for flag in ("teacher_horizon", "recoil", "last_action", "physics_rounds", "physics_envs", "physics_teacher",
+    for flag in ("teacher_horizon", "recoil", "last_action", "last_obs", "physics_rounds", "physics_envs", "physics_teacher",
                  "physics_share"):
         if getattr(a, flag) is not None:
             ap.error(f"--{flag.replace('_', '-')} belongs to --recipe deploy")
@@ -496,7 +499,7 @@ def write_outputs(out: Path, ck: dict, actor_cpu: PolicyNet, history: list[float
 
 def _cpu_copy(actor: torch.nn.Module) -> PolicyNet:
     """The actor's weights in a PolicyNet on the CPU, in eval mode (training goes on with the original)."""
-    net = PolicyNet(tuple(actor.hidden), actor.activation, actor.last_action)
+    net = PolicyNet(tuple(actor.hidden), actor.activation, actor.last_action, actor.last_obs)
     net.load_state_dict({k: v.detach().cpu() for k, v in actor.state_dict().items()})
     return net.eval()
 

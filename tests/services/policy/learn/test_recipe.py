@@ -58,7 +58,7 @@ def test_flags_of_the_rl_protocols_are_refused(flag, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("flag", [["--teacher-horizon", "2"], ["--recoil", "0", "0.3"], ["--last-action", "on"],
-                                  ["--physics-teacher", "oracle"], ["--physics-share", "0.5"]])
+                                  ["--last-obs", "on"], ["--physics-teacher", "oracle"], ["--physics-share", "0.5"]])
 def test_the_recipes_own_flags_belong_to_the_recipe(flag, tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main([*flag, "--out", str(tmp_path)])
