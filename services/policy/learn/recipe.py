@@ -37,23 +37,28 @@ Why each choice (the figures are in the README and on the learning issue):
 - Network: two hidden layers of 64 (tanh); the ONNX input `obs` [batch, 5], and the action its fish
   swam in the previous step (`last_action`, `--last-action on|off`, on: a second ONNX input
   `m_prev` with an initializer default, kept per run by the policy service), which tells the
-  student something of the body's state that the oracle below decides from.
+  student something of the body's state that the oracle below decides from; and the change of its
+  observation since the previous step (`last_obs`, `--last-obs on|off`, on: a third ONNX input
+  `obs_delta`, default zeros), which shows how fast the heading and distance are changing: with
+  it the student follows the physics fish at 0.939 x LOS (95 % 0.907-0.971) instead of 0.968
+  (0.932-1.007), the surrogate at 0.848 instead of 0.864.
 - Physics rounds (`physics_rounds` 3, `--physics-rounds N`): after the stop rule, N more
   student-driven rounds with `physics_envs` (96) physics fish (the torch port, `--fish-model`)
   beside the surrogate's. Their states are labelled by `physics_teacher` (`--physics-teacher`):
   `oracle`, the oracle planner (`koi.services.policy.oracle`: the MPC's cost with the physics fish
   itself as the model, `ORACLE_HORIZON` step ahead from its whole state; it follows the physics
   fish at 0.52 x LOS, the table's MPC at 1.0), or `table`, the MPC planning with Table 1 from the
-  physics fish's true pose. The student still sees only its observation. With them the student
-  follows the physics fish at 0.968 x LOS's e_bar instead of 1.174, the surrogate at 0.864 as
-  before; training takes 270-390 s instead of about 100 (bench/deploy_bench.py, README). A policy
+  physics fish's true pose. The student still sees only its observation (and the two inputs
+  above). With them the student follows the physics fish at 0.968 x LOS's e_bar instead of 1.174
+  (0.939 with `last_obs`), the surrogate at 0.864 as before; training takes 350-430 s instead of
+  about 100 (bench/deploy_bench.py, README). A policy
   for another robot (`--model` a table of its own) should pass `--physics-rounds 0` or its own
   `--fish-model`: the shipped physics fish is calibrated against Table 1. `physics_share`
   (`--physics-share P`, default none: every label alike) draws P of each minibatch from the
   physics fish's labels (0.3 did no better).
 Explicit flags override the recipe (`--envs`, `--hidden`, `--lr`, `--obs-noise`, `--randomize-D`,
 `--randomize-A`, `--randomize-speed`, `--d0`, `--alpha0`, `--curve`, `--max-seconds`,
-`--teacher-horizon`, `--recoil`, `--last-action`, `--physics-rounds`, `--physics-envs`,
+`--teacher-horizon`, `--recoil`, `--last-action`, `--last-obs`, `--physics-rounds`, `--physics-envs`,
 `--physics-teacher`, `--physics-share`, ...);
 train.json records the recipe and what was overridden. SIGINT or SIGTERM ends the round in
 progress and writes the policy so far (train.json: `"complete": false`; exit status 128 + signal).
@@ -99,7 +104,7 @@ DEPLOY = {
     "teacher_horizon": 3,
     "recoil": [0.0, 0.0],
     "last_action": True,
-    "last_obs": False,
+    "last_obs": True,
     "physics_rounds": 3,
     "physics_envs": 96,
     "physics_teacher": "oracle",

@@ -96,7 +96,7 @@ def parser() -> argparse.ArgumentParser:
                     "policy service keeps it) (default on)")
     ap.add_argument("--last-obs", choices=("on", "off"), help="--recipe deploy: on: the policy also sees how its "
                     "observation changed since the previous step (a third ONNX input, obs_delta, default zeros; the "
-                    "policy service keeps the previous observation) (default off)")
+                    "policy service keeps the previous observation) (default on)")
     ap.add_argument("--physics-rounds", type=COUNT, metavar="N", help="--recipe deploy: N more "
                     "student-driven rounds after its stop rule with the physics fish's torch port beside the "
                     "surrogate's fish (--physics-teacher labels its states; --fish-model picks the fish; none if "

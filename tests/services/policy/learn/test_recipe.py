@@ -95,15 +95,16 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
     """With --physics-rounds the student swims the physics fish (beside the surrogate's) for that
     many more rounds once the surrogate rounds have stopped by their rule: here after one round (a
     short DaggerConfig), then two rounds of 5 steps with 32 + 16 surrogate fish and 8 physics fish.
-    With --last-action on the policy sees m_prev: in the checkpoint and as the ONNX model's input
-    with a default (onnxruntime lists only obs)."""
+    By the recipe's defaults (--last-action on, --last-obs on) the policy sees m_prev and obs_delta:
+    in the checkpoint and as the ONNX model's inputs with defaults (onnxruntime lists only obs)."""
     import onnxruntime as ort
 
     from koi.services.policy.learn import recipe
     from koi.services.policy.learn.dagger import DaggerConfig
     from koi.services.policy.learn.nets import load_checkpoint
 
-    assert short_recipe[1]["config"]["settings"]["last_action"] is True  # the recipe's default
+    assert short_recipe[1]["config"]["settings"]["last_action"] is True  # the recipe's defaults
+    assert short_recipe[1]["config"]["settings"]["last_obs"] is True
 
     monkeypatch.setattr(recipe, "DaggerConfig", lambda **kw: DaggerConfig(
         **kw, steps_per_round=5, first_updates=5, updates=5, max_rounds=1, min_rounds=0))
@@ -123,11 +124,12 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
     assert "curves, line, physics fish" in capsys.readouterr().err
     assert doc["config"]["settings"]["last_action"] is True and "last_action" not in doc["config"]["overridden"]
     actor, ck = load_checkpoint(out / "policy.pt")
-    assert actor.last_action and ck["net"]["last_action"] is True
+    assert actor.last_action and ck["net"]["last_action"] is True and actor.last_obs and ck["net"]["last_obs"] is True
     sess = ort.InferenceSession(str(out / "policy.onnx"), providers=["CPUExecutionProvider"])
     assert [i.name for i in sess.get_inputs()] == ["obs"]
-    assert [i.name for i in sess.get_overridable_initializers()] == ["m_prev"]
-    assert load_policy_file(out / "policy.onnx").last_action and load_policy_file(out / "policy.pt").last_action
+    assert sorted(i.name for i in sess.get_overridable_initializers()) == ["m_prev", "obs_delta"]
+    for f in ("policy.onnx", "policy.pt"):
+        assert load_policy_file(out / f).last_action and load_policy_file(out / f).last_obs
 
 
 def test_the_oracle_teaches_the_physics_rounds(tmp_path, monkeypatch):
