@@ -80,9 +80,8 @@ def test_the_onnx_model_has_obs_as_its_one_input_and_m_prev_with_a_default(tmp_p
     assert not OnnxPolicyRunner(tmp_path / "plain.onnx").last_action
 
 
-@pytest.mark.parametrize("fmt", ["koi-checkpoint", "onnx"])
-def test_the_policy_feeds_its_own_last_action_and_each_fresh_copy_its_own(fmt, tmp_path):
-    net = net_that_copies_its_last_action()
+def served(net: PolicyNet, fmt: str, tmp_path):
+    """The policy a service would load from net saved as fmt ("koi-checkpoint" or "onnx")."""
     if fmt == "onnx":
         export_onnx(net, tmp_path / "p.onnx")
         blob = (tmp_path / "p.onnx").read_bytes()
@@ -90,7 +89,13 @@ def test_the_policy_feeds_its_own_last_action_and_each_fresh_copy_its_own(fmt, t
         buf = io.BytesIO()
         torch.save(make_checkpoint(net, "dagger", SurrogateModel.default().X, {}, {}, {}), buf)
         blob = buf.getvalue()
-    policy = load_policy_bytes(blob, fmt)
+    return load_policy_bytes(blob, fmt)
+
+
+@pytest.mark.parametrize("fmt", ["koi-checkpoint", "onnx"])
+def test_the_policy_feeds_its_own_last_action_and_each_fresh_copy_its_own(fmt, tmp_path):
+    net = net_that_copies_its_last_action()
+    policy = served(net, fmt, tmp_path)
     assert policy.last_action
     obs = observations(40, seed=1)
 

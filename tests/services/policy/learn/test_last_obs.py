@@ -13,9 +13,8 @@ import torch
 from koi.services.policy.base import M_PREV_DEFAULT, obs_delta
 from koi.services.policy.learn.export import OnnxPolicyRunner, export_onnx
 from koi.services.policy.learn.nets import PolicyNet, load_checkpoint, make_checkpoint
-from koi.services.policy.learned import load_policy_bytes
 from koi.services.sim.surrogate import SurrogateModel
-from tests.services.policy.learn.test_last_action import observations
+from tests.services.policy.learn.test_last_action import observations, served
 
 
 def net_that_reads_the_change() -> PolicyNet:
@@ -88,14 +87,7 @@ def test_the_checkpoint_and_the_onnx_model_keep_last_obs(tmp_path):
 @pytest.mark.parametrize("fmt", ["koi-checkpoint", "onnx"])
 def test_the_policy_feeds_the_change_since_its_previous_observation(fmt, tmp_path):
     net = net_that_reads_the_change()
-    if fmt == "onnx":
-        export_onnx(net, tmp_path / "p.onnx")
-        blob = (tmp_path / "p.onnx").read_bytes()
-    else:
-        buf = io.BytesIO()
-        torch.save(make_checkpoint(net, "dagger", SurrogateModel.default().X, {}, {}, {}), buf)
-        blob = buf.getvalue()
-    policy = load_policy_bytes(blob, fmt)
+    policy = served(net, fmt, tmp_path)
     assert policy.last_obs
     obs = observations(40, seed=4)
 
