@@ -4,12 +4,13 @@ The teacher is the look-ahead controller of `koi.services.policy.mpc` (its `plan
 torch over every fish of the batched environment): it knows the pose, the path and the table, the
 student sees only s_k = [t_a, v, d, alpha, beta] (with the camera-like noise of the recipe) and,
 if its net has `last_action`, the action its fish swam in the previous step (exact: the policy
-service knows what it sent), if it has `last_obs`, the change of what it saw since the previous
-step (`obs_delta`, noise and all, as the policy service computes it). Each round the fish swim `steps_per_round` steps; the teacher labels
-every state they visit; the student is fitted to all labels so far (cross-entropy against soft labels: the softmin of the
-teacher's least cost of each first action, temperature `tau` metres, so near-ties between actions
-teach a near-even choice instead of an arbitrary one). Round 0 is driven by the teacher, the later
-rounds by the student's greedy actions (DAgger, Ross et al. 2011: the student learns to recover
+service knows what it sent), and if it has `last_obs`, the change of what it saw since the
+previous step (`obs_delta`, noise and all, as the policy service computes it). Each round the fish
+swim `steps_per_round` steps; the teacher labels every state they visit; the student is fitted to
+all labels so far (cross-entropy against soft labels: the softmin of the teacher's least cost of
+each first action, temperature `tau` metres, so near-ties between actions teach a near-even choice
+instead of an arbitrary one). Round 0 is driven by the teacher, the later rounds by the student's
+greedy actions (DAgger, Ross et al. 2011: the student learns to recover
 from the states its own mistakes lead to).
 
 Stop rule: after at least `min_rounds` student-driven rounds, stop when the student's mean

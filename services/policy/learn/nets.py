@@ -56,8 +56,9 @@ def mlp(n_in: int, n_out: int, hidden: tuple[int, ...], activation: str) -> nn.S
 
 
 class PolicyNet(nn.Module):
-    """Actor: obs [B, 5] (and, with `last_action`, m_prev [B, 1] or [1, 1]) -> logits [B, 7]. The
-    paper's network: one hidden layer of 20 units, no last action."""
+    """Actor: obs [B, 5] (and, with `last_action`, m_prev [B, 1] or [1, 1]; with `last_obs`,
+    obs_delta [B, 5] or [1, 5]) -> logits [B, 7]. The paper's network: one hidden layer of 20
+    units, neither extra input."""
 
     def __init__(self, hidden: tuple[int, ...] = (20,), activation: str = "tanh", last_action: bool = False,
                  last_obs: bool = False):
