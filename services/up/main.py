@@ -421,8 +421,6 @@ def box_report(args, out: Path, records: list[dict]) -> int:
     """After the box: the latency chain and the poses' sources from its recording, then the same
     episodes on the direct loop (`koi up --sim --engine physics --realtime --camera-off`), both
     Table 2s; box.json."""
-    import subprocess
-
     from koi.services.up.box import chain, text
 
     doc = chain(sorted((out / "recordings").glob("*.mcap")))
@@ -436,7 +434,7 @@ def box_report(args, out: Path, records: list[dict]) -> int:
     if args.path:
         cmd += ["--path", args.path]
     print("\nthe same episodes on the direct loop: koi up " + " ".join(cmd[4:]), flush=True)
-    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=procs.die_with_parent())
+    r = procs.run(cmd)
     if r.returncode != 0:
         print(f"koi up: error: the direct run failed:\n{r.stderr.strip()}", file=sys.stderr)
         return 1
@@ -505,8 +503,6 @@ def beside(title: str, records: list[dict], ref: list[dict], left: str, right: s
 def compare_with_truth(argv: list[str], out: Path, records: list[dict]) -> int:
     """The same episodes again with the sim's truth as the pose (`--realtime --camera-off`, no
     tracker), as its own koi up in out/truth/, and Table 2 of both side by side."""
-    import subprocess
-
     skip = {"--camera", "--camera-size", "--out", "--port"}
     rest, i = [], 0
     while i < len(argv):
@@ -521,7 +517,7 @@ def compare_with_truth(argv: list[str], out: Path, records: list[dict]) -> int:
     cmd = [sys.executable, "-m", "koi.services.cli", "up", *rest, "--realtime", "--camera-off", "--no-compare",
            "--out", str(out / "truth")]
     print("\nthe same episodes on the sim's truth (no camera): koi up " + " ".join(cmd[4:]), flush=True)
-    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=procs.die_with_parent())
+    r = procs.run(cmd)
     if r.returncode != 0:
         print(f"koi up: error: the comparison run failed:\n{r.stderr.strip()}", file=sys.stderr)
         return 1

@@ -98,6 +98,12 @@ def _spawn(child: Child, mode: str, more_env: dict[str, str] | None = None) -> N
     log.close()
 
 
+def run(cmd: list[str]) -> subprocess.CompletedProcess:
+    """Run cmd to its end with its output captured (text), dying with this process like a child:
+    koi up's second runs (a koi up of their own) are never left behind either."""
+    return subprocess.run(cmd, capture_output=True, text=True, preexec_fn=die_with_parent())
+
+
 def wait_port(child: Child, port: int, timeout: float) -> None:
     """Wait until something listens on 127.0.0.1:port, or fail if the child dies or time runs out."""
     deadline = time.monotonic() + timeout
