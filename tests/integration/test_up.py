@@ -139,20 +139,43 @@ def test_up_on_the_physics_fish_through_the_camera(tmp_path, koi):
     assert p.returncode == 2 and "--fish-model needs --engine physics" in p.stderr
 
 
-def _processes_with(text: str) -> list[int]:
-    """PIDs whose command line contains text (from /proc)."""
+def _pids(keep) -> list[int]:
+    """PIDs (from /proc) for which keep(pid) is true."""
     import os
 
-    pids = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/cmdline", "rb") as f:
-                    if text.encode() in f.read():
-                        pids.append(int(d))
-            except OSError:
-                pass
-    return pids
+    return [int(d) for d in os.listdir("/proc") if d.isdigit() and keep(int(d))]
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
+
+
+def _stat(pid: int) -> list[str]:
+    """/proc/pid/stat's fields after the command name (state, ppid, ...); [] if pid is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return []
+
+
+def _processes_with(text: str) -> list[int]:
+    """PIDs whose command line contains text."""
+    return _pids(lambda pid: text.encode() in _cmdline(pid))
+
+
+def _children_of(pid: int) -> list[int]:
+    """Direct children of pid."""
+    return _pids(lambda c: _stat(c)[1:2] == [str(pid)])
+
+
+def _running(pid: int) -> bool:
+    """pid exists and is not a zombie."""
+    return _stat(pid)[:1] not in ([], ["Z"])
 
 
 @pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP", "SIGKILL"])
@@ -182,28 +205,11 @@ def test_koi_up_leaves_no_process_behind(sig, tmp_path):
     deadline = time.monotonic() + 15
     while _processes_with(marker) and time.monotonic() < deadline:
         time.sleep(0.2)
-    left = {pid: open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode(errors="replace")
-            for pid in _processes_with(marker)}
+    left = {pid: _cmdline(pid).replace(b"\0", b" ").decode(errors="replace") for pid in _processes_with(marker)}
     for pid in left:
         os_kill = __import__("os").kill
         os_kill(pid, signal.SIGKILL)
     assert left == {}
-
-
-def _children_of(pid: int) -> list[int]:
-    """Direct children of pid (from /proc/*/stat)."""
-    import os
-
-    out = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/stat") as f:
-                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        out.append(int(d))
-            except (OSError, ValueError, IndexError):
-                pass
-    return out
 
 
 def test_a_killed_koi_up_takes_its_second_run_with_it(tmp_path):
@@ -242,23 +248,6 @@ def test_a_killed_koi_up_takes_its_second_run_with_it(tmp_path):
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert left == []
-
-
-def _cmdline(pid: int) -> bytes:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read()
-    except OSError:
-        return b""
-
-
-def _running(pid: int) -> bool:
-    """pid exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def test_up_refuses_bad_numbers_and_places(tmp_path, koi):
