@@ -3,9 +3,10 @@
 
 A policy trained with `last_action` also reads the action its fish swam in the previous step: the
 policy keeps it (its own last decision, or the action the caller says was sent, after a hot swap:
-`see_action`), starting each run (`reset`) from M_PREV_DEFAULT. A policy trained with `last_obs` also reads obs_delta = s_k - s_{k-1}
-(`koi.services.policy.base.obs_delta`; zeros at a run's first step; after a hot swap mid-run the
-service hands the new policy the observation it answered last: `see_obs`). Such a policy has state per fish, so a caller running several fish at once gives each
+`see_action`), starting each run (`reset`) from M_PREV_DEFAULT. A policy trained with `last_obs`
+also reads obs_delta = s_k - s_{k-1} (`koi.services.policy.base.obs_delta`; zeros at a run's first
+step; after a hot swap mid-run the service hands the new policy the observation it answered last:
+`see_obs`). Such a policy has state per fish, so a caller running several fish at once gives each
 its own (`fresh`).
 
 torch and onnxruntime are imported only when such a policy is loaded, so a service serving the
