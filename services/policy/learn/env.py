@@ -103,8 +103,9 @@ class EnvConfig:
     seed: int = 0
     device: str = "cpu"
     dtype: str = "float32"  # float32 for training speed; float64 reproduces the services bit for bit
-    # torch.compile the step, and on the line the reset fish's start observation (fuses their
-    # elementwise work; costs a compile at start)
+    # torch.compile the step with its bookkeeping, and the start of the fish reset at a step (their
+    # observation and state rows; one graph for any number): fuses their elementwise work and
+    # saves most of the per-step overhead of many small ops; costs a compile at start
     compile: bool = False
     model: SurrogateModel = field(default_factory=SurrogateModel.default)
 
@@ -170,11 +171,11 @@ class FishEnv:
         self.ep_return = z()
         self.obs_raw = torch.zeros(self.n, 5, dtype=self.dtype, device=self.device)
         self.total_steps = 0
-        self._advance, self._start_obs = self._advance_eager, self._start_obs_eager
+        self._advance, self._restart = self._advance_eager, self._restart_eager
         if cfg.compile:
             self._advance = torch.compile(self._advance_eager, dynamic=False)
             # the fish reset at a step are a different number each time: one graph for any number
-            self._start_obs = torch.compile(self._start_obs_eager, dynamic=True)
+            self._restart = torch.compile(self._restart_eager, dynamic=True)
         self.reset()
 
     # --- set-up ---------------------------------------------------------------------------------
@@ -199,6 +200,7 @@ class FishEnv:
         docstring says); rows: optional path index of each (else drawn from the pool)."""
         if ids is None:
             ids = torch.arange(self.n, device=self.device)
+        ids = torch.as_tensor(ids, dtype=torch.int64, device=self.device)
         n = int(ids.shape[0])
         if n == 0:
             return self.observations()
@@ -206,7 +208,7 @@ class FishEnv:
         if rows is None:
             rows = torch.randint(0, n_paths, (n,), generator=self.gen, device=self.device) if n_paths > 1 \
                 else torch.zeros(n, dtype=torch.int64, device=self.device)
-        self.rows[ids] = rows
+        rows = torch.as_tensor(rows, dtype=torch.int64, device=self.device)
         if starts is None:
             lo, hi = self.cfg.d0 if self.cfg.curve == "line" else self.cfg.curve_d0
             off = self._uniform(n, lo, hi)
@@ -216,14 +218,8 @@ class FishEnv:
             yaw = wrap_angle(theta + self._uniform(n, *self.cfg.alpha0))
         else:
             starts = torch.as_tensor(starts, dtype=self.dtype, device=self.device)
-            x, y, yaw = starts[:, 0], starts[:, 1], starts[:, 2]
-        self.x[ids], self.y[ids], self.yaw[ids] = x, y, yaw
-        self.x_prev[ids], self.y_prev[ids] = x, y
-        self.k[ids] = 0
-        self.m_prev[ids] = -1
-        self.turn_prev[ids] = 0.0
-        self.t_session[ids] = self._uniform(n, 0.0, self.session_span)
-        self.ep_return[ids] = 0.0
+            x, y, yaw = (starts[:, j].contiguous() for j in range(3))
+        t_session = self._uniform(n, 0.0, self.session_span)
         if self.randomized:
             cfg = self.cfg
             self.D[ids] = self.D0 * (1.0 + cfg.randomize_D * (2 * torch.rand(n, 7, 2, generator=self.gen, device=self.device, dtype=self.dtype) - 1))
@@ -238,13 +234,12 @@ class FishEnv:
                 self.A[ids] = self.A[ids] + torch.stack([split, -split], dim=-1)
         if self.carry is not None:  # in place: self.effects holds this tensor
             self.carry[ids] = self.carry0 - self._uniform(n, *self.cfg.randomize_recoil)
-        args = (x, y, yaw, self.k[ids], self.i_prev[ids], rows)
+        args = (ids, rows, x, y, yaw, t_session)
         if self.cfg.compile:
             for a in args:
                 torch._dynamo.decorators.mark_unbacked(a, 0)  # no 0/1 specialisation: one graph for any number, 1 included
-        i, vec = self._start_obs(*args)
-        self.i_prev[ids] = i
-        self.obs_raw[ids] = vec
+        self._restart(*args, self.x, self.y, self.yaw, self.x_prev, self.y_prev, self.k, self.m_prev, self.turn_prev,
+                      self.t_session, self.ep_return, self.i_prev, self.rows, self.obs_raw)
         return self.observations()
 
     def observations(self):
@@ -265,20 +260,41 @@ class FishEnv:
         return advance(x0, y0, yaw0, m, StepState(k0, m_prev, turn_prev, t_session), D, A, self.ramp_base, self.h,
                        self.effects)
 
-    def _advance_eager(self, x0, y0, yaw0, k0, i_prev, rows, m, D, A, m_prev, turn_prev, t_session):
-        """One step of every fish, pure: the motion (`_motion`), then the task's observation."""
+    def _advance_eager(self, x0, y0, yaw0, k0, i_prev, rows, m, D, A, m_prev, turn_prev, t_session, ep_return):
+        """One step of every fish, pure: the motion (`_motion`), the task's observation, and the
+        episode bookkeeping `step` reports (in one function, so that a compiled step fuses it too).
+        Returns (x, y, yaw, k, i, obs, reward, code, turn, ep_return, info): info holds step's
+        entries but the two masks, which `step` takes from code (an inductor CPU kernel that stores
+        a bool output is far slower); info["final_obs"] is a copy (the reset overwrites obs)."""
         x, y, yaw, turn = self._motion(x0, y0, yaw0, k0, m, D, A, m_prev, turn_prev, t_session)
         yaw = wrap_angle(yaw)
         k = k0 + 1
         o = task.observe(self.table, x, y, yaw, k, x0, y0, i_prev, self.h, self.cfg.k_max, self.end_counts,
                          first=False, rows=rows)
-        return x, y, yaw, k, o.proj.i, o.vector(), o.reward, o.done, turn
+        vec, reward, code = o.vector(), o.reward, o.done
+        ep_return = ep_return + reward
+        ended = code != 0
+        info = {
+            "reason": code,
+            "episode_reward": torch.where(ended, ep_return / k.to(ep_return.dtype), torch.full_like(reward, math.nan)),
+            "episode_length": torch.where(ended, k, torch.zeros_like(k)),
+            "final_obs": vec.clone(),
+            "final_pose": torch.stack([x, y, yaw], dim=-1),
+        }
+        return x, y, yaw, k, o.proj.i, vec, reward, code, turn, ep_return, info
 
-    def _start_obs_eager(self, x, y, yaw, k, i_prev, rows):
-        """The observation of the start poses of the fish being reset (pure; shaped by how many)."""
-        o = task.observe(self.table, x, y, yaw, k, x, y, i_prev, self.h, self.cfg.k_max, self.end_counts,
+    def _restart_eager(self, ids, rows, x, y, yaw, t_session, X, Y, YAW, X_PREV, Y_PREV, K, M_PREV, TURN_PREV,
+                       T_SESSION, EP_RETURN, I_PREV, ROWS, OBS):
+        """Start new runs of fish ids [n] on paths rows [n] at poses (x, y, yaw) [n] (m, rad) with
+        session clocks t_session [n] (s): writes their rows of the state tensors (the capitals, given
+        as arguments so that a compiled graph takes them as inputs and writes them in place), their
+        start observation included. Shaped by how many fish; draws nothing."""
+        k = torch.zeros_like(ids)
+        o = task.observe(self.table, x, y, yaw, k, x, y, k, self.h, self.cfg.k_max, self.end_counts,
                          first=True, rows=rows)  # every one searches its whole path; a bool: no graph break
-        return o.proj.i, o.vector()
+        ROWS[ids], X[ids], Y[ids], YAW[ids], X_PREV[ids], Y_PREV[ids] = rows, x, y, yaw, x, y
+        K[ids], M_PREV[ids], TURN_PREV[ids], T_SESSION[ids], EP_RETURN[ids] = 0, -1, 0.0, t_session, 0.0
+        I_PREV[ids], OBS[ids] = o.proj.i, o.vector()
 
     def step(self, m):
         """Apply action indices m [N] (0..6). Returns (obs [N, 5], reward [N], done [N] bool, info)
@@ -288,29 +304,21 @@ class FishEnv:
 observation and pose this step reached, before any reset. Fish whose run ended are reset; obs is
 then their new obs 0."""
         m = m.to(device=self.device, dtype=torch.int64)
-        x, y, yaw, k, i, vec, reward, code, turn = self._advance(
+        x, y, yaw, k, i, vec, reward, code, turn, ep_return, info = self._advance(
             self.x, self.y, self.yaw, self.k, self.i_prev, self.rows, m, self.D, self.A, self.m_prev, self.turn_prev,
-            self.t_session)
+            self.t_session, self.ep_return)
         self.m_prev, self.turn_prev, self.t_session = m.clone(), turn, self.t_session + self.h
         self.x_prev, self.y_prev = self.x, self.y
         self.x, self.y, self.yaw, self.k = x, y, yaw, k
         self.i_prev = i
-        self.obs_raw = vec
-        final_obs = self.obs_raw
-        self.ep_return = self.ep_return + reward
+        self.obs_raw = vec  # the reset overwrites rows of it in place; info["final_obs"] is a copy
+        self.ep_return = ep_return
         done = code != 0
-        info = {
-            "time_out": code == TIME_LIMIT,
-            "reason": code,
-            "episode_reward": torch.where(done, self.ep_return / k.to(self.dtype), torch.full_like(reward, math.nan)),
-            "episode_length": torch.where(done, k, torch.zeros_like(k)),
-            "final_obs": final_obs,
-            "final_pose": torch.stack([x, y, yaw], dim=-1),
-        }
+        info = {"time_out": code == TIME_LIMIT, **info}
         self.total_steps += self.n
-        if bool(torch.any(done)):
-            self.obs_raw = final_obs.clone()  # the reset overwrites rows of obs_raw in place
-            self.reset(torch.nonzero(done)[:, 0])
+        ids = torch.nonzero(done)[:, 0]
+        if int(ids.shape[0]):
+            self.reset(ids)
         return self.observations(), reward, done, info
 
 

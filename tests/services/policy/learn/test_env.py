@@ -220,21 +220,31 @@ def test_koi_train_on_the_physics_fish(tmp_path):
 
 @pytest.mark.parametrize("curve", ["line", "bezier"])
 def test_compiled_env_gives_the_eager_numbers_through_resets(curve):
-    """compile=True (the step in one graph, the reset fish's observation in one graph for any
-    number of them) gives the eager env's observations, rewards and ends, step by step, while runs
+    """compile=True (the step and its bookkeeping in one graph, the reset fish's start, their
+    observation included, in one graph for any number of them) gives the eager env's observations,
+    rewards, ends and episode statistics, step by step, while runs
     end and restart (random actions: many go off the path), and draws the same starts: on the line
-    (closed forms) and on curves (the sample searches and Newton refinements)."""
+    (closed forms) and on curves (the sample searches and Newton refinements); a reset from given
+    starts on given paths too."""
     n, steps = 48, 30
     envs = [FishEnv(EnvConfig(n_envs=n, curve=curve, n_curves=8, dtype="float64", seed=3, compile=c))
             for c in (False, True)]
     gen = torch.Generator().manual_seed(1)
     resets = 0
-    for _ in range(steps):
+    for step in range(steps):
+        if step == 15:
+            starts = torch.tensor([[0.1, -0.05, 0.2], [0.3, 0.02, -0.1], [0.0, 0.1, 0.0]], dtype=torch.float64)
+            for env in envs:
+                env.reset(torch.tensor([3, 7, 11]), starts=starts, rows=[0, env.table.n_paths - 1, 0])
+            torch.testing.assert_close(envs[1].obs_raw, envs[0].obs_raw, rtol=0, atol=1e-9)
         m = torch.randint(0, 7, (n,), generator=gen)
-        (oa, ra, da, _), (ob, rb, db, _) = envs[0].step(m), envs[1].step(m)
+        (oa, ra, da, ia), (ob, rb, db, ib) = envs[0].step(m), envs[1].step(m)
         torch.testing.assert_close(ob, oa, rtol=0, atol=1e-9)
         torch.testing.assert_close(rb, ra, rtol=0, atol=1e-9)
         assert torch.equal(da, db)
+        assert set(ia) == set(ib)
+        for key in ia:  # the episode statistics, final observations and poses too
+            torch.testing.assert_close(ib[key], ia[key], rtol=0, atol=1e-9, equal_nan=True)
         resets += int(da.sum())
     assert resets > 10  # the reset path ran, with several different numbers of fish
 
