@@ -147,6 +147,7 @@ class FishEnv:
         self.D = self.D0.expand(self.n, 7, 2).clone() if self.randomized else self.D0
         self.A = self.A0.expand(self.n, 7, 2).clone() if self.randomized else self.A0
         self.noise = torch.tensor([0.0, *cfg.obs_noise], dtype=self.dtype, device=self.device)
+        self.noisy = any(v > 0 for v in cfg.obs_noise)  # asked once: a device sync per step otherwise
         z = lambda dt=self.dtype: torch.zeros(self.n, dtype=dt, device=self.device)  # noqa: E731
         self.x, self.y, self.yaw = z(), z(), z()
         self.x_prev, self.y_prev = z(), z()
@@ -244,7 +245,7 @@ class FishEnv:
 
     def observations(self):
         """What the policy sees: s_k [N, 5], with observation noise if configured."""
-        if bool(torch.any(self.noise > 0)):
+        if self.noisy:
             return self.obs_raw + self.noise * torch.randn(self.obs_raw.shape, generator=self.gen, device=self.device, dtype=self.dtype)
         return self.obs_raw
 
