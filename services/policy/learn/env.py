@@ -290,7 +290,7 @@ class FishEnv:
         session clocks t_session [n] (s): writes their rows of the state tensors (the capitals, given
         as arguments so that a compiled graph takes them as inputs and writes them in place), their
         start observation included. Shaped by how many fish; draws nothing."""
-        k = torch.zeros_like(ids)
+        k = torch.zeros_like(ids)  # pose 0; also the i_prev that `first` makes observe ignore
         o = task.observe(self.table, x, y, yaw, k, x, y, k, self.h, self.cfg.k_max, self.end_counts,
                          first=True, rows=rows)  # every one searches its whole path; a bool: no graph break
         ROWS[ids], X[ids], Y[ids], YAW[ids], X_PREV[ids], Y_PREV[ids] = rows, x, y, yaw, x, y
