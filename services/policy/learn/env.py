@@ -43,7 +43,7 @@ import torch
 from koi.services.guidance import path, task
 from koi.services.guidance.bezier import evaluate
 from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
-from koi.services.guidance.geometry import R_E
+from koi.services.guidance.geometry import R_E, is_line
 from koi.services.guidance.task import TIME_LIMIT
 from koi.services.angles import wrap_angle
 from koi.services.policy.base import M_PREV_DEFAULT
@@ -55,6 +55,16 @@ LINE = np.array([[0.0, 0.0], [30.0, 0.0]])
 """The training line: 30 m along +x from the origin (open water: no tank)."""
 LINE_START_S = 1.0
 """Where along the line starts are placed, metres."""
+POOL_STEPS = 4
+"""The pool of draws of a pooled env holds this many steps' worth of resets of every fish."""
+POOL_CAP_SHARE = 16
+"""A pooled step's graph resets up to 1 in this many of the fish (at least 64); the rest of a
+larger batch of ends is reset after it, by the reset's own graph."""
+
+
+def _scale(u, lo: float, hi: float):
+    """Uniform draws u in [0, 1) mapped onto [lo, hi)."""
+    return lo + (hi - lo) * u
 
 
 def speed_problem(speed) -> str | None:
@@ -105,7 +115,9 @@ class EnvConfig:
     dtype: str = "float32"  # float32 for training speed; float64 reproduces the services bit for bit
     # torch.compile the step with its bookkeeping, and the start of the fish reset at a step (their
     # observation and state rows; one graph for any number): fuses their elementwise work and
-    # saves most of the per-step overhead of many small ops; costs a compile at start
+    # saves most of the per-step overhead of many small ops; costs a compile at start. On the one
+    # training line, without noise or randomised tables, the reset is inside the step's graph too
+    # (`FishEnv.pooled`)
     compile: bool = False
     model: SurrogateModel = field(default_factory=SurrogateModel.default)
 
@@ -177,6 +189,14 @@ class FishEnv:
             self._advance = torch.compile(self._advance_eager, dynamic=False)
             # the fish reset at a step are a different number each time: one graph for any number
             self._restart = torch.compile(self._restart_eager, dynamic=True)
+        # the compiled step that also resets (see `pooled`): one graph, static shapes, no host sync
+        self.pooled = cfg.compile and is_line(table) and table.n_paths == 1 and not (
+            self.randomized or self.noisy or self.carry is not None)
+        if self.pooled:
+            self.cap = min(self.n, max(64, self.n // POOL_CAP_SHARE))
+            self._pool_size = POOL_STEPS * 3 * self.n
+            self._fill_pool()
+            self._advance = torch.compile(self._advance_and_restart_eager, dynamic=False)
         self.reset()
 
     # --- set-up ---------------------------------------------------------------------------------
@@ -190,8 +210,44 @@ class FishEnv:
             pool.append(random_curve(rng, degree, spec))
         return pool
 
+    def _rand(self, n: int):
+        """The generator's next n draws, uniform in [0, 1) [n] (through the pool, if pooled)."""
+        if not self.pooled:
+            return torch.rand(n, generator=self.gen, device=self.device, dtype=self.dtype)
+        self._keep_pool(n)
+        at = int(self._ptr)
+        self._ptr = self._ptr + n
+        return self._pool[at:at + n]
+
     def _uniform(self, n: int, lo: float, hi: float):
-        return lo + (hi - lo) * torch.rand(n, generator=self.gen, device=self.device, dtype=self.dtype)
+        return _scale(self._rand(n), lo, hi)
+
+    def seed(self, seed: int):
+        """Re-seed the env's generator (its next draws are those of a generator seeded so)."""
+        self.gen.manual_seed(int(seed))
+        if self.pooled:
+            self._fill_pool()
+
+    # --- the pool of draws (pooled: the compiled line's step resets fish in its own graph) -------
+    # The step's graph cannot call the generator, so it reads the generator's next draws from a
+    # pool drawn ahead: the fish reset at a step take, in order of index, the draws eager `reset`
+    # makes (their offsets, then headings, then session clocks: three blocks of as many draws as
+    # there are fish), and the step moves the pool's read position by that much. On the CPU's
+    # generator n draws and then m more are the first n + m of one draw, so the numbers are
+    # the eager env's; on CUDA's they are a different sample of the same distribution.
+    def _fill_pool(self):
+        self._pool = torch.rand(self._pool_size, generator=self.gen, device=self.device, dtype=self.dtype)
+        self._ptr = torch.zeros((), dtype=torch.int64, device=self.device)
+
+    def _keep_pool(self, need: int):
+        """Keep at least `need` undrawn values in the pool: the unread tail moves to the front and
+        the generator's next draws fill the rest (one host read of the position)."""
+        at = int(self._ptr)
+        if self._pool_size - at >= need:
+            return
+        fresh = torch.rand(at, generator=self.gen, device=self.device, dtype=self.dtype)
+        self._pool = torch.cat([self._pool[at:], fresh])
+        self._ptr = torch.zeros_like(self._ptr)
 
     # --- reset ----------------------------------------------------------------------------------
     def reset(self, ids=None, starts=None, rows=None):
@@ -211,12 +267,8 @@ class FishEnv:
                 else torch.zeros(n, dtype=torch.int64, device=self.device)
         rows = torch.as_tensor(rows, dtype=torch.int64, device=self.device)
         if starts is None:
-            lo, hi = self.cfg.d0 if self.cfg.curve == "line" else self.cfg.curve_d0
-            off = self._uniform(n, lo, hi)
-            theta = self._start_theta[rows]
-            x = self._start_xy[rows, 0] + off * torch.sin(theta)
-            y = self._start_xy[rows, 1] - off * torch.cos(theta)
-            yaw = wrap_angle(theta + self._uniform(n, *self.cfg.alpha0))
+            u_off = self._rand(n)
+            x, y, yaw = self._start_pose(rows, u_off, self._rand(n))
         else:
             starts = torch.as_tensor(starts, dtype=self.dtype, device=self.device)
             x, y, yaw = (starts[:, j].contiguous() for j in range(3))
@@ -235,13 +287,28 @@ class FishEnv:
                 self.A[ids] = self.A[ids] + torch.stack([split, -split], dim=-1)
         if self.carry is not None:  # in place: self.effects holds this tensor
             self.carry[ids] = self.carry0 - self._uniform(n, *self.cfg.randomize_recoil)
+        self._start(ids, rows, x, y, yaw, t_session)
+        return self.observations()
+
+    def _start_pose(self, rows, u_off, u_alpha):
+        """The start poses (x, y, yaw) (m, rad) on paths rows [n] from uniform draws in [0, 1) [n]:
+        offset to the right of the path's start by U(d0) (curve_d0 on curves), heading the tangent's
+        plus U(alpha0)."""
+        lo, hi = self.cfg.d0 if self.cfg.curve == "line" else self.cfg.curve_d0
+        off = _scale(u_off, lo, hi)
+        theta = self._start_theta[rows]
+        x = self._start_xy[rows, 0] + off * torch.sin(theta)
+        y = self._start_xy[rows, 1] - off * torch.cos(theta)
+        return x, y, wrap_angle(theta + _scale(u_alpha, *self.cfg.alpha0))
+
+    def _start(self, ids, rows, x, y, yaw, t_session):
+        """`_restart` of fish ids on the env's state tensors (compiled: one graph for any number)."""
         args = (ids, rows, x, y, yaw, t_session)
         if self.cfg.compile:
             for a in args:
                 torch._dynamo.decorators.mark_unbacked(a, 0)  # no 0/1 specialisation: one graph for any number, 1 included
         self._restart(*args, self.x, self.y, self.yaw, self.x_prev, self.y_prev, self.k, self.m_prev, self.turn_prev,
                       self.t_session, self.ep_return, self.i_prev, self.rows, self.obs_raw)
-        return self.observations()
 
     def observations(self):
         """What the policy sees: s_k [N, 5], with observation noise if configured."""
@@ -284,18 +351,73 @@ class FishEnv:
         }
         return x, y, yaw, k, o.proj.i, vec, reward, code, turn, ep_return, info
 
-    def _restart_eager(self, ids, rows, x, y, yaw, t_session, X, Y, YAW, X_PREV, Y_PREV, K, M_PREV, TURN_PREV,
-                       T_SESSION, EP_RETURN, I_PREV, ROWS, OBS):
-        """Start new runs of fish ids [n] on paths rows [n] at poses (x, y, yaw) [n] (m, rad) with
-        session clocks t_session [n] (s): writes their rows of the state tensors (the capitals, given
-        as arguments so that a compiled graph takes them as inputs and writes them in place), their
-        start observation included. Shaped by how many fish; draws nothing."""
-        k = torch.zeros_like(ids)  # pose 0; also the i_prev that `first` makes observe ignore
+    def _start_state(self, rows, x, y, yaw, t_session):
+        """The state of fish starting runs on paths rows [n] at poses (x, y, yaw) [n] (m, rad) with
+        session clocks t_session [n] (s), their start observation included: (x, y, yaw, x_prev,
+        y_prev, k, m_prev, turn_prev, t_session, ep_return, i_prev, rows, obs), the order of
+        `_restart_eager`'s state tensors."""
+        k = torch.zeros_like(rows)  # pose 0; also the i_prev that `first` makes observe ignore
         o = task.observe(self.table, x, y, yaw, k, x, y, k, self.h, self.cfg.k_max, self.end_counts,
                          first=True, rows=rows)  # every one searches its whole path; a bool: no graph break
-        ROWS[ids], X[ids], Y[ids], YAW[ids], X_PREV[ids], Y_PREV[ids] = rows, x, y, yaw, x, y
-        K[ids], M_PREV[ids], TURN_PREV[ids], T_SESSION[ids], EP_RETURN[ids] = 0, -1, 0.0, t_session, 0.0
-        I_PREV[ids], OBS[ids] = o.proj.i, o.vector()
+        zero = torch.zeros_like(x)
+        return x, y, yaw, x, y, k, k - 1, zero, t_session, zero, o.proj.i, rows, o.vector()
+
+    def _restart_eager(self, ids, rows, x, y, yaw, t_session, X, Y, YAW, X_PREV, Y_PREV, K, M_PREV, TURN_PREV,
+                       T_SESSION, EP_RETURN, I_PREV, ROWS, OBS):
+        """Start new runs of fish ids [n] (`_start_state`): writes their rows of the state tensors
+        (the capitals, given as arguments so that a compiled graph takes them as inputs and writes
+        them in place). Shaped by how many fish; draws nothing."""
+        state = (X, Y, YAW, X_PREV, Y_PREV, K, M_PREV, TURN_PREV, T_SESSION, EP_RETURN, I_PREV, ROWS, OBS)
+        for S, v in zip(state, self._start_state(rows, x, y, yaw, t_session)):
+            S[ids] = v
+
+    def _advance_and_restart_eager(self, x0, y0, yaw0, k0, i_prev, rows, m, D, A, m_prev, turn_prev, t_session,
+                                   ep_return, pool, ptr):
+        """A pooled env's step, pure: `_advance_eager`, then the start (`_start_state`) of the first
+        `cap` fish whose run ended (by index), their starts and clocks from the pool's draws at read
+        position ptr (a 0-d tensor), as eager `reset` draws them. Returns the new state (x, y, yaw,
+        x_prev, y_prev, k, m_prev, turn_prev, t_session, ep_return, i_prev, rows, obs), then
+        (reward, code, the number of ends, the new read position, info). Static shapes: `cap` start
+        slots; the unused ones repeat the first (the same fish, the same values), or with no end
+        at all write fish 0's own state back."""
+        x, y, yaw, k, i, vec, reward, code, turn, ep_return, info = self._advance_eager(
+            x0, y0, yaw0, k0, i_prev, rows, m, D, A, m_prev, turn_prev, t_session, ep_return)
+        cap = self.cap
+        done = code != 0
+        n_done = done.sum()
+        slots = torch.arange(cap, dtype=ptr.dtype, device=ptr.device)
+        slots = torch.where(slots < n_done, slots, 0)
+        ids = torch.clamp(torch.nonzero_static(done, size=cap, fill_value=-1)[slots, 0], min=0)  # ascending
+        last = pool.shape[0] - 1
+
+        def draws(block):  # the slots' draws in the block-th of the reset's three blocks of n_done
+            return pool[torch.clamp(ptr + block * n_done + slots, max=last)]
+
+        rows_at = rows[ids]
+        sx, sy, syaw = self._start_pose(rows_at, draws(0), draws(1))
+        start = self._start_state(rows_at, sx, sy, syaw, _scale(draws(2), 0.0, self.session_span))
+        ran = (x, y, yaw, x0, y0, k, m, turn, t_session + self.h, ep_return, i, rows, vec)
+        any_end = n_done > 0
+        state = [a.index_put((ids,), torch.where(any_end, b, a[ids])) for b, a in zip(start, ran)]
+        return (*state, reward, code, n_done, ptr + 3 * n_done, info)
+
+    def _step_pooled(self, m):
+        """`step`'s state update on a pooled env: one graph; the ends past its `cap` (a burst of
+        time-outs) are reset after it with the draws that follow."""
+        self._keep_pool(3 * self.n)
+        ptr = self._ptr
+        (self.x, self.y, self.yaw, self.x_prev, self.y_prev, self.k, self.m_prev, self.turn_prev, self.t_session,
+         self.ep_return, self.i_prev, self.rows, self.obs_raw, reward, code, n_done, self._ptr, info) = self._advance(
+            self.x, self.y, self.yaw, self.k, self.i_prev, self.rows, m, self.D, self.A, self.m_prev, self.turn_prev,
+            self.t_session, self.ep_return, self._pool, ptr)
+        n_done = int(n_done)
+        if n_done > self.cap:
+            ids = torch.nonzero(code != 0)[self.cap:, 0]
+            at = int(ptr) + torch.arange(self.cap, n_done, device=self.device)
+            u = [self._pool[at + block * n_done] for block in range(3)]
+            x, y, yaw = self._start_pose(self.rows[ids], u[0], u[1])
+            self._start(ids, self.rows[ids], x, y, yaw, _scale(u[2], 0.0, self.session_span))
+        return reward, code, info
 
     def step(self, m):
         """Apply action indices m [N] (0..6). Returns (obs [N, 5], reward [N], done [N] bool, info)
@@ -305,6 +427,11 @@ class FishEnv:
 observation and pose this step reached, before any reset. Fish whose run ended are reset; obs is
 then their new obs 0."""
         m = m.to(device=self.device, dtype=torch.int64)
+        if self.pooled:
+            reward, code, info = self._step_pooled(m)
+            done = code != 0
+            self.total_steps += self.n
+            return self.obs_raw, reward, done, {"time_out": code == TIME_LIMIT, **info}
         x, y, yaw, k, i, vec, reward, code, turn, ep_return, info = self._advance(
             self.x, self.y, self.yaw, self.k, self.i_prev, self.rows, m, self.D, self.A, self.m_prev, self.turn_prev,
             self.t_session, self.ep_return)

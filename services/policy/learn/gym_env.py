@@ -130,7 +130,7 @@ class PathFollowingVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options=None):
         if seed is not None:
-            self.env.gen.manual_seed(int(seed))
+            self.env.seed(int(seed))
             self._np_random, _ = gym.utils.seeding.np_random(seed)
         obs = self.env.reset()
         return obs.cpu().numpy().astype(np.float32), {}

@@ -225,12 +225,18 @@ def test_compiled_env_gives_the_eager_numbers_through_resets(curve):
     rewards, ends and episode statistics, step by step, while runs
     end and restart (random actions: many go off the path), and draws the same starts: on the line
     (closed forms) and on curves (the sample searches and Newton refinements); a reset from given
-    starts on given paths too."""
+    starts on given paths too. On the line the compiled step resets fish in its own graph, with the
+    draws read from a pool (`pooled`); its graph is given 5 slots here, so that steps with more ends
+    reset the rest after it; the battery fade's session clocks are drawn too."""
     n, steps = 48, 30
-    envs = [FishEnv(EnvConfig(n_envs=n, curve=curve, n_curves=8, dtype="float64", seed=3, compile=c))
+    model = SurrogateModel.default().with_effects({"battery_fade": {"fraction_lost": 0.2, "t0": 0.0, "t1": 100.0}})
+    envs = [FishEnv(EnvConfig(n_envs=n, curve=curve, n_curves=8, dtype="float64", seed=3, compile=c, model=model))
             for c in (False, True)]
+    assert envs[1].pooled == (curve == "line") and not envs[0].pooled
+    if envs[1].pooled:
+        envs[1].cap = 5
     gen = torch.Generator().manual_seed(1)
-    resets = 0
+    resets = past_cap = 0
     for step in range(steps):
         if step == 15:
             starts = torch.tensor([[0.1, -0.05, 0.2], [0.3, 0.02, -0.1], [0.0, 0.1, 0.0]], dtype=torch.float64)
@@ -246,7 +252,9 @@ def test_compiled_env_gives_the_eager_numbers_through_resets(curve):
         for key in ia:  # the episode statistics, final observations and poses too
             torch.testing.assert_close(ib[key], ia[key], rtol=0, atol=1e-9, equal_nan=True)
         resets += int(da.sum())
+        past_cap += int(da.sum()) > 5
     assert resets > 10  # the reset path ran, with several different numbers of fish
+    assert past_cap > 0 and float(envs[0].t_session.std()) > 1.0  # more ends than slots; clocks drawn
 
 
 def test_the_tanks_pump_and_walls_are_not_on_the_open_water_line():
