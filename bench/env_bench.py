@@ -108,7 +108,7 @@ def main() -> int:
             rate = time_fish_env(n, curve, a.dtype, b)
             print(f"{'FishEnv ' + curve:<28} {n:>6} {rate:>12.4g}", flush=True)
     if a.compile:
-        for curve, n in (("line", 4096), ("line", 65536), ("bezier", 4096), ("bezier", 65536)):
+        for curve, n in (("line", 256), ("line", 4096), ("line", 65536), ("bezier", 4096), ("bezier", 65536)):
             rate = time_fish_env(n, curve, a.dtype, budget // (20 if curve == "bezier" else 1), compile=True)
             print(f"{'FishEnv ' + curve + ' compiled':<28} {n:>6} {rate:>12.4g}", flush=True)
     for n in (1, 65536):
