@@ -184,19 +184,20 @@ class FishEnv:
         self.ep_return = z()
         self.obs_raw = torch.zeros(self.n, 5, dtype=self.dtype, device=self.device)
         self.total_steps = 0
-        self._advance, self._restart = self._advance_eager, self._restart_eager
-        if cfg.compile:
-            self._advance = torch.compile(self._advance_eager, dynamic=False)
-            # the fish reset at a step are a different number each time: one graph for any number
-            self._restart = torch.compile(self._restart_eager, dynamic=True)
-        # the compiled step that also resets (see `pooled`): one graph, static shapes, no host sync
+        # pooled: the compiled step also resets the fish whose runs ended, in its one graph with
+        # static shapes (the host reads back only how many ended), its draws from a pool (below)
         self.pooled = cfg.compile and is_line(table) and table.n_paths == 1 and not (
             self.randomized or self.noisy or self.carry is not None)
         if self.pooled:
-            self.cap = min(self.n, max(64, self.n // POOL_CAP_SHARE))
+            self.cap = min(self.n, max(64, self.n // POOL_CAP_SHARE))  # how many a step's graph can restart
             self._pool_size = POOL_STEPS * 3 * self.n
             self._fill_pool()
-            self._advance = torch.compile(self._advance_and_restart_eager, dynamic=False)
+        self._advance, self._restart = self._advance_eager, self._restart_eager
+        if cfg.compile:
+            self._advance = torch.compile(self._advance_and_restart_eager if self.pooled else self._advance_eager,
+                                          dynamic=False)
+            # the fish reset at a step are a different number each time: one graph for any number
+            self._restart = torch.compile(self._restart_eager, dynamic=True)
         self.reset()
 
     # --- set-up ---------------------------------------------------------------------------------
