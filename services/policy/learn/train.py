@@ -414,9 +414,13 @@ def main(argv=None) -> int:
                   f"{wall:.1f} s; the policy so far is in {out}/ (train.json: complete false; continue with "
                   f"--resume {out / 'policy.pt'})", file=sys.stderr)
         else:
-            state = "reached" if stop.reached else f"did not reach ({reason})"
-            print(f"{a.algo}: {state} the threshold {a.threshold} after {stop.episodes} episodes, {env_steps} env "
-                  f"steps, {wall:.1f} s; last-{a.window} mean {stop.mean:.3f}; greedy {greedy:.3f} over "
+            if stop.reached:  # the bar's episode and window, not the ends that came in the same update after it
+                state = (f"reached the threshold {a.threshold} at episode {stop.reached_at} (last-{a.window} mean "
+                         f"{stop.mean_at_reach:.3f}); stopped after {stop.episodes} episodes")
+            else:
+                state = (f"did not reach ({reason}) the threshold {a.threshold} after {stop.episodes} episodes "
+                         f"(last-{a.window} mean {stop.mean:.3f})")
+            print(f"{a.algo}: {state}, {env_steps} env steps, {wall:.1f} s; greedy {greedy:.3f} over "
                   f"{a.eval_episodes} fresh episodes; version {ck['version']}; outputs in {out}/")
         if a.publish and reason != "interrupted":
             from koi.services.policy.push import push

@@ -31,12 +31,16 @@ def test_stop_rule_orders_and_stops():
     assert s.history == [0.0, 1.0, 0.2, 0.9, 0.1]
 
 
-def test_a2c_improves_and_the_threshold_stops_it(tmp_path):
+def test_a2c_improves_and_the_threshold_stops_it(tmp_path, capsys):
     """On a fixed seed a small A2C budget raises the window mean well above the first episodes'; a
-    reachable threshold stops training as soon as the window crosses it."""
+    reachable threshold stops training as soon as the window crosses it, and the summary line names
+    the episode and window mean of the crossing (not those of the last update's later ends)."""
     out, doc = run_train(tmp_path, "a2c", "--algo", "a2c", "--seed", "3", "--threshold", "0.7", "--max-seconds", "120")
     t = doc["train"]
     assert t["reached"] and t["stopped_by"] == "threshold" and t["window_mean_at_threshold"] >= 0.7
+    said = capsys.readouterr().out
+    assert (f"reached the threshold 0.7 at episode {t['episodes_to_threshold']} "
+            f"(last-50 mean {t['window_mean_at_threshold']:.3f}); stopped after {t['episodes']} episodes") in said
     assert t["window_mean_at_threshold"] > t["first_window_mean"] + 0.2
     ck = torch.load(out / "policy.pt", weights_only=True)
     assert ck["train"]["episodes_to_threshold"] == t["episodes_to_threshold"]
