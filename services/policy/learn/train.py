@@ -49,8 +49,10 @@ from koi.services.helpfmt import HelpFormatter
 
 DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue (README "Measured")
     # gamma: the paper gives none (NOTES.md took 0.99); 0.9 reaches the bar in a quarter of the
-    # episodes with one fish and a quarter of the time with 256, and generalises better to curves
-    "a2c": {"envs": 256, "lr": 1e-2, "rollout": 2, "entropy": 0.01, "gamma": 0.9},
+    # episodes with one fish and a quarter of the time with 256, and generalises better to curves.
+    # A2C's rollout 1 (an update after every step of the fish, as one fish learning online would):
+    # fewer episodes to the bar than 2 with 1, 8 and 256 fish, in about the same time at 256
+    "a2c": {"envs": 256, "lr": 1e-2, "rollout": 1, "entropy": 0.01, "gamma": 0.9},
     "ppo": {"envs": 128, "lr": 5e-3, "rollout": 16, "entropy": 0.01, "gamma": 0.9},
 }
 
@@ -127,7 +129,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-episodes", type=COUNT, default=0, help="give up after this many episodes (default 0: no limit)")
     ap.add_argument("--lr", type=POSITIVE, help="learning rate (default: a2c 1e-2, ppo 5e-3); with ppo it is the "
                     "starting rate: rsl-rl's adaptive schedule then raises or lowers it to keep the KL near 0.01")
-    ap.add_argument("--rollout", type=POSITIVE_INT, help="steps per fish per update (default: a2c 2, ppo 16)")
+    ap.add_argument("--rollout", type=POSITIVE_INT, help="steps per fish per update (default: a2c 1, ppo 16)")
     ap.add_argument("--entropy", type=NON_NEGATIVE, help="entropy bonus coefficient (default 0.01)")
     ap.add_argument("--gamma", type=_number(float, 0.0, 1.0, lo_open=True, what="must be in (0, 1]"),
                     help="discount (the paper gives none; default 0.9)")

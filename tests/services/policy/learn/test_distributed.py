@@ -20,7 +20,7 @@ def test_two_cpu_workers(tmp_path):
     out = tmp_path / "dist"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     p = subprocess.run([torchrun(), "--standalone", "--nproc_per_node", "2", "-m", "koi.services.policy.learn.train",
-                        "--algo", "a2c", "--envs", "64", "--seed", "4", "--max-episodes", "600", "--eval-episodes", "50",
+                        "--algo", "a2c", "--envs", "64", "--rollout", "2", "--seed", "4", "--max-episodes", "600", "--eval-episodes", "50",
                         "--no-progress", "--out", str(out)], capture_output=True, text=True, timeout=300, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     doc = json.loads((out / "train.json").read_text())
