@@ -389,14 +389,8 @@ class FishEnv:
         slots = torch.arange(cap, dtype=ptr.dtype, device=ptr.device)
         slots = torch.where(slots < n_done, slots, 0)
         ids = torch.clamp(torch.nonzero_static(done, size=cap, fill_value=-1)[slots, 0], min=0)  # ascending
-        last = pool.shape[0] - 1
-
-        def draws(block):  # the slots' draws in the block-th of the reset's three blocks of n_done
-            return pool[torch.clamp(ptr + block * n_done + slots, max=last)]
-
         rows_at = rows[ids]
-        sx, sy, syaw = self._start_pose(rows_at, draws(0), draws(1))
-        start = self._start_state(rows_at, sx, sy, syaw, _scale(draws(2), 0.0, self.session_span))
+        start = self._start_state(rows_at, *self._pooled_start(rows_at, pool, ptr, n_done, slots))
         ran = (x, y, yaw, x0, y0, k, m, turn, t_session + self.h, ep_return, i, rows, vec)
         any_end = n_done > 0
         state = [a.index_put((ids,), torch.where(any_end, b, a[ids])) for b, a in zip(start, ran)]
@@ -414,11 +408,22 @@ class FishEnv:
         n_done = int(n_done)
         if n_done > self.cap:
             ids = torch.nonzero(code != 0)[self.cap:, 0]
-            at = int(ptr) + torch.arange(self.cap, n_done, device=self.device)
-            u = [self._pool[at + block * n_done] for block in range(3)]
-            x, y, yaw = self._start_pose(self.rows[ids], u[0], u[1])
-            self._start(ids, self.rows[ids], x, y, yaw, _scale(u[2], 0.0, self.session_span))
+            ranks = torch.arange(self.cap, n_done, device=self.device)
+            rows_at = self.rows[ids]
+            self._start(ids, rows_at, *self._pooled_start(rows_at, self._pool, ptr, n_done, ranks))
         return reward, code, info
+
+    def _pooled_start(self, rows, pool, ptr, n_done, ranks):
+        """The start poses and session clocks (x, y, yaw, t_session) of the ends of ranks [n] (their
+        order by fish index among the n_done ends of a step) on paths rows [n], from the pool's draws
+        at read position ptr: the reset's three blocks of n_done draws (offsets, headings, clocks)."""
+        last = pool.shape[0] - 1
+
+        def draws(block):  # the ranks' draws in the block-th block
+            return pool[torch.clamp(ptr + block * n_done + ranks, max=last)]
+
+        x, y, yaw = self._start_pose(rows, draws(0), draws(1))
+        return x, y, yaw, _scale(draws(2), 0.0, self.session_span)
 
     def step(self, m):
         """Apply action indices m [N] (0..6). Returns (obs [N, 5], reward [N], done [N] bool, info)
