@@ -1,13 +1,17 @@
 """The paper's actor-critic (section 3.4), batched over many fish.
 
 Actor and critic each have one hidden layer of 20 units. Each update collects `rollout` steps
-from every fish, then takes one gradient step on
+from every fish, then takes `minibatches` gradient steps (one by default), each on its own share
+of those samples (shuffled, split as evenly as they go), on
 
     loss = -mean(log pi(a|s) A) + value_coef * mean(A^2) - entropy_coef * mean(H(pi(.|s)))
     A = r + gamma V(s') - V(s)
 
 with V(s') = 0 where the run ended off the path or at the end of a curve, and bootstrapped where
-it ended at the time limit (a time-out is not a terminal state). Data-parallel across processes
+it ended at the time limit (a time-out is not a terminal state), V from the critic as each step
+finds it. With more gradient steps per update a few fish learn in about the episodes one fish
+needs (one fish's update learns from one sample in its step; eight fish's, from eight in one step
+unless split). Data-parallel across processes
 with torch.distributed (gradients averaged with all_reduce) when a process group is initialised.
 """
 
@@ -25,13 +29,15 @@ from koi.services.policy.learn.env import FishEnv
 
 @dataclass
 class A2CConfig:
-    """A2C's settings: the discount, learning rate, steps per fish per update and entropy bonus come
-    from koi train (its DEFAULTS and flags: the one place they are chosen)."""
+    """A2C's settings: the discount, learning rate, steps per fish per update, entropy bonus and
+    gradient steps per update come from koi train (its DEFAULTS and flags: the one place they are
+    chosen); `minibatches` above an update's sample count gives one sample per gradient step."""
 
     gamma: float
     lr: float
     rollout: int
     entropy_coef: float
+    minibatches: int
     value_coef: float = 0.5
     max_grad_norm: float = 1.0
 
@@ -44,7 +50,8 @@ class A2C:
         self.distributed = dist.is_available() and dist.is_initialized()
 
     def iteration(self, env: FishEnv, obs: torch.Tensor, on_finished) -> tuple[torch.Tensor, dict]:
-        """Collect one rollout from `env` starting at `obs`, update, return (next obs, losses).
+        """Collect one rollout from `env` starting at `obs`, update, return (next obs, the losses of
+        its last gradient step).
 
         on_finished(rewards) is called once per step with that step's finished-episode rewards in
         env-index order (an empty list when none finished)."""
@@ -63,6 +70,19 @@ class A2C:
                 obs = nxt
             O, F = torch.cat(O).float(), torch.cat(F).float()
             A, R, T = torch.cat(A), torch.cat(R).float(), torch.cat(T)
+        if min(cfg.minibatches, O.shape[0]) == 1:  # one step, no shuffle: the random stream stays as it was
+            shares = [slice(None)]
+        else:
+            shares = torch.randperm(O.shape[0], device=O.device).chunk(cfg.minibatches)
+        for i in shares:
+            losses = self._update(O[i], A[i], R[i], T[i], F[i])
+        return obs, losses
+
+    def _update(self, O, A, R, T, F) -> dict:
+        """One gradient step on samples: observations, actions, rewards, terminal flags and next
+        observations, each [B, ...]. Returns its losses."""
+        cfg = self.cfg
+        with torch.no_grad():
             target = R + cfg.gamma * self.critic(F) * (~T).float()
         v = self.critic(O)
         adv = (target - v).detach()
@@ -82,7 +102,7 @@ class A2C:
                     p.grad /= world
         nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
         self.optimizer.step()
-        return obs, {"policy": policy_loss.item(), "value": value_loss.item(), "entropy": entropy.item()}
+        return {"policy": policy_loss.item(), "value": value_loss.item(), "entropy": entropy.item()}
 
 
 def greedy_eval(actor: nn.Module, env: FishEnv) -> float:

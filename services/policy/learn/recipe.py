@@ -121,8 +121,8 @@ OVERRIDABLE = {"envs": "envs", "curve": "curve", "d0": "d0", "alpha0": "alpha0",
                "physics_rounds": "physics_rounds", "physics_envs": "physics_envs",
                "physics_teacher": "physics_teacher", "physics_share": "physics_share", "max_seconds": "max_seconds"}
 """Recipe setting -> the koi train flag (argparse dest) that overrides it."""
-NOT_APPLICABLE = ("algo", "rollout", "entropy", "gamma", "compile", "resume", "window", "threshold", "max_episodes",
-                  "engine")
+NOT_APPLICABLE = ("algo", "rollout", "minibatches", "entropy", "gamma", "compile", "resume", "window", "threshold",
+                  "max_episodes", "engine")
 """Flags of the RL protocols that mean nothing to the deploy recipe: given with it, they are an error."""
 
 

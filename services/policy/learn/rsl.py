@@ -56,13 +56,14 @@ class RslEnv(VecEnv):
         return self._td(obs), r.float(), done.long(), {"time_outs": info["time_out"], "log": {}}
 
 
-def ppo_config(hidden, lr: float, steps_per_env: int, entropy_coef: float, gamma: float) -> dict:
+def ppo_config(hidden, lr: float, steps_per_env: int, entropy_coef: float, gamma: float,
+               minibatches: int) -> dict:
     """The rsl-rl train_cfg Koi uses for PPO (the values: `PPO`'s, from koi train)."""
     net = {"class_name": "MLPModel", "hidden_dims": list(hidden), "activation": "tanh", "obs_normalization": False}
     return {
         "num_steps_per_env": steps_per_env, "save_interval": 10**9, "check_for_nan": True,
         "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
-        "algorithm": {"class_name": "PPO", "learning_rate": lr, "num_learning_epochs": 4, "num_mini_batches": 4,
+        "algorithm": {"class_name": "PPO", "learning_rate": lr, "num_learning_epochs": 4, "num_mini_batches": minibatches,
                       "clip_param": 0.2, "gamma": gamma, "lam": 0.95, "entropy_coef": entropy_coef,
                       "desired_kl": 0.01, "schedule": "adaptive", "max_grad_norm": 1.0, "value_loss_coef": 1.0,
                       "use_clipped_value_loss": True},
@@ -76,10 +77,10 @@ class PPO:
     """rsl-rl's runner with Koi's env, stepped one iteration at a time."""
 
     def __init__(self, env: FishEnv, on_finished, hidden, lr: float, steps_per_env: int, entropy_coef: float,
-                 gamma: float, device: str = "cpu"):
+                 gamma: float, device: str, minibatches: int):
         """The hyperparameters come from koi train (its DEFAULTS and flags: the one place they are chosen)."""
         self.venv = RslEnv(env, on_finished)
-        self.cfg = ppo_config(hidden, lr, steps_per_env, entropy_coef, gamma)
+        self.cfg = ppo_config(hidden, lr, steps_per_env, entropy_coef, gamma, minibatches)
         self.hidden = tuple(hidden)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the models; the trainer logs itself
             self.runner = OnPolicyRunner(self.venv, self.cfg, log_dir=None, device=str(device))

@@ -51,9 +51,11 @@ DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue
     # gamma: the paper gives none (NOTES.md took 0.99); 0.9 reaches the bar in a quarter of the
     # episodes with one fish and a quarter of the time with 256, and generalises better to curves.
     # A2C's rollout 1 (an update after every step of the fish, as one fish learning online would):
-    # fewer episodes to the bar than 2 with 1, 8 and 256 fish, in about the same time at 256
-    "a2c": {"envs": 256, "lr": 1e-2, "rollout": 1, "entropy": 0.01, "gamma": 0.9},
-    "ppo": {"envs": 128, "lr": 5e-3, "rollout": 16, "entropy": 0.01, "gamma": 0.9},
+    # fewer episodes to the bar than 2 with 1, 8 and 256 fish, in about the same time at 256.
+    # A2C's one gradient step per update: at 256 fish, 4 took about half the episodes but left 2 of
+    # 5 seeds at a policy that circles (1 of 5 with one step); with few fish, pass --minibatches 4
+    "a2c": {"envs": 256, "lr": 1e-2, "rollout": 1, "entropy": 0.01, "gamma": 0.9, "minibatches": 1},
+    "ppo": {"envs": 128, "lr": 5e-3, "rollout": 16, "entropy": 0.01, "gamma": 0.9, "minibatches": 4},
 }
 
 
@@ -130,6 +132,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--lr", type=POSITIVE, help="learning rate (default: a2c 1e-2, ppo 5e-3); with ppo it is the "
                     "starting rate: rsl-rl's adaptive schedule then raises or lowers it to keep the KL near 0.01")
     ap.add_argument("--rollout", type=POSITIVE_INT, help="steps per fish per update (default: a2c 1, ppo 16)")
+    ap.add_argument("--minibatches", type=POSITIVE_INT, help="gradient steps per update, each on its own share of "
+                    "the update's samples (at most one per sample; ppo: per epoch) (default: a2c 1, ppo 4); with "
+                    "a few fish, a2c reaches the bar in far fewer episodes with 4")
     ap.add_argument("--entropy", type=NON_NEGATIVE, help="entropy bonus coefficient (default 0.01)")
     ap.add_argument("--gamma", type=_number(float, 0.0, 1.0, lo_open=True, what="must be in (0, 1]"),
                     help="discount (the paper gives none; default 0.9)")
@@ -222,9 +227,12 @@ def main(argv=None) -> int:
         if getattr(a, flag) is not None:
             ap.error(f"--{flag.replace('_', '-')} belongs to --recipe deploy")
     d = DEFAULTS[a.algo]
-    for name in ("envs", "lr", "rollout", "entropy", "gamma"):
+    for name in ("envs", "lr", "rollout", "entropy", "gamma", "minibatches"):
         if getattr(a, name) is None:
             setattr(a, name, d[name])
+    if a.algo == "ppo" and a.minibatches > a.envs * a.rollout:
+        ap.error(f"--minibatches {a.minibatches}: ppo's update has {a.envs * a.rollout} samples (--envs x --rollout), "
+                 f"fewer than its minibatches")
     try:
         model = SurrogateModel.load(a.model) if a.model else SurrogateModel.default()
     except ModelError as exc:
@@ -281,7 +289,8 @@ def main(argv=None) -> int:
                 critic.load_state_dict(resume["critic"])
         ranks.broadcast_module(actor)
         ranks.broadcast_module(critic)
-        algo = A2C(actor, critic, A2CConfig(gamma=a.gamma, lr=a.lr, rollout=a.rollout, entropy_coef=a.entropy), device)
+        algo = A2C(actor, critic, A2CConfig(gamma=a.gamma, lr=a.lr, rollout=a.rollout, entropy_coef=a.entropy,
+                                            minibatches=a.minibatches), device)
         if resume and resume.get("optimizer") and resume.get("algo") == "a2c":
             algo.optimizer.load_state_dict(resume["optimizer"])
     else:
@@ -290,7 +299,7 @@ def main(argv=None) -> int:
                        "data-parallel workers under torchrun are --algo a2c's\n")
         from koi.services.policy.learn.rsl import PPO
 
-        algo = PPO(env, on_finished, tuple(a.hidden), a.lr, a.rollout, a.entropy, a.gamma, device)
+        algo = PPO(env, on_finished, tuple(a.hidden), a.lr, a.rollout, a.entropy, a.gamma, device, a.minibatches)
         if resume:
             algo.load_actor_critic(resume["actor"], resume.get("critic"),
                                    resume.get("optimizer") if resume.get("algo") == "ppo" else None)

@@ -49,7 +49,8 @@ def test_train_json_records_the_recipe_and_the_overrides(short_recipe):
     assert doc["env"][0]["curve_d0"] == [-0.35, 0.35] and doc["env"][0]["n_envs"] == 96
 
 
-@pytest.mark.parametrize("flag", [["--rollout", "4"], ["--algo", "ppo"], ["--resume", "x.pt"], ["--threshold", "0.9"]])
+@pytest.mark.parametrize("flag", [["--rollout", "4"], ["--minibatches", "4"], ["--algo", "ppo"], ["--resume", "x.pt"],
+                                  ["--threshold", "0.9"]])
 def test_flags_of_the_rl_protocols_are_refused(flag, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         train.main(["--recipe", "deploy", *flag, "--out", str(tmp_path)])

@@ -9,7 +9,9 @@ import pytest
 import torch
 
 from koi.services.policy.learn import train
-from koi.services.policy.learn.nets import load_checkpoint
+from koi.services.policy.learn.a2c import A2C, A2CConfig
+from koi.services.policy.learn.env import EnvConfig, FishEnv
+from koi.services.policy.learn.nets import PolicyNet, ValueNet, load_checkpoint
 from koi.services.policy.learn.stoprule import StopRule
 
 
@@ -93,7 +95,43 @@ def test_resume_loads_the_weights_and_the_optimizer(tmp_path):
         assert r["optimizer_state"] is True
 
 
-@pytest.mark.parametrize("flag", [["--envs", "0"], ["--rollout", "0"], ["--hidden", "0"], ["--max-episodes", "-3"],
+@pytest.mark.parametrize("minibatches, sizes", [(1, [8]), (3, [3, 3, 2]), (20, [1] * 8)])
+def test_a2c_takes_a_gradient_step_per_minibatch_on_every_sample_once(minibatches, sizes):
+    """An update of 8 fish x rollout 1 with M minibatches takes min(M, 8) optimizer steps whose
+    samples, together, are the update's 8, each once; with M = 1 they stay in env order."""
+    torch.manual_seed(0)
+    algo = A2C(PolicyNet((20,)), ValueNet((20,)), A2CConfig(gamma=0.9, lr=1e-2, rollout=1, entropy_coef=0.01,
+                                                            minibatches=minibatches))
+    env = FishEnv(EnvConfig(n_envs=8, seed=1))
+    obs = env.observations()
+    seen, update = [], algo._update
+
+    def spy(O, A, R, T, F):
+        seen.append(O)
+        return update(O, A, R, T, F)
+
+    algo._update = spy
+    before = [q.detach().clone() for q in algo.params]
+    algo.iteration(env, obs, lambda rewards: None)
+    assert [len(o) for o in seen] == sizes
+    together = torch.cat(seen)
+    key = lambda o: sorted(map(tuple, o.tolist()))  # noqa: E731
+    assert key(together) == key(obs.float())
+    if minibatches == 1:
+        assert torch.equal(together, obs.float())
+    assert algo.optimizer.state[algo.params[0]]["step"] == len(sizes)
+    assert any(not torch.equal(b, q) for b, q in zip(before, algo.params))
+
+
+def test_ppo_minibatches_must_fit_its_update(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main(["--algo", "ppo", "--envs", "2", "--rollout", "3", "--minibatches", "7", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2
+    assert "--minibatches 7: ppo's update has 6 samples" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("flag", [["--envs", "0"], ["--rollout", "0"], ["--minibatches", "0"], ["--hidden", "0"], ["--max-episodes", "-3"],
                                   ["--threshold", "-1"], ["--threshold", "1.5"], ["--lr", "0"], ["--window", "0"],
                                   ["--eval-episodes", "0"], ["--gamma", "0"], ["--envs", "many"]])
 def test_bad_numbers_are_refused(flag, tmp_path, capsys):
