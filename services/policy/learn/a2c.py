@@ -11,8 +11,8 @@ with V(s') = 0 where the run ended off the path or at the end of a curve, and bo
 it ended at the time limit (a time-out is not a terminal state), V from the critic as each step
 finds it. With more gradient steps per update a few fish learn in about the episodes one fish
 needs (one fish's update learns from one sample in its step; eight fish's, from eight in one step
-unless split). Data-parallel across processes
-with torch.distributed (gradients averaged with all_reduce) when a process group is initialised.
+unless split). Data-parallel across processes with torch.distributed (gradients averaged with
+all_reduce, every step) when a process group is initialised.
 """
 
 from __future__ import annotations
