@@ -105,6 +105,20 @@ class A2C:
         return {"policy": policy_loss.item(), "value": value_loss.item(), "entropy": entropy.item()}
 
 
+OUTPUT_GAIN = 0.01
+"""The actor's output layer starts at this share of torch's default initial weights, bias zero."""
+
+
+def uniform_start(actor: nn.Module) -> None:
+    """Start the actor near the uniform policy: its output layer's weights scaled by OUTPUT_GAIN,
+    its bias zero (in place). With torch's default start, 1 seed in 5 at 16 and at 256 fish
+    collapsed within a few hundred episodes onto one turning action (the fish circles, mean reward
+    0.49) and never reached the bar; with this start none of those did (README "Measured")."""
+    with torch.no_grad():
+        actor.mlp[-1].weight.mul_(OUTPUT_GAIN)
+        actor.mlp[-1].bias.zero_()
+
+
 def greedy_eval(actor: nn.Module, env: FishEnv) -> float:
     """Mean episode reward of the greedy policy over one fresh episode of each of env's fish."""
     obs = env.reset()

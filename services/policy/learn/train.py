@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 
 import koi.services
-from koi.services.policy.learn.a2c import A2C, A2CConfig, greedy_eval
+from koi.services.policy.learn.a2c import A2C, A2CConfig, greedy_eval, uniform_start
 from koi.services.policy.learn.env import CURVES, EnvConfig, FishEnv, PhysicsFishEnv, recoil_problem, speed_problem
 from koi.services.policy.learn.nets import (CheckpointError, PolicyNet, ValueNet, load_checkpoint, make_checkpoint,
                                            weights_version)
@@ -53,7 +53,8 @@ DEFAULTS = {  # per algorithm; chosen by the runs reported on the learning issue
     # A2C's rollout 1 (an update after every step of the fish, as one fish learning online would):
     # fewer episodes to the bar than 2 with 1, 8 and 256 fish, in about the same time at 256.
     # A2C's one gradient step per update: at 256 fish, 4 took about half the episodes but left 2 of
-    # 5 seeds at a policy that circles (1 of 5 with one step); with few fish, pass --minibatches 4
+    # 5 seeds at a policy that circles (1 of 5 with one step; both before the actor's near-uniform
+    # start, a2c.uniform_start); with few fish, pass --minibatches 4
     "a2c": {"envs": 256, "lr": 1e-2, "rollout": 1, "entropy": 0.01, "gamma": 0.9, "minibatches": 1},
     "ppo": {"envs": 128, "lr": 5e-3, "rollout": 16, "entropy": 0.01, "gamma": 0.9, "minibatches": 4},
 }
@@ -283,6 +284,7 @@ def main(argv=None) -> int:
 
     if a.algo == "a2c":
         actor, critic = PolicyNet(tuple(a.hidden)), ValueNet(tuple(a.hidden))
+        uniform_start(actor)
         if resume:
             actor.load_state_dict(resume["actor"])
             if resume.get("critic"):

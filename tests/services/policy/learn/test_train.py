@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from koi.services.policy.learn import train
-from koi.services.policy.learn.a2c import A2C, A2CConfig
+from koi.services.policy.learn.a2c import A2C, A2CConfig, uniform_start
 from koi.services.policy.learn.env import EnvConfig, FishEnv
 from koi.services.policy.learn.nets import PolicyNet, ValueNet, load_checkpoint
 from koi.services.policy.learn.stoprule import StopRule
@@ -121,6 +121,18 @@ def test_a2c_takes_a_gradient_step_per_minibatch_on_every_sample_once(minibatche
         assert torch.equal(together, obs.float())
     assert algo.optimizer.state[algo.params[0]]["step"] == len(sizes)
     assert any(not torch.equal(b, q) for b, q in zip(before, algo.params))
+
+
+def test_a2c_starts_near_the_uniform_policy():
+    """koi train's A2C actor starts with its output layer scaled down: every action's probability
+    is within 2 % of 1/7 over the observations' range (torch's default start is farther off)."""
+    torch.manual_seed(0)
+    obs = torch.rand(512, 5) * torch.tensor([1.0, 0.3, 1.3, 6.3, 6.3]) - torch.tensor([0.0, 0.0, 0.65, 3.14, 3.14])
+    actor = PolicyNet((20,))
+    default = torch.softmax(actor(obs), -1)
+    uniform_start(actor)
+    p = torch.softmax(actor(obs), -1)
+    assert float((p - 1 / 7).abs().max()) < 0.02 / 7 < float((default - 1 / 7).abs().max())
 
 
 def test_ppo_minibatches_must_fit_its_update(tmp_path, capsys):
