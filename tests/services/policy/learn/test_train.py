@@ -129,9 +129,10 @@ def test_a2c_starts_near_the_uniform_policy():
     torch.manual_seed(0)
     obs = torch.rand(512, 5) * torch.tensor([1.0, 0.3, 1.3, 6.3, 6.3]) - torch.tensor([0.0, 0.0, 0.65, 3.14, 3.14])
     actor = PolicyNet((20,))
-    default = torch.softmax(actor(obs), -1)
-    uniform_start(actor)
-    p = torch.softmax(actor(obs), -1)
+    with torch.no_grad():
+        default = torch.softmax(actor(obs), -1)
+        uniform_start(actor)
+        p = torch.softmax(actor(obs), -1)
     assert float((p - 1 / 7).abs().max()) < 0.02 / 7 < float((default - 1 / 7).abs().max())
 
 
