@@ -26,7 +26,7 @@ from array_api_compat import array_namespace as _compat_namespace
 
 def array_namespace(*arrays):
     """numpy for numpy arrays, SCALAR for plain Python floats (and ints, bools), else
-    array_api_compat's namespace for the arrays."""
+    array_api_compat's namespace for the arrays (remembered per array type when they share one)."""
     for a in arrays:
         if type(a) is not np.ndarray:
             break
@@ -34,11 +34,24 @@ def array_namespace(*arrays):
         return np
     for a in arrays:
         if type(a) not in _PLAIN:
+            break
+    else:
+        return SCALAR
+    kind = type(arrays[0])
+    for a in arrays:
+        if type(a) is not kind:
             return _compat_namespace(*arrays)
-    return SCALAR
+    ns = _BY_TYPE.get(kind)
+    if ns is None:
+        ns = _BY_TYPE[kind] = _compat_namespace(*arrays)
+    return ns
 
 
 _PLAIN = (float, int, bool)
+_BY_TYPE: dict = {}
+"""array_api_compat's namespace of each array type seen (torch.Tensor: array_api_compat.torch): a
+type's namespace does not change, and asking array_api_compat again cost about a tenth of an
+eager batched env step's Python time (28 asks a step)."""
 
 
 def windows(a, width: int, step: int = 1):

@@ -126,10 +126,8 @@ def _line(table: PathTable, rows, xp):
     if xp is SCALAR:
         Px, Py, L = table.row0.Px, table.row0.Py, table.row0.length
         return Px[0], Py[0], (Px[1] - Px[0]) / L, (Py[1] - Py[0]) / L, L
-    P = _row(table.P, rows)
-    ax, ay = P[:, 0, 0], P[:, 0, 1]
-    L = _row(table.length, rows)
-    return ax, ay, (P[:, 1, 0] - ax) / L, (P[:, 1, 1] - ay) / L, L
+    c = _row(table.line, rows)  # [N, 5], made once with the table (the same numbers as computing them here)
+    return c[:, 0], c[:, 1], c[:, 2], c[:, 3], c[:, 4]
 
 
 def _project_line(table: PathTable, x, y, rows, xp) -> Projection:

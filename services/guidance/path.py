@@ -47,7 +47,10 @@ class PathTable:
     [-pad, S - 1 + pad_after] read as one run of memory, so a search window is a view, not a gather.
     px_coarse, py_coarse: px_pad and py_pad decimated by COARSE, phase by phase (padded to a multiple
     of COARSE with the last value): px_pad[t + COARSE k] = px_coarse[(t % COARSE) * M + t // COARSE + k]
-    with M = len(px_coarse) // COARSE, so every COARSE-th sample from any t is one run of memory."""
+    with M = len(px_coarse) // COARSE, so every COARSE-th sample from any t is one run of memory.
+    line: for a table of straight paths (degree 1), [N, 5] each path's start, unit direction and
+    length (ax, ay, tx, ty, L; m), computed once from P and length in the table's own arrays (as
+    `line_rows` gives them); None for curves."""
 
     P: object
     px: object
@@ -63,6 +66,7 @@ class PathTable:
     pad: int
     pad_after: int
     ds: float = DS
+    line: object = None
 
     @cached_property
     def row0(self) -> "PathRow":
@@ -87,19 +91,21 @@ class PathTable:
         dtype (default float64)."""
         kw = {} if device is None else {"device": device}
         real = xp.float64 if dtype is None else dtype
+        P, length = xp.asarray(self.P, dtype=real, **kw), xp.asarray(self.length, dtype=real, **kw)
         return replace(
             self,
-            P=xp.asarray(self.P, dtype=real, **kw),
+            P=P,
             px=xp.asarray(self.px, dtype=real, **kw),
             py=xp.asarray(self.py, dtype=real, **kw),
             w=xp.asarray(self.w, dtype=real, **kw),
             n_valid=xp.asarray(self.n_valid, dtype=xp.int64, **kw),
-            length=xp.asarray(self.length, dtype=real, **kw),
+            length=length,
             taylor=xp.asarray(self.taylor, dtype=real, **kw),
             px_pad=xp.asarray(self.px_pad, dtype=real, **kw),
             py_pad=xp.asarray(self.py_pad, dtype=real, **kw),
             px_coarse=xp.asarray(self.px_coarse, dtype=real, **kw),
             py_coarse=xp.asarray(self.py_coarse, dtype=real, **kw),
+            line=line_rows(P, length, xp),
         )
 
 
@@ -184,7 +190,18 @@ def build(control_points: list, ds: float = DS, n_samples: int | None = None) ->
     px_pad, py_pad = (np.concatenate([np.repeat(a[:, :1], pad, axis=1), a, np.repeat(a[:, -1:], pad_after, axis=1)],
                                      axis=1).reshape(-1) for a in (px, py))
     px_coarse, py_coarse = (decimate(a, COARSE) for a in (px_pad, py_pad))
-    return PathTable(P, px, py, ws, n_valid, length, taylor, px_pad, py_pad, px_coarse, py_coarse, pad, pad_after, ds)
+    return PathTable(P, px, py, ws, n_valid, length, taylor, px_pad, py_pad, px_coarse, py_coarse, pad, pad_after, ds,
+                     line_rows(P, length, np))
+
+
+def line_rows(P, length, xp):
+    """[N, 5] (ax, ay, tx, ty, L) of straight paths P [N, 2, 2] of arc lengths length [N] (m): each
+    one's start, unit direction and length, the closed forms' constants (`PathTable.line`); None
+    when the paths are curves (more than 2 control points)."""
+    if P.shape[-2] != 2:
+        return None
+    ax, ay = P[:, 0, 0], P[:, 0, 1]
+    return xp.stack([ax, ay, (P[:, 1, 0] - ax) / length, (P[:, 1, 1] - ay) / length, length], axis=-1)
 
 
 def decimate(a: np.ndarray, stride: int) -> np.ndarray:

@@ -25,6 +25,7 @@ from torch import nn
 
 from koi.services.policy.base import obs_delta
 from koi.services.policy.learn.env import FishEnv
+from koi.services.policy.learn.nets import adam
 
 
 @dataclass
@@ -46,7 +47,7 @@ class A2C:
     def __init__(self, actor: nn.Module, critic: nn.Module, cfg: A2CConfig, device="cpu"):
         self.actor, self.critic, self.cfg = actor.to(device), critic.to(device), cfg
         self.params = list(actor.parameters()) + list(critic.parameters())
-        self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr)
+        self.optimizer = adam(self.params, cfg.lr)
         self.distributed = dist.is_available() and dist.is_initialized()
 
     def iteration(self, env: FishEnv, obs: torch.Tensor, on_finished) -> tuple[torch.Tensor, dict]:
@@ -59,7 +60,8 @@ class A2C:
         O, A, R, T, F = [], [], [], [], []
         with torch.no_grad():
             for _ in range(cfg.rollout):
-                a = torch.distributions.Categorical(logits=self.actor(obs.float())).sample()
+                # (the logits are the actor's own: checking them costs more than the sampling)
+                a = torch.distributions.Categorical(logits=self.actor(obs.float()), validate_args=False).sample()
                 nxt, r, done, info = env.step(a)
                 O.append(obs)
                 A.append(a)

@@ -111,6 +111,19 @@ class ValueNet(nn.Module):
         return self.mlp(obs / self.obs_scale)[..., 0]
 
 
+FUSED_DEVICES = ("cpu", "cuda")
+"""Device types whose Adam step is torch's fused kernel (`adam`)."""
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    """The RL trainers' Adam (A2C's, and PPO's in place of rsl-rl's own): torch's fused step on
+    CPU and CUDA, one kernel for every parameter instead of a dozen operations each. The same
+    update up to rounding; on the 2-core VM an A2C update at 256 fish took 2.4 ms against 2.9 ms,
+    a PPO update (16 minibatches) 71 against 86 ms (README "Measured")."""
+    params = list(params)
+    return torch.optim.Adam(params, lr=lr, fused=bool(params) and params[0].device.type in FUSED_DEVICES)
+
+
 def weights_version(actor: PolicyNet) -> str:
     """A short content hash of the actor's weights: the policy's version."""
     h = hashlib.sha256()

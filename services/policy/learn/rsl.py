@@ -21,7 +21,7 @@ from rsl_rl.runners import OnPolicyRunner
 from tensordict import TensorDict
 
 from koi.services.policy.learn.env import FishEnv
-from koi.services.policy.learn.nets import OBS_SCALE, PolicyNet, ValueNet
+from koi.services.policy.learn.nets import OBS_SCALE, PolicyNet, ValueNet, adam
 
 
 class RslEnv(VecEnv):
@@ -85,6 +85,9 @@ class PPO:
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the models; the trainer logs itself
             self.runner = OnPolicyRunner(self.venv, self.cfg, log_dir=None, device=str(device))
         alg = self.runner.alg
+        # the same parameters in the same order, under Koi's Adam (fused: nets.adam); rsl-rl steps
+        # and schedules whatever alg.optimizer holds
+        alg.optimizer = adam([p for g in alg.optimizer.param_groups for p in g["params"]], lr)
         self.optimizer = alg.optimizer
         # rsl-rl returns its losses from update() and computes the KL for its adaptive schedule without
         # returning it: both are captured here, per iteration, for TensorBoard

@@ -153,6 +153,25 @@ def test_line_closed_form_agrees_with_the_sampled_search():
     np.testing.assert_array_equal(A.done, B.done)
 
 
+def test_a_line_tables_constants_are_its_start_direction_and_length():
+    """PathTable.line holds each straight path's start, unit direction and length, in the table's
+    own arrays and dtype after `to`; curves have none."""
+    import torch
+    from array_api_compat import torch as xt
+
+    a = np.array([[0.5, 0.4], [2.5, 1.6]])
+    b = np.array([[-1.0, 2.0], [-1.0, -3.0]])
+    table = path.build([a, b])
+    L = np.hypot(*(a[1] - a[0])), 5.0
+    expected = [[0.5, 0.4, 2.0 / L[0], 1.2 / L[0], L[0]], [-1.0, 2.0, 0.0, -1.0, 5.0]]
+    np.testing.assert_allclose(table.line, expected, rtol=1e-12)
+    t32 = table.to(xt, dtype=torch.float32)
+    assert t32.line.dtype == torch.float32
+    P, length = t32.P, t32.length
+    assert torch.equal(t32.line[:, 2], (P[:, 1, 0] - P[:, 0, 0]) / length)  # computed in float32, not rounded to it
+    assert path.build([elevate(a, 2)]).line is None
+
+
 def test_one_fish_on_floats_gives_the_batchs_numbers():
     """The one-fish fast path (the Newton refinements on plain floats) and the batched arrays give
     the same observation to 1e-9, pose by pose, on curves of several degrees, windowed and whole."""

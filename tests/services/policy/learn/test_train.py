@@ -136,6 +136,41 @@ def test_a2c_starts_near_the_uniform_policy():
     assert float((p - 1 / 7).abs().max()) < 0.02 / 7 < float((default - 1 / 7).abs().max())
 
 
+def test_the_trainers_adam_is_fused_and_steps_as_torchs_adam():
+    """A2C's and PPO's optimiser is torch's fused Adam over the actor's and critic's parameters
+    (PPO: rsl-rl's, in rsl-rl's order), and a step of it moves the weights as the unfused Adam does,
+    to float32 rounding."""
+    from koi.services.policy.learn.nets import adam
+    from koi.services.policy.learn.rsl import PPO
+
+    torch.manual_seed(0)
+    a2c = A2C(PolicyNet((20,)), ValueNet((20,)), A2CConfig(gamma=0.9, lr=1e-2, rollout=1, entropy_coef=0.01,
+                                                          minibatches=1))
+    ppo = PPO(FishEnv(EnvConfig(n_envs=4, seed=0)), lambda rewards: None, (20,), 5e-3, 4, 0.01, 0.9, "cpu", 2)
+    alg = ppo.runner.alg
+    for opt, params in ((a2c.optimizer, a2c.params), (alg.optimizer, [*alg.actor.parameters(), *alg.critic.parameters()])):
+        group = opt.param_groups[0]
+        assert group["fused"] is True and [id(p) for p in group["params"]] == [id(p) for p in params]
+    assert ppo.optimizer is alg.optimizer
+
+    net = [torch.nn.Linear(5, 20), torch.nn.Linear(20, 7)]
+    twin = [torch.nn.Linear(5, 20), torch.nn.Linear(20, 7)]
+    for a, b in zip(net, twin):
+        b.load_state_dict(a.state_dict())
+    fused = adam([p for m in net for p in m.parameters()], 1e-2)
+    plain = torch.optim.Adam([p for m in twin for p in m.parameters()], lr=1e-2, foreach=False)
+    x = torch.randn(64, 5)
+    for _ in range(5):
+        for layers, opt in ((net, fused), (twin, plain)):
+            opt.zero_grad()
+            layers[1](torch.tanh(layers[0](x))).square().mean().backward()
+            opt.step()
+    for a, b in zip(net, twin):
+        for p, q in zip(a.parameters(), b.parameters()):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(net[0].weight, torch.nn.Linear(5, 20).weight)
+
+
 def test_ppo_minibatches_must_fit_its_update(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         train.main(["--algo", "ppo", "--envs", "2", "--rollout", "3", "--minibatches", "7", "--out", str(tmp_path / "x")])
