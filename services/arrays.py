@@ -50,8 +50,8 @@ def array_namespace(*arrays):
 _PLAIN = (float, int, bool)
 _BY_TYPE: dict = {}
 """array_api_compat's namespace of each array type seen (torch.Tensor: array_api_compat.torch): a
-type's namespace does not change, and asking array_api_compat again cost about a tenth of an
-eager batched env step's Python time (28 asks a step)."""
+type's namespace does not change, and asking array_api_compat again was 8 % of an eager batched
+env step's time under cProfile (28 asks a step)."""
 
 
 def windows(a, width: int, step: int = 1):
