@@ -314,7 +314,9 @@ def main(argv=None) -> int:
                    "optimizer_state": bool(resume.get("optimizer")) and resume.get("algo") == a.algo}
     writer = None
     if ranks.rank == 0:
+        from tensorboard.compat.proto.summary_pb2 import Summary
         from torch.utils.tensorboard import SummaryWriter
+        from torch.utils.tensorboard.summary import scalar
 
         writer = SummaryWriter(str(out / "tb"))
     bar = None
@@ -338,9 +340,11 @@ def main(argv=None) -> int:
             return
         if stop.episodes:
             writer.add_scalar("reward/mean_last_window", stop.mean, stop.episodes)
-        for k, v in losses.items():
-            writer.add_scalar(TAGS.get(k, f"loss/{k}"), v, it)
-        writer.add_scalar("train/episodes", stop.episodes, it)
+        # the iteration's values as one event (TensorBoard splits them by tag): an event cost about
+        # 75 us here, a tenth of an A2C iteration at 256 fish when each value was one
+        values = [(TAGS.get(k, f"loss/{k}"), v) for k, v in losses.items()] + [("train/episodes", stop.episodes)]
+        summary = Summary(value=[v for tag, x in values for v in scalar(tag, x).value])
+        writer._get_file_writer().add_summary(summary, it)
 
     def save(wall: float, reason: str, complete: bool, greedy: float | None, in_sync: bool | None, env_steps: int):
         """Write policy.pt, policy.onnx, learning_curve.png and train.json (rank 0)."""

@@ -253,4 +253,7 @@ def test_tensorboard_logs_losses_every_iteration_and_the_final_state(tmp_path):
     its = doc["train"]["iterations"]
     assert [e.step for e in acc.Scalars("loss/value")][-1] == its
     assert len(acc.Scalars("loss/value")) >= its  # every iteration (and the final one again)
+    for tag in ("loss/surrogate", "policy/entropy", "policy/kl", "train/learning_rate", "train/episodes"):
+        assert [e.step for e in acc.Scalars(tag)][:its] == list(range(1, its + 1)), tag  # one event per iteration holds them all
+    assert acc.Scalars("train/episodes")[its - 1].value == doc["train"]["episodes"]
     assert acc.Scalars("reward/mean_last_window")[-1].value == pytest.approx(doc["train"]["final_window_mean"], abs=1e-6)
