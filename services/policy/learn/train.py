@@ -341,7 +341,7 @@ def main(argv=None) -> int:
         if stop.episodes:
             writer.add_scalar("reward/mean_last_window", stop.mean, stop.episodes)
         # the iteration's values as one event (TensorBoard splits them by tag): an event cost about
-        # 75 us here, a tenth of an A2C iteration at 256 fish when each value was one
+        # 75 us here: logging an A2C iteration took 453 us (some 8 % of it at 256 fish) with one event a value
         values = [(TAGS.get(k, f"loss/{k}"), v) for k, v in losses.items()] + [("train/episodes", stop.episodes)]
         summary = Summary(value=[v for tag, x in values for v in scalar(tag, x).value])
         writer._get_file_writer().add_summary(summary, it)
