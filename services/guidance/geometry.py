@@ -124,8 +124,7 @@ def locate(table: PathTable, x, y, rows=None) -> Projection:
 def _line(table: PathTable, rows, xp):
     """(ax, ay, tx, ty, L) of each fish's straight path: its start (m), unit direction and length (m)."""
     if xp is SCALAR:
-        Px, Py, L = table.row0.Px, table.row0.Py, table.row0.length
-        return Px[0], Py[0], (Px[1] - Px[0]) / L, (Py[1] - Py[0]) / L, L
+        return table.row0.line
     c = _row(table.line, rows)  # [N, 5], made once with the table (the same numbers as computing them here)
     return c[:, 0], c[:, 1], c[:, 2], c[:, 3], c[:, 4]
 

@@ -75,8 +75,8 @@ class PathTable:
         px, py, w = (np.asarray(a[0][:n], dtype=np.float64) for a in (self.px, self.py, self.w))
         t = np.asarray(self.taylor[:, :, :n], dtype=np.float64)  # path 0's samples come first
         taylor = (t[:, 0] + 1j * t[:, 1]).T.tolist()
-        return PathRow(np.asarray(self.P[0, :, 0]).tolist(), np.asarray(self.P[0, :, 1]).tolist(), px, py,
-                       px.tolist(), py.tolist(), w.tolist(), taylor, n - 1, float(self.length[0]))
+        line = None if self.line is None else tuple(np.asarray(self.line[0], dtype=np.float64).tolist())
+        return PathRow(line, px, py, px.tolist(), py.tolist(), w.tolist(), taylor, n - 1)
 
     @property
     def n_paths(self) -> int:
@@ -111,14 +111,13 @@ class PathTable:
 
 @dataclass(frozen=True)
 class PathRow:
-    """One path of a PathTable for one fish's observation on plain floats: Px, Py the control points'
-    coordinates (lists), the valid samples as numpy arrays (px, py: window searches) and as lists
-    (px_list, py_list, w_list: single samples), taylor the Taylor coefficients of each valid sample as
-    complex numbers x + iy (a `bezier.LocalCurve` on floats), `last` the index of the last valid sample,
-    `length` the arc length (m)."""
+    """One path of a PathTable for one fish's observation on plain floats: line the table's `line` row
+    (ax, ay, tx, ty, L) as floats for a straight path (None for a curve), the valid samples as numpy
+    arrays (px, py: window searches) and as lists (px_list, py_list, w_list: single samples), taylor
+    the Taylor coefficients of each valid sample as complex numbers x + iy (a `bezier.LocalCurve` on
+    floats), `last` the index of the last valid sample."""
 
-    Px: list
-    Py: list
+    line: tuple | None
     px: np.ndarray
     py: np.ndarray
     px_list: list
@@ -126,7 +125,6 @@ class PathRow:
     w_list: list
     taylor: list
     last: int
-    length: float
 
 
 def arc_length_table(P: np.ndarray, n_fine: int) -> tuple[np.ndarray, np.ndarray]:
