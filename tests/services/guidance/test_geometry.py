@@ -169,7 +169,9 @@ def test_a_line_tables_constants_are_its_start_direction_and_length():
     assert t32.line.dtype == torch.float32
     P, length = t32.P, t32.length
     assert torch.equal(t32.line[:, 2], (P[:, 1, 0] - P[:, 0, 0]) / length)  # computed in float32, not rounded to it
-    assert path.build([elevate(a, 2)]).line is None
+    assert table.row0.line == tuple(table.line[0].tolist())  # one fish on floats reads path 0's row
+    curve = path.build([elevate(a, 2)])
+    assert curve.line is None and curve.row0.line is None
 
 
 def test_one_fish_on_floats_gives_the_batchs_numbers():
