@@ -1,10 +1,13 @@
 """Benchmark of the batched surrogate environment: env-steps per second on CPU.
 
 FishEnv at N = 1, 64, 4096, 65536 fish, on the training line and on Bezier curves (a pool of 128,
-degrees 6/8/10), beside the reference rate of the bare surrogate step on numpy (one core; and
-one fish on floats, as the sim runs it), and against gymnasium's SyncVectorEnv over the
-single-fish koi/PathFollowing-v0 (capped step count) in the same run. Actions are uniform random indices (many runs end and
-reset, as early in training). Each figure is the median of 3 timed repeats after a warm-up.
+degrees 6/8/10): eager with its step's math on numpy (the default on the CPU up to NUMPY_MAX_FISH
+fish) and on torch (as on a GPU; the default past that), and with --compile the compiled step;
+beside the reference rate of the bare surrogate step on numpy (one core; and one fish on floats,
+as the sim runs it), and against gymnasium's SyncVectorEnv over the single-fish
+koi/PathFollowing-v0 (capped step count) in the same run. Actions are uniform random indices (many
+runs end and reset, as early in training). Each figure is the median of 3 timed repeats after a
+warm-up.
 
     python bench/env_bench.py [--quick]
 """
@@ -25,14 +28,15 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from koi.services.policy.learn.env import EnvConfig, FishEnv  # noqa: E402
+from koi.services.policy.learn.env import NUMPY_MAX_FISH, EnvConfig, FishEnv  # noqa: E402
 from koi.services.policy.learn.gym_env import ENV_ID  # noqa: E402
 from koi.services.sim.effects import StepState, advance  # noqa: E402
 from koi.services.sim.surrogate import SurrogateModel  # noqa: E402
 
 
-def time_fish_env(n: int, curve: str, dtype: str, budget: int, repeats: int = 3, compile: bool = False) -> float:
-    env = FishEnv(EnvConfig(n_envs=n, curve=curve, dtype=dtype, seed=1, compile=compile))
+def time_fish_env(n: int, curve: str, dtype: str, budget: int, repeats: int = 3, compile: bool = False,
+                  core: str = "auto") -> float:
+    env = FishEnv(EnvConfig(n_envs=n, curve=curve, dtype=dtype, seed=1, compile=compile, core=core))
     gen = torch.Generator().manual_seed(0)
     steps = max(10, budget // n)
     actions = [torch.randint(0, 7, (n,), generator=gen) for _ in range(16)]
@@ -105,8 +109,9 @@ def main() -> int:
             b = budget // (20 if curve == "bezier" else 1)
             if n == 1:
                 b = min(b, 3000 if curve == "line" else 600)
-            rate = time_fish_env(n, curve, a.dtype, b)
-            print(f"{'FishEnv ' + curve:<28} {n:>6} {rate:>12.4g}", flush=True)
+            for core in ("numpy", "torch") if n <= NUMPY_MAX_FISH else ("torch",):
+                rate = time_fish_env(n, curve, a.dtype, b, core=core)
+                print(f"{f'FishEnv {curve} ({core})':<28} {n:>6} {rate:>12.4g}", flush=True)
     if a.compile:
         for curve, n in (("line", 256), ("line", 4096), ("line", 65536), ("bezier", 4096), ("bezier", 65536)):
             rate = time_fish_env(n, curve, a.dtype, budget // (20 if curve == "bezier" else 1), compile=True)

@@ -36,8 +36,9 @@ def sync(device: str) -> None:
 
 
 def env_rate(n: int, curve: str, device: str, steps: int, compile: bool = False, repeats: int = 3) -> float:
-    """Median env steps/s (fish x steps per second) of FishEnv under random actions."""
-    env = FishEnv(EnvConfig(n_envs=n, curve=curve, seed=1, device=device, compile=compile))
+    """Median env steps/s (fish x steps per second) of FishEnv under random actions, its step on torch
+    (also in the CPU fallback, where a small eager env would otherwise run on numpy)."""
+    env = FishEnv(EnvConfig(n_envs=n, curve=curve, seed=1, device=device, compile=compile, core="torch"))
     gen = torch.Generator(device=device).manual_seed(0)
     actions = [torch.randint(0, 7, (n,), generator=gen, device=device) for _ in range(8)]
     for i in range(3):

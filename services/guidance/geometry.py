@@ -233,7 +233,8 @@ def signed_distance(x, y, proj: Projection):
     xp = array_namespace(x)
     ex, ey = x - proj.px, y - proj.py
     cross = proj.tx * ey - proj.ty * ex  # > 0 when p is on the left
-    return xp.where(cross > 0, -1.0, 1.0) * xp.sqrt(ex * ex + ey * ey)
+    r = xp.sqrt(ex * ex + ey * ey)
+    return xp.where(cross > 0, -r, r)  # (not a sign times r: numpy makes the sign float64, and d with it)
 
 
 def path_angle(proj: Projection):

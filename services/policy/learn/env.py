@@ -1,8 +1,11 @@
 """The batched surrogate environment: N fish stepped together as torch tensors (CPU or CUDA).
 
 It runs the very code the services run: `koi.services.sim.effects.advance` (the surrogate's step
-with the model's effects block, if any) for the motion and `koi.services.guidance.task.observe` for s_k, the reward and termination. Only
-the bookkeeping of many fish (starts, auto-reset, episode statistics) lives here.
+with the model's effects block, if any) for the motion and `koi.services.guidance.task.observe` for
+s_k, the reward and termination. Only the bookkeeping of many fish (starts, auto-reset, episode
+statistics) lives here. An eager env on the CPU (up to NUMPY_MAX_FISH fish) runs that math on
+numpy views of its tensors (`NumpyCore`): a numpy call costs a fraction of a torch call at these
+sizes; compiled, on a GPU or past that size it runs on torch (`EnvConfig.core`).
 
 Task (NOTES.md, section 3.6): by default a straight line in open water (no walls, 30 m long; 100
 steps cover about 14 m), starts on its right with d(0) uniform in (0, R_E) and alpha(0) uniform in
@@ -46,6 +49,7 @@ from koi.services.guidance.curves import CurveSpec, degree_of, random_curve
 from koi.services.guidance.geometry import R_E, is_line
 from koi.services.guidance.task import TIME_LIMIT
 from koi.services.angles import wrap_angle
+from koi.services.arrays import array_namespace
 from koi.services.policy.base import M_PREV_DEFAULT
 from koi.services.sim.effects import TANK_BOUND, Effects, StepState, advance
 from koi.services.sim.surrogate import SurrogateModel
@@ -60,6 +64,11 @@ POOL_STEPS = 4
 POOL_CAP_SHARE = 16
 """A pooled step's graph resets up to 1 in this many of the fish (at least 64); the rest of a
 larger batch of ends is reset after it, by the reset's own graph."""
+CORES = ("auto", "torch", "numpy")
+NUMPY_MAX_FISH = 16384
+"""Up to this many fish an eager env on the CPU runs its step's math on numpy (`EnvConfig.core`). On
+the 2-core VM numpy's step took 0.3-0.5 of torch's time up to 4,096 fish, 0.7-0.8 at 8,192 and
+16,384; at 65,536 the line's was 1.4 x torch's (torch's two threads), the curves' still 0.8."""
 
 
 def _scale(u, lo: float, hi: float):
@@ -119,6 +128,10 @@ class EnvConfig:
     # training line, without noise or randomised tables, the reset is inside the step's graph too
     # (`FishEnv.pooled`)
     compile: bool = False
+    # which library runs the eager step's math (the motion, the observation, the bookkeeping, the
+    # start of reset fish): "auto" is numpy on the CPU up to NUMPY_MAX_FISH fish without compile
+    # (`NumpyCore`), torch otherwise; "torch" or "numpy" to choose
+    core: str = "auto"
     model: SurrogateModel = field(default_factory=SurrogateModel.default)
 
 
@@ -128,6 +141,8 @@ class FishEnv:
     def __init__(self, cfg: EnvConfig, paths: list | None = None):
         if cfg.curve not in CURVES:
             raise ValueError(f"unknown curve {cfg.curve!r}; choose from {', '.join(CURVES)}")
+        if cfg.core not in CORES:
+            raise ValueError(f"unknown core {cfg.core!r}; choose from {', '.join(CORES)}")
         self.cfg = cfg
         self.n = cfg.n_envs
         self.device = torch.device(cfg.device)
@@ -193,6 +208,9 @@ class FishEnv:
             self._pool_size = POOL_STEPS * 3 * self.n
             self._fill_pool()
         self._advance, self._restart = self._advance_eager, self._restart_eager
+        self.np_core = NumpyCore(self, table) if self._runs_on_numpy(cfg) else None
+        if self.np_core is not None:
+            self._advance, self._restart = self.np_core.advance, self.np_core.restart
         if cfg.compile:
             self._advance = torch.compile(self._advance_and_restart_eager if self.pooled else self._advance_eager,
                                           dynamic=False)
@@ -201,6 +219,22 @@ class FishEnv:
         self.reset()
 
     # --- set-up ---------------------------------------------------------------------------------
+    NUMPY_CORE = True
+    """Whether this env's step can run on numpy (`NumpyCore`): its `_motion` is written against the
+    array API."""
+
+    def _runs_on_numpy(self, cfg: EnvConfig) -> bool:
+        """Whether the eager step's math runs on numpy (`EnvConfig.core`); raises ValueError for a
+        core this env cannot have."""
+        if cfg.core == "numpy":
+            if not self.NUMPY_CORE:
+                raise ValueError(f"core 'numpy': {type(self).__name__} runs on torch")
+            if cfg.compile or self.device.type != "cpu":
+                raise ValueError("core 'numpy' runs the eager step on the CPU: not with compile or another device")
+            return True
+        return (cfg.core == "auto" and self.NUMPY_CORE and not cfg.compile and self.device.type == "cpu"
+                and self.n <= NUMPY_MAX_FISH)
+
     @staticmethod
     def _curve_pool(cfg: EnvConfig) -> list[np.ndarray]:
         rng = np.random.default_rng([cfg.seed, 7])
@@ -269,7 +303,7 @@ class FishEnv:
         rows = torch.as_tensor(rows, dtype=torch.int64, device=self.device)
         if starts is None:
             u_off = self._rand(n)
-            x, y, yaw = self._start_pose(rows, u_off, self._rand(n))
+            x, y, yaw = (self.np_core or self)._start_pose(rows, u_off, self._rand(n))
         else:
             starts = torch.as_tensor(starts, dtype=self.dtype, device=self.device)
             x, y, yaw = (starts[:, j].contiguous() for j in range(3))
@@ -298,8 +332,9 @@ class FishEnv:
         lo, hi = self.cfg.d0 if self.cfg.curve == "line" else self.cfg.curve_d0
         off = _scale(u_off, lo, hi)
         theta = self._start_theta[rows]
-        x = self._start_xy[rows, 0] + off * torch.sin(theta)
-        y = self._start_xy[rows, 1] - off * torch.cos(theta)
+        xp = array_namespace(theta)
+        x = self._start_xy[rows, 0] + off * xp.sin(theta)
+        y = self._start_xy[rows, 1] - off * xp.cos(theta)
         return x, y, wrap_angle(theta + _scale(u_alpha, *self.cfg.alpha0))
 
     def _start(self, ids, rows, x, y, yaw, t_session):
@@ -343,12 +378,13 @@ class FishEnv:
         vec, reward, code = o.vector(), o.reward, o.done
         ep_return = ep_return + reward
         ended = code != 0
+        xp = array_namespace(x)
         info = {
             "reason": code,
-            "episode_reward": torch.where(ended, ep_return / k.to(ep_return.dtype), torch.full_like(reward, math.nan)),
-            "episode_length": torch.where(ended, k, torch.zeros_like(k)),
-            "final_obs": vec.clone(),
-            "final_pose": torch.stack([x, y, yaw], dim=-1),
+            "episode_reward": xp.where(ended, ep_return / xp.astype(k, ep_return.dtype), xp.full_like(reward, math.nan)),
+            "episode_length": xp.where(ended, k, xp.zeros_like(k)),
+            "final_obs": vec.copy() if isinstance(vec, np.ndarray) else vec.clone(),
+            "final_pose": xp.stack([x, y, yaw], axis=-1),
         }
         return x, y, yaw, k, o.proj.i, vec, reward, code, turn, ep_return, info
 
@@ -357,10 +393,11 @@ class FishEnv:
         session clocks t_session [n] (s), their start observation included: (x, y, yaw, x_prev,
         y_prev, k, m_prev, turn_prev, t_session, ep_return, i_prev, rows, obs), the order of
         `_restart_eager`'s state tensors."""
-        k = torch.zeros_like(rows)  # pose 0; also the i_prev that `first` makes observe ignore
+        xp = array_namespace(x)
+        k = xp.zeros_like(rows)  # pose 0; also the i_prev that `first` makes observe ignore
         o = task.observe(self.table, x, y, yaw, k, x, y, k, self.h, self.cfg.k_max, self.end_counts,
                          first=True, rows=rows)  # every one searches its whole path; a bool: no graph break
-        zero = torch.zeros_like(x)
+        zero = xp.zeros_like(x)
         return x, y, yaw, x, y, k, k - 1, zero, t_session, zero, o.proj.i, rows, o.vector()
 
     def _restart_eager(self, ids, rows, x, y, yaw, t_session, X, Y, YAW, X_PREV, Y_PREV, K, M_PREV, TURN_PREV,
@@ -456,12 +493,51 @@ then their new obs 0."""
         return self.observations(), reward, done, info
 
 
+class NumpyCore:
+    """An eager CPU env's step on numpy: FishEnv's own pure functions (`_motion`, `_advance_eager`,
+    `_start_state`, `_restart_eager`, the same source lines as on torch) called on numpy views of the
+    env's tensors (which share their memory), with the path table and the effects as numpy arrays;
+    their results come back as tensors over the same memory. At training batch sizes a numpy call
+    costs a fraction of a torch call (an observation of 256 fish: 0.2 against 0.7 ms on the 2-core
+    VM), and the step is several hundred such calls. The numbers are torch's up to the last bits of
+    the elementary functions (sin, atan2: numpy's and torch's own implementations)."""
+
+    _motion = FishEnv._motion
+    _advance_eager = FishEnv._advance_eager
+    _start_state = FishEnv._start_state
+    _restart_eager = FishEnv._restart_eager
+
+    def __init__(self, env: FishEnv, table: path.PathTable):
+        """`table`: the env's path table before its move to torch."""
+        self.cfg, self.h, self.ramp_base, self.end_counts = env.cfg, env.h, env.ramp_base, env.end_counts
+        self.table = table.to(np, dtype=np.dtype(env.cfg.dtype))
+        self._start_xy, self._start_theta = env._start_xy.numpy(), env._start_theta.numpy()
+        self.effects = env.effects
+        if env.carry is not None:  # the per-fish carry the env's reset writes, seen through a view
+            self.effects = Effects({**env.effects.on, "yaw_inertia": {"carry": env.carry.numpy()}})
+
+    def advance(self, *state):
+        """`FishEnv._advance_eager` on numpy; its results as tensors."""
+        *out, info = self._advance_eager(*(a.numpy() for a in state))
+        return (*(torch.from_numpy(a) for a in out), {key: torch.from_numpy(v) for key, v in info.items()})
+
+    def restart(self, *args):
+        """`FishEnv._restart_eager` on numpy: writes the fish's rows of the env's state tensors."""
+        self._restart_eager(*(a.numpy() for a in args))
+
+    def _start_pose(self, rows, u_off, u_alpha):
+        """`FishEnv._start_pose` on numpy; the poses as tensors."""
+        return tuple(torch.from_numpy(a) for a in FishEnv._start_pose(self, rows.numpy(), u_off.numpy(), u_alpha.numpy()))
+
+
 class PhysicsFishEnv(FishEnv):
     """The batched environment on the physics fish (`koi.services.sim.physics`, on torch): the same
     tasks, observation and reward, the motion from the physics fish under u = X^m of the table
     (which otherwise plays no part), its centre of gravity and heading seen at each step's end.
     Camera-like noise on what the policy sees is the config's `obs_noise`. Float64 (the physics
     fish's precision); no torch.compile."""
+
+    NUMPY_CORE = False  # the physics fish's motion is torch's
 
     def __init__(self, cfg: EnvConfig, fish_model=None, paths: list | None = None):
         import dataclasses

@@ -152,7 +152,10 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
     common = dict(obs_noise=tuple(rec["obs_noise"]), randomize_D=rec["randomize_D"], randomize_A=rec["randomize_A"],
                   randomize_bias=rec["randomize_bias"], randomize_split=rec["randomize_split"],
                   randomize_speed=tuple(rec["randomize_speed"]), randomize_recoil=tuple(rec["recoil"]), device=a.device,
-                  model=model, alpha0=tuple(rec["alpha0"]))
+                  model=model, alpha0=tuple(rec["alpha0"]),
+                  # torch's step, on which the recipe's figures (README) were measured: numpy's
+                  # (`NumpyCore`, an eager CPU env's default) differs in float32's last bits
+                  core="torch")
     curve_cfg = EnvConfig(n_envs=n_curve, curve=rec["curve"], curve_d0=tuple(rec["d0"]), n_curves=rec["n_curves"],
                           seed=a.seed * 1000, **common)
     pool = FishEnv._curve_pool(curve_cfg)  # the training curves (the physics rounds swim them too)
@@ -195,7 +198,7 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
     wall = time.perf_counter() - t0
     actor_cpu = _cpu_copy(actor)
     greedy = greedy_eval(actor_cpu, FishEnv(EnvConfig(n_envs=a.eval_episodes, curve="line", seed=a.seed + 10007,
-                                                      model=model)))
+                                                      model=model, core="torch")))
     complete = figures["stopped_by"] != "interrupted"
     train = {"complete": complete, "recipe": "deploy", "stopped_by": figures["stopped_by"],
              "reached_stop_rule": figures["stopped_by"] in ("converged", "max_rounds"),

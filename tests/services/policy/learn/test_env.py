@@ -233,6 +233,7 @@ def test_compiled_env_gives_the_eager_numbers_through_resets(curve):
     envs = [FishEnv(EnvConfig(n_envs=n, curve=curve, n_curves=8, dtype="float64", seed=3, compile=c, model=model))
             for c in (False, True)]
     assert envs[1].pooled == (curve == "line") and not envs[0].pooled
+    assert envs[0].np_core is not None and envs[1].np_core is None  # the eager env's step runs on numpy
     if envs[1].pooled:
         envs[1].cap = 5
     gen = torch.Generator().manual_seed(1)
@@ -328,3 +329,48 @@ def test_a_randomised_speed_scales_each_fishs_whole_table_by_its_own_factor():
     assert not torch.equal(env.D[5], before[5]) and torch.equal(env.D[6:], before[6:])
     with pytest.raises(ValueError, match="randomize_speed"):
         FishEnv(EnvConfig(n_envs=4, randomize_speed=(1.2, 1.0)))
+
+
+@pytest.mark.parametrize("curve", ["line", "bezier"])
+def test_the_numpy_core_gives_the_torch_cores_numbers(curve):
+    """An eager env on the CPU runs its step's math on numpy (`NumpyCore`, core "auto"); core "torch"
+    (as on a GPU) gives the same observations, rewards, ends, episode statistics and state, step by
+    step through resets, to 1e-12 in float64, with observation noise, randomised tables, recoil and
+    the battery fade's clocks; in float32 every output and state tensor has the torch core's dtype."""
+    model = SurrogateModel.default().with_effects({"battery_fade": {"fraction_lost": 0.2, "t0": 0.0, "t1": 100.0}})
+    extra = dict(obs_noise=(0.01, 0.01, 0.02, 0.02), randomize_D=0.1, randomize_A=0.05, randomize_recoil=(0.0, 0.3))
+    state = ("x", "y", "yaw", "x_prev", "y_prev", "k", "m_prev", "turn_prev", "t_session", "i_prev", "rows",
+             "ep_return", "obs_raw", "D", "A", "carry")
+    for dtype, tol in (("float64", 1e-12), ("float32", None)):
+        envs = [FishEnv(EnvConfig(n_envs=32, curve=curve, n_curves=8, dtype=dtype, seed=3, core=c, model=model, **extra))
+                for c in ("torch", "numpy")]
+        assert envs[0].np_core is None and envs[1].np_core is not None
+        gen = torch.Generator().manual_seed(1)
+        resets = 0
+        for _ in range(40):
+            m = torch.randint(0, 7, (32,), generator=gen)
+            (oa, ra, da, ia), (ob, rb, db, ib) = envs[0].step(m), envs[1].step(m)
+            assert torch.equal(da, db) and set(ia) == set(ib)
+            pairs = [(oa, ob), (ra, rb), *((ia[key], ib[key]) for key in ia),
+                     *((getattr(envs[0], f), getattr(envs[1], f)) for f in state)]
+            for a, b in pairs:
+                assert a.dtype == b.dtype and a.shape == b.shape
+                if tol is not None:
+                    torch.testing.assert_close(b, a, rtol=0, atol=tol, equal_nan=True)
+            resets += int(da.sum())
+        assert resets > 10  # the start of reset fish ran on numpy too
+
+
+def test_the_core_is_numpy_for_an_eager_cpu_env_only():
+    from koi.services.policy.learn.env import NUMPY_MAX_FISH, PhysicsFishEnv
+
+    assert FishEnv(EnvConfig(n_envs=8)).np_core is not None
+    assert FishEnv(EnvConfig(n_envs=NUMPY_MAX_FISH + 1)).np_core is None  # past it torch's threads win
+    assert FishEnv(EnvConfig(n_envs=8, core="torch")).np_core is None  # compiled: torch (the test above)
+    assert PhysicsFishEnv(EnvConfig(n_envs=2)).np_core is None
+    for cfg, problem in ((EnvConfig(n_envs=8, core="numpy", compile=True), "not with compile"),
+                         (EnvConfig(n_envs=8, core="jax"), "unknown core")):
+        with pytest.raises(ValueError, match=problem):
+            FishEnv(cfg)
+    with pytest.raises(ValueError, match="runs on torch"):
+        PhysicsFishEnv(EnvConfig(n_envs=2, core="numpy"))
