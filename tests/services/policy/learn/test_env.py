@@ -366,7 +366,8 @@ def test_the_core_is_numpy_for_an_eager_cpu_env_only():
 
     assert FishEnv(EnvConfig(n_envs=8)).np_core is not None
     assert FishEnv(EnvConfig(n_envs=NUMPY_MAX_FISH + 1)).np_core is None  # past it torch's threads win
-    assert FishEnv(EnvConfig(n_envs=8, core="torch")).np_core is None  # compiled: torch (the test above)
+    assert FishEnv(EnvConfig(n_envs=8, core="torch")).np_core is None
+    # a compiled env's step is torch's: test_compiled_env_gives_the_eager_numbers_through_resets
     assert PhysicsFishEnv(EnvConfig(n_envs=2)).np_core is None
     for cfg, problem in ((EnvConfig(n_envs=8, core="numpy", compile=True), "not with compile"),
                          (EnvConfig(n_envs=8, core="jax"), "unknown core")):
