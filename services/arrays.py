@@ -100,8 +100,8 @@ class _Scalars:
         return x
 
     @staticmethod
-    def zeros_like(_x):
-        return 0.0
+    def zeros_like(x):
+        return type(x)(0)  # an int's is 0, a float's 0.0
 
     @staticmethod
     def astype(x, dtype):

@@ -13,9 +13,10 @@
 
 Array-namespace code, batched over N fish. Fish n follows path `rows[n]` of the PathTable
 (default: path n), so many fish can share a few paths without copying their samples. One fish
-given as plain floats (guidance's `Follower`) runs the same equations on `SCALAR`, on path 0;
-only the sample searches have a form of their own there (`_refine_one`, `_lookahead_one`: the
-same samples in the same order, held to the batch's numbers by the tests).
+given as plain floats (guidance's `Follower`, the env's start of a few fish) runs the same
+equations on `SCALAR`, on path 0 or on the path `rows` names (an int); only the sample searches
+have a form of their own there (`_refine_one`, `_lookahead_one`: the same samples in the same
+order, held to the batch's numbers by the tests).
 
 A batch reads its search windows as views of the table's padded sample rows (no index arithmetic
 per sample) and evaluates the curve near the nearest sample from the table's Taylor coefficients
@@ -84,9 +85,14 @@ def _gather(a, idx, rows, xp):
 
 
 def namespace_of(x, table: PathTable):
-    """SCALAR for one fish given as plain floats (path 0 of the table, `PathTable.row0`), else the
-    namespace of the fish's arrays and the table's."""
+    """SCALAR for one fish given as plain floats (on path `rows` of the table, an int, default 0:
+    `_path_row`), else the namespace of the fish's arrays and the table's."""
     return SCALAR if type(x) is float else array_namespace(x, table.px)
+
+
+def _path_row(table: PathTable, rows):
+    """The path one fish on floats follows: `PathTable.row0`, or row `rows` (an int) of the table."""
+    return table.row0 if rows is None else table.row(rows)
 
 
 def is_line(table: PathTable) -> bool:
@@ -97,14 +103,14 @@ def is_line(table: PathTable) -> bool:
 def project(table: PathTable, x, y, i_prev, rows=None, back: float = WINDOW_BACK, ahead: float = WINDOW_AHEAD) -> Projection:
     """Project points (x, y) [N] (m) on their paths, searching samples from `back` metres behind
     to `ahead` metres past sample i_prev [N]. `locate` searches the whole path. One fish as floats
-    (x, y, and i_prev an int) gives a Projection of plain numbers."""
+    (x, y, and i_prev an int; rows None or an int) gives a Projection of plain numbers."""
     xp = namespace_of(x, table)
     if is_line(table):
         return _project_line(table, x, y, rows, xp)
     nb, na = int(round(back / table.ds)), int(round(ahead / table.ds))
     if xp is SCALAR:
-        last = table.row0.last
-        return _refine_one(table.row0, x, y, min(max(i_prev - nb, 0), last), min(i_prev + na, last))
+        row = _path_row(table, rows)
+        return _refine_one(row, x, y, min(max(i_prev - nb, 0), row.last), min(i_prev + na, row.last))
     if nb > table.pad or na > table.pad_after:
         raise ValueError(f"a window of {back} m back and {ahead} m ahead exceeds the path table's padding")
     i_prev = xp.clip(i_prev, 0, table.n_samples - 1)  # a sample of the table (the view reads no further)
@@ -117,14 +123,15 @@ def locate(table: PathTable, x, y, rows=None) -> Projection:
     if is_line(table):
         return _project_line(table, x, y, rows, xp)
     if xp is SCALAR:
-        return _refine_one(table.row0, x, y, 0, table.row0.last)
+        row = _path_row(table, rows)
+        return _refine_one(row, x, y, 0, row.last)
     return _refine(table, x, y, xp.zeros_like(x, dtype=xp.int64), table.n_samples, rows, xp)
 
 
 def _line(table: PathTable, rows, xp):
     """(ax, ay, tx, ty, L) of each fish's straight path: its start (m), unit direction and length (m)."""
     if xp is SCALAR:
-        return table.row0.line
+        return _path_row(table, rows).line
     c = _row(table.line, rows)  # [N, 5], made once with the table (the same numbers as computing them here)
     return c[:, 0], c[:, 1], c[:, 2], c[:, 3], c[:, 4]
 
@@ -251,7 +258,7 @@ def lookahead(table: PathTable, x, y, proj: Projection, rows=None, radius: float
         return _lookahead_line(table, x, y, proj, rows, radius, xp)
     n = int(round(span / (table.ds * LOOKAHEAD_STRIDE)))
     if xp is SCALAR:
-        return _lookahead_one(table.row0, x, y, proj, radius, n)
+        return _lookahead_one(_path_row(table, rows), x, y, proj, radius, n)
     if n * LOOKAHEAD_STRIDE > table.pad_after:
         raise ValueError(f"a look-ahead span of {span} m exceeds the path table's padding")
     last = _row(table.n_valid, rows)[:, None] - 1

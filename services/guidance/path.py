@@ -78,6 +78,18 @@ class PathTable:
         line = None if self.line is None else tuple(np.asarray(self.line[0], dtype=np.float64).tolist())
         return PathRow(line, px, py, px.tolist(), py.tolist(), w.tolist(), taylor, n - 1)
 
+    def row(self, r: int) -> "PathRow":
+        """Path r for one fish on floats: `row0` for path 0; any other path read in place from the
+        table's own arrays (numpy), its single samples and Taylor coefficients converted as they are
+        read (a table of many paths keeps no per-path lists: 256 curves' would take some 250 MB)."""
+        if r == 0:
+            return self.row0
+        n, S = int(self.n_valid[r]), self.n_samples
+        line = None if self.line is None else tuple(np.asarray(self.line[r], dtype=np.float64).tolist())
+        px, py = self.px[r, :n], self.py[r, :n]
+        return PathRow(line, px, py, _Floats(px), _Floats(py), _Floats(self.w[r, :n]),
+                       _TaylorAt(self.taylor, r * S), n - 1)
+
     @property
     def n_paths(self) -> int:
         return int(self.P.shape[0])
@@ -113,18 +125,46 @@ class PathTable:
 class PathRow:
     """One path of a PathTable for one fish's observation on plain floats: line the table's `line` row
     (ax, ay, tx, ty, L) as floats for a straight path (None for a curve), the valid samples as numpy
-    arrays (px, py: window searches) and as lists (px_list, py_list, w_list: single samples), taylor
-    the Taylor coefficients of each valid sample as complex numbers x + iy (a `bezier.LocalCurve` on
-    floats), `last` the index of the last valid sample."""
+    arrays (px, py: window searches) and as sequences of floats (px_list, py_list, w_list: single
+    samples), taylor the Taylor coefficients of each valid sample as complex numbers x + iy (a
+    `bezier.LocalCurve` on floats), `last` the index of the last valid sample. Path 0's (`row0`)
+    are lists, made once; another path's (`PathTable.row`) convert each sample as it is read."""
 
     line: tuple | None
     px: np.ndarray
     py: np.ndarray
-    px_list: list
-    py_list: list
-    w_list: list
-    taylor: list
+    px_list: object
+    py_list: object
+    w_list: object
+    taylor: object
     last: int
+
+
+class _Floats:
+    """A numpy row read one sample at a time as Python floats (a `PathRow`'s lists, for a path other
+    than path 0)."""
+
+    __slots__ = ("a",)
+
+    def __init__(self, a):
+        self.a = a
+
+    def __getitem__(self, i: int) -> float:
+        return float(self.a[i])
+
+
+class _TaylorAt:
+    """The Taylor coefficients of path samples as lists of complex numbers x + iy (a `PathRow`'s
+    taylor), read from a table's coefficient-major array at offset + sample."""
+
+    __slots__ = ("taylor", "offset")
+
+    def __init__(self, taylor, offset: int):
+        self.taylor, self.offset = taylor, offset
+
+    def __getitem__(self, i: int) -> list:
+        c = np.asarray(self.taylor[:, :, self.offset + i], dtype=np.float64)
+        return (c[:, 0] + 1j * c[:, 1]).tolist()
 
 
 def arc_length_table(P: np.ndarray, n_fine: int) -> tuple[np.ndarray, np.ndarray]:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from koi.services.arrays import array_namespace
+from koi.services.arrays import array_namespace, dtype_of
 
 from koi.services.guidance import geometry
 from koi.services.guidance.geometry import R_E
@@ -61,9 +61,9 @@ class StepObs:
     proj: geometry.Projection
 
     def vector(self):
-        """s_k as an [N, 5] array in OBS_ORDER."""
+        """s_k as an [N, 5] array in OBS_ORDER (one fish on floats: a list of 5)."""
         xp = array_namespace(self.d)
-        return xp.stack([xp.astype(self.t_a, self.d.dtype), self.v, self.d, self.alpha, self.beta], axis=-1)
+        return xp.stack([xp.astype(self.t_a, dtype_of(self.d)), self.v, self.d, self.alpha, self.beta], axis=-1)
 
 
 def observe(table: PathTable, x, y, yaw, k, x_prev, y_prev, i_prev, h: float = 0.5,

@@ -64,6 +64,12 @@ POOL_STEPS = 4
 POOL_CAP_SHARE = 16
 """A pooled step's graph resets up to 1 in this many of the fish (at least 64); the rest of a
 larger batch of ends is reset after it, by the reset's own graph."""
+FLOAT_START_MAX = 8
+"""Up to this many fish whose runs end at a step, the numpy core starts them one by one on plain
+floats (`NumpyCore.restart`). On the 2-core VM (256 fish, float32) a batch took 0.26 ms on the line
+and 1.5 ms on curves whatever its size up to 24 (0.66 ms for one fish on curves: the batch's fixed
+cost of a few hundred numpy calls), the floats 0.05 + 0.02 ms a fish on the line and 0.06 + 0.16
+ms a fish on curves: the two cross at 9-10 fish."""
 CORES = ("auto", "torch", "numpy")
 NUMPY_MAX_FISH = 16384
 """Up to this many fish an eager env on the CPU runs its step's math on numpy (`EnvConfig.core`). On
@@ -392,7 +398,8 @@ class FishEnv:
         """The state of fish starting runs on paths rows [n] at poses (x, y, yaw) [n] (m, rad) with
         session clocks t_session [n] (s), their start observation included: (x, y, yaw, x_prev,
         y_prev, k, m_prev, turn_prev, t_session, ep_return, i_prev, rows, obs), the order of
-        `_restart_eager`'s state tensors."""
+        `_restart_eager`'s state tensors. One fish as plain numbers (rows an int) gives plain
+        numbers, its obs a list of 5."""
         xp = array_namespace(x)
         k = xp.zeros_like(rows)  # pose 0; also the i_prev that `first` makes observe ignore
         o = task.observe(self.table, x, y, yaw, k, x, y, k, self.h, self.cfg.k_max, self.end_counts,
@@ -500,7 +507,9 @@ class NumpyCore:
     their results come back as tensors over the same memory. At training batch sizes a numpy call
     costs a fraction of a torch call (an observation of 256 fish: 0.2 against 0.7 ms on the 2-core
     VM), and the step is several hundred such calls. The numbers are torch's up to the last bits of
-    the elementary functions (sin, atan2: numpy's and torch's own implementations)."""
+    the elementary functions (sin, atan2: numpy's and torch's own implementations). A few fish whose
+    runs end at a step start on plain floats (`restart`, FLOAT_START_MAX): the same `_start_state`
+    on one fish's numbers, in float64 (a float32 env's start rounds once, when it is stored)."""
 
     _motion = FishEnv._motion
     _advance_eager = FishEnv._advance_eager
@@ -522,8 +531,21 @@ class NumpyCore:
         return (*(torch.from_numpy(a) for a in out), {key: torch.from_numpy(v) for key, v in info.items()})
 
     def restart(self, *args):
-        """`FishEnv._restart_eager` on numpy: writes the fish's rows of the env's state tensors."""
-        self._restart_eager(*(a.numpy() for a in args))
+        """`FishEnv._restart_eager` on numpy: writes the fish's rows of the env's state tensors. Up to
+        FLOAT_START_MAX fish start one by one on plain floats instead (`_start_state` given one fish's
+        numbers: guidance's one-fish path), as a batch of a few costs about what a batch of many does."""
+        ids, rows, x, y, yaw, t_session, *state = (a.numpy() for a in args)
+        if ids.shape[0] <= FLOAT_START_MAX:
+            try:
+                starts = [self._start_state(*fish) for fish in zip(*(a.tolist() for a in (rows, x, y, yaw, t_session)))]
+            except (ArithmeticError, ValueError):
+                starts = None  # a float overflow or domain error (a start far out): the batch gives inf / nan instead
+            if starts is not None:
+                for fish, start in zip(ids.tolist(), starts):
+                    for S, v in zip(state, start):
+                        S[fish] = v
+                return
+        self._restart_eager(ids, rows, x, y, yaw, t_session, *state)
 
     def _start_pose(self, rows, u_off, u_alpha):
         """`FishEnv._start_pose` on numpy; the poses as tensors."""

@@ -230,6 +230,40 @@ def test_one_fish_as_plain_floats_gives_the_batchs_numbers(degree):
                 assert s.proj.i == batch.proj.i[f] and s.done == batch.done[f] and s.proj.at_end == batch.proj.at_end[f]
 
 
+@pytest.mark.parametrize("degree", [1, 8])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_one_fish_on_floats_follows_any_path_of_a_table(degree, dtype):
+    """One fish on floats on path r of a many-path table (rows=r, an int: the env's start of a few
+    fish) gives the batch's numbers for fish on that path, s_k as a list of 5 included: to 1e-9 in
+    float64; from a float32 table (read in place, not copied to lists) to float32's rounding, the
+    same nearest sample, windowed and whole."""
+    rng = np.random.default_rng(60 + degree)
+    curves = [random_curve(rng, degree) if degree > 1 else np.array([[0.1 * r, 0.5], [2.6, 1.5 - 0.2 * r]])
+              for r in range(4)]
+    table = path.build(curves).to(np, dtype=dtype)
+    n = 48
+    rows = rng.integers(0, len(curves), n)
+    w = rng.uniform(0, 1, n)
+    base = np.stack([evaluate(curves[r], np.array([wi]))[0][0] for r, wi in zip(rows, w)])
+    pts = (base + rng.uniform(-0.5, 0.5, (n, 2))).astype(dtype)
+    yaw, k = rng.uniform(-3, 3, n).astype(dtype), rng.integers(0, 4, n)
+    prev = (pts - rng.uniform(-0.1, 0.1, (n, 2))).astype(dtype)
+    i0 = geometry.locate(table, pts[:, 0], pts[:, 1], rows).i
+    tol = 1e-9 if dtype == np.float64 else 2e-5
+    for first in (True, False):
+        batch = task.observe(table, pts[:, 0], pts[:, 1], yaw, k, prev[:, 0], prev[:, 1], i0, first=first, rows=rows)
+        for f in range(n):
+            s = task.observe(table, float(pts[f, 0]), float(pts[f, 1]), float(yaw[f]), int(k[f]), float(prev[f, 0]),
+                             float(prev[f, 1]), int(i0[f]), first=first, rows=int(rows[f]))
+            vec = s.vector()
+            assert type(vec) is list and all(type(v) is float for v in vec)
+            np.testing.assert_allclose(vec, batch.vector()[f], rtol=0, atol=tol)
+            np.testing.assert_allclose([s.proj.px, s.proj.py, s.proj.w],
+                                       [batch.proj.px[f], batch.proj.py[f], batch.proj.w[f]], rtol=0, atol=tol)
+            assert s.proj.i == batch.proj.i[f] and s.done == batch.done[f]
+    assert table.row(0) is table.row0
+
+
 @pytest.mark.parametrize("backend", ["numpy", "torch"])
 def test_search_windows_read_the_clamped_samples(backend):
     """A batch's search window, a view of the padded sample rows, holds exactly the samples

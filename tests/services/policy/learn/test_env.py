@@ -358,7 +358,50 @@ def test_the_numpy_core_gives_the_torch_cores_numbers(curve):
                 if tol is not None:
                     torch.testing.assert_close(b, a, rtol=0, atol=tol, equal_nan=True)
             resets += int(da.sum())
-        assert resets > 10  # the start of reset fish ran on numpy too
+        assert resets > 10  # the start of reset fish ran on numpy (on floats, a few at a step) too
+
+
+@pytest.mark.parametrize("curve", ["line", "bezier"])
+def test_a_few_fish_start_on_floats_with_the_batchs_numbers(curve, monkeypatch):
+    """The numpy core starts up to FLOAT_START_MAX ending fish at a step one by one on floats; with
+    every start in a batch instead (FLOAT_START_MAX 0) the env gives the same observations, rewards,
+    ends and state to 1e-12 in float64, through resets of one to several fish on many paths; in
+    float32 to float32's rounding, with the same ends."""
+    import koi.services.policy.learn.env as env_module
+
+    state = ("x", "y", "yaw", "x_prev", "y_prev", "k", "m_prev", "turn_prev", "t_session", "i_prev", "rows",
+             "ep_return", "obs_raw")
+    floats = env_module.FLOAT_START_MAX
+    for dtype, tol in (("float64", 1e-12), ("float32", 1e-4)):
+        runs, sizes = [], []
+        for cap in (floats, 0):
+            monkeypatch.setattr(env_module, "FLOAT_START_MAX", cap)
+            env = FishEnv(EnvConfig(n_envs=24, curve=curve, n_curves=6, dtype=dtype, seed=5))
+            gen = torch.Generator().manual_seed(2)
+            steps = []
+            for _ in range(60):
+                obs, r, done, _ = env.step(torch.randint(0, 7, (24,), generator=gen))
+                steps.append([obs.clone(), r, done, *(getattr(env, f).clone() for f in state)])
+                if cap:
+                    sizes.append(int(done.sum()))
+            runs.append(steps)
+        for a, b in zip(*runs):
+            assert torch.equal(a[2], b[2])
+            for u, v in zip(a, b):
+                assert u.dtype == v.dtype
+                torch.testing.assert_close(u, v, rtol=0, atol=tol)
+        assert sum(1 <= s <= floats for s in sizes) > 10  # the floats' start ran
+
+
+def test_a_start_too_far_for_floats_gives_the_batchs_non_finite_numbers():
+    """A start pose whose floats overflow (numpy's arrays give inf / nan instead of raising) starts
+    in a batch: reset does not raise, and the fish's observation is the batch's."""
+    obs = []
+    for core in ("numpy", "torch"):
+        env = FishEnv(EnvConfig(n_envs=4, curve="bezier", n_curves=3, dtype="float64", seed=1, core=core))
+        obs.append(env.reset(torch.tensor([1]), starts=torch.tensor([[1e200, -1e200, 0.0]]), rows=torch.tensor([2]))[1])
+    assert not bool(torch.isfinite(obs[0]).all())
+    torch.testing.assert_close(obs[0], obs[1], equal_nan=True)
 
 
 def test_the_core_is_numpy_for_an_eager_cpu_env_only():
