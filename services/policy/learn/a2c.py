@@ -26,6 +26,7 @@ from torch import nn
 from koi.services.policy.base import obs_delta
 from koi.services.policy.learn.env import FishEnv
 from koi.services.policy.learn.nets import adam
+from koi.services.policy.learn.sampling import sample
 
 
 @dataclass
@@ -60,8 +61,7 @@ class A2C:
         O, A, R, T, F = [], [], [], [], []
         with torch.no_grad():
             for _ in range(cfg.rollout):
-                # (the logits are the actor's own: checking them costs more than the sampling)
-                a = torch.distributions.Categorical(logits=self.actor(obs.float()), validate_args=False).sample()
+                a = sample(torch.softmax(self.actor(obs.float()), dim=-1))
                 nxt, r, done, info = env.step(a)
                 O.append(obs)
                 A.append(a)

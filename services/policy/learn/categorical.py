@@ -11,7 +11,8 @@ from __future__ import annotations
 import torch
 from rsl_rl.modules.distribution import Distribution
 from torch import nn
-from torch.distributions import Categorical
+
+from koi.services.policy.learn.sampling import sample
 
 
 class _Argmax(nn.Module):
@@ -25,14 +26,15 @@ class CategoricalDistribution(Distribution):
             raise ValueError(f"a categorical action is one index: output_dim must be 1, got {output_dim}")
         super().__init__(output_dim)
         self.n_categories = n_categories
-        self._dist: Categorical | None = None
-        Categorical.set_default_validate_args(False)
+        self.logits: torch.Tensor | None = None  # the last update's, as the MLP gave them
+        self.log_p: torch.Tensor | None = None  # their log-softmax: log-probabilities [B, n]
 
     def update(self, mlp_output: torch.Tensor) -> None:
-        self._dist = Categorical(logits=mlp_output)
+        self.logits = mlp_output
+        self.log_p = torch.log_softmax(mlp_output, dim=-1)
 
     def sample(self) -> torch.Tensor:
-        return self._dist.sample().unsqueeze(-1).to(self._dist.logits.dtype)
+        return sample(self.log_p.exp()).unsqueeze(-1).to(self.logits.dtype)
 
     def deterministic_output(self, mlp_output: torch.Tensor) -> torch.Tensor:
         return torch.argmax(mlp_output, dim=-1, keepdim=True).to(mlp_output.dtype)
@@ -47,26 +49,26 @@ class CategoricalDistribution(Distribution):
     @property
     def mean(self) -> torch.Tensor:
         """The most probable action index, [B, 1] (rsl-rl logs it as the mean)."""
-        return torch.argmax(self._dist.logits, dim=-1, keepdim=True).to(self._dist.logits.dtype)
+        return torch.argmax(self.logits, dim=-1, keepdim=True).to(self.logits.dtype)
 
     @property
     def std(self) -> torch.Tensor:
         """Standard deviation of the action index under the distribution, [B, 1]."""
-        p = self._dist.probs
+        p = self.log_p.exp()
         idx = torch.arange(self.n_categories, dtype=p.dtype, device=p.device)
         mean = (p * idx).sum(-1, keepdim=True)
         return ((p * (idx - mean) ** 2).sum(-1, keepdim=True)).sqrt()
 
     @property
     def entropy(self) -> torch.Tensor:
-        return self._dist.entropy()
+        return -(self.log_p.exp() * self.log_p).sum(-1)
 
     @property
     def params(self) -> tuple[torch.Tensor, ...]:
-        return (self._dist.logits,)
+        return (self.logits,)
 
     def log_prob(self, outputs: torch.Tensor) -> torch.Tensor:
-        return self._dist.log_prob(outputs[..., 0].long())
+        return self.log_p.gather(-1, outputs.long())[..., 0]
 
     def kl_divergence(self, old_params: tuple[torch.Tensor, ...], new_params: tuple[torch.Tensor, ...]) -> torch.Tensor:
         old = torch.log_softmax(old_params[0], dim=-1)
