@@ -81,14 +81,24 @@ class PathTable:
     def row(self, r: int) -> "PathRow":
         """Path r for one fish on floats: `row0` for path 0; any other path read in place from the
         table's own arrays (numpy), its single samples and Taylor coefficients converted as they are
-        read (a table of many paths keeps no per-path lists: 256 curves' would take some 250 MB)."""
+        read (a table of many paths keeps no per-path lists: 256 curves' would take some 250 MB).
+        Made once per path and kept (views: a few small objects each), as an observation asks for
+        its path more than once."""
         if r == 0:
             return self.row0
-        n, S = int(self.n_valid[r]), self.n_samples
-        line = None if self.line is None else tuple(np.asarray(self.line[r], dtype=np.float64).tolist())
-        px, py = self.px[r, :n], self.py[r, :n]
-        return PathRow(line, px, py, _Floats(px), _Floats(py), _Floats(self.w[r, :n]),
-                       _TaylorAt(self.taylor, r * S), n - 1)
+        row = self._rows.get(r)
+        if row is None:
+            n, S = int(self.n_valid[r]), self.n_samples
+            line = None if self.line is None else tuple(np.asarray(self.line[r], dtype=np.float64).tolist())
+            px, py = self.px[r, :n], self.py[r, :n]
+            row = self._rows[r] = PathRow(line, px, py, _Floats(px), _Floats(py), _Floats(self.w[r, :n]),
+                                          _TaylorAt(self.taylor, r * S), n - 1)
+        return row
+
+    @cached_property
+    def _rows(self) -> dict:
+        """The rows `row` has made, by path."""
+        return {}
 
     @property
     def n_paths(self) -> int:
