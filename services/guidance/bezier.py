@@ -107,21 +107,28 @@ def evaluate_local(curve: LocalCurve, w, derivatives: int = 0):
     c = curve.c
     n = len(c) - 1
     if w is curve.w0 and n >= derivatives:  # at w0 itself (u = 0): Horner's rule would return these very numbers
-        return tuple(_xy(c[d] * 2 if d == 2 else c[d]) for d in range(derivatives + 1))
+        if derivatives == 0:
+            return (_xy(c[0]),)
+        return (_xy(c[0]), _xy(c[1])) if derivatives == 1 else (_xy(c[0]), _xy(c[1]), _xy(c[2] * 2))
     u = w - curve.w0
-    p, d1, d2 = c[n], None, None  # d1, d2: B' and B''/2 so far (None: still zero)
-    for j in range(n - 1, -1, -1):
-        if derivatives >= 2 and d1 is not None:
-            d2 = d1 if d2 is None else d2 * u + d1
-        if derivatives >= 1:
-            d1 = p if d1 is None else d1 * u + p
-        p = p * u + c[j]
-    out = [p]
-    if derivatives >= 1:
-        out.append(d1 if d1 is not None else 0.0 * p)
-    if derivatives >= 2:
-        out.append(2.0 * d2 if d2 is not None else 0.0 * p)
-    return tuple(_xy(B) for B in out)
+    p = c[n]
+    if derivatives == 0 or n == 0:
+        for j in range(n - 1, -1, -1):
+            p = p * u + c[j]
+        return (_xy(p),) + (_xy(0.0 * p),) * derivatives
+    # B' and B''/2 by the same rule, their first terms peeled off (no test per term): d1 starts at
+    # c[n] after one term, d2 at c[n] after two
+    d1, p = p, p * u + c[n - 1]
+    if derivatives == 1:
+        for j in range(n - 2, -1, -1):
+            d1, p = d1 * u + p, p * u + c[j]
+        return _xy(p), _xy(d1)
+    if n == 1:
+        return _xy(p), _xy(d1), _xy(0.0 * p)
+    d2, d1, p = d1, d1 * u + p, p * u + c[n - 2]
+    for j in range(n - 3, -1, -1):
+        d2, d1, p = d2 * u + d1, d1 * u + p, p * u + c[j]
+    return _xy(p), _xy(d1), _xy(2.0 * d2)
 
 
 def elevate(P: np.ndarray, degree: int) -> np.ndarray:

@@ -27,6 +27,7 @@ fuses into one loop over the fish.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,13 @@ NEWTON_ITERS = 4
 """Newton iterations refining P from the nearest sample (<= 5 mm away): quadratic convergence."""
 ROOT_ITERS = 5
 """Newton iterations refining q inside the bracket of samples where the circle is crossed."""
+INSIDE_MARGIN = 1e-3
+"""m: what one fish's search for q allows for the samples' arc lengths (j * ds to about 1e-6 m) and
+rounding when it skips samples it can prove inside the circle."""
+CONVERGED_W = 1e-8
+"""One fish on floats stops its Newton iterations (P's and q's) at the first step shorter than this
+(in w): they converge quadratically (a step of 1e-8 leaves an error of about 1e-16, measured on
+paper curves with offsets to 0.4 m), and a step of 0 repeats itself. A batch runs them all."""
 
 
 @dataclass
@@ -221,14 +229,18 @@ def _per_fish(fn, table: PathTable, rows, at, arrays, xp, *constants):
 def _foot(P, x, y, w, lo, hi, xp):
     """P (a `LocalCurve`) on the curve: Newton's method on (B(w) - p) . B'(w) = 0 from w, kept inside [lo, hi].
     Returns (w, px, py, tx, ty): the parameter, the point and the unit tangent there."""
+    one = xp is SCALAR
     for _ in range(NEWTON_ITERS):
         (bx, by), (dx, dy), (ddx, ddy) = evaluate_local(P, w, 2)
         rx, ry = bx - x, by - y
         f = rx * dx + ry * dy
         fp = (dx * dx + dy * dy) + (rx * ddx + ry * ddy)
         ok = fp > 1e-12
-        w = xp.where(ok, w - f / xp.where(ok, fp, xp.ones_like(fp)), w)
-        w = xp.minimum(xp.maximum(w, lo), hi)
+        w_next = xp.minimum(xp.maximum(xp.where(ok, w - f / xp.where(ok, fp, xp.ones_like(fp)), w), lo), hi)
+        if one and abs(w_next - w) < CONVERGED_W:
+            w = w_next
+            break
+        w = w_next
     (bx, by), (dx, dy) = evaluate_local(P, w, 1)
     speed = xp.sqrt(dx * dx + dy * dy)
     speed = xp.where(speed > 1e-12, speed, xp.ones_like(speed))
@@ -258,7 +270,7 @@ def lookahead(table: PathTable, x, y, proj: Projection, rows=None, radius: float
         return _lookahead_line(table, x, y, proj, rows, radius, xp)
     n = int(round(span / (table.ds * LOOKAHEAD_STRIDE)))
     if xp is SCALAR:
-        return _lookahead_one(_path_row(table, rows), x, y, proj, radius, n)
+        return _lookahead_one(_path_row(table, rows), x, y, proj, radius, n, table.ds)
     if n * LOOKAHEAD_STRIDE > table.pad_after:
         raise ValueError(f"a look-ahead span of {span} m exceeds the path table's padding")
     last = _row(table.n_valid, rows)[:, None] - 1
@@ -291,30 +303,41 @@ def _crossing(P, x, y, lo, hi, radius, xp):
     ok = span_g > 1e-15
     frac = xp.where(ok, -g_lo / xp.where(ok, span_g, xp.ones_like(span_g)), xp.ones_like(span_g))
     w = lo + xp.clip(frac, 0.0, 1.0) * (hi - lo)
+    one = xp is SCALAR
     for _ in range(ROOT_ITERS):
         (bx, by), (dx, dy) = evaluate_local(P, w, 1)
         rx, ry = bx - x, by - y
         g = (rx * rx + ry * ry) - radius * radius
         dg = 2.0 * (rx * dx + ry * dy)
         ok = xp.abs(dg) > 1e-15
-        w = xp.where(ok, w - g / xp.where(ok, dg, xp.ones_like(dg)), w)
-        w = xp.minimum(xp.maximum(w, lo), hi)
+        w_next = xp.minimum(xp.maximum(xp.where(ok, w - g / xp.where(ok, dg, xp.ones_like(dg)), w), lo), hi)
+        if one and abs(w_next - w) < CONVERGED_W:
+            w = w_next
+            break
+        w = w_next
     w = xp.where(g_lo >= 0, lo, w)
     (qx, qy), = evaluate_local(P, w, 0)
     return qx, qy
 
 
-def _lookahead_one(row, x: float, y: float, proj: Projection, radius: float, n: int):
+def _lookahead_one(row, x: float, y: float, proj: Projection, radius: float, n: int, ds: float):
     """`lookahead` for one fish on floats: the same samples tested in the same order (every
     LOOKAHEAD_STRIDE-th after P, up to n of them, clamped to the end), stopping at the first outside
-    the circle, then the same crossing."""
+    the circle, then the same crossing. The samples it can prove inside are not tested: sample
+    i + j * LOOKAHEAD_STRIDE lies at most j * LOOKAHEAD_STRIDE * ds along the path from sample i (a
+    chord is no longer than its arc), so at most that plus |c_i P| plus |P p| from p."""
     r2 = radius * radius
     ex, ey = proj.px - x, proj.py - y
-    if ex * ex + ey * ey >= r2:  # P itself is outside the circle: q = P
+    e2 = ex * ex + ey * ey
+    if e2 >= r2:  # P itself is outside the circle: q = P
         return proj.px, proj.py
     pxl, pyl, last = row.px_list, row.py_list, row.last
-    for j in range(1, n + 1):
-        ij = min(proj.i + j * LOOKAHEAD_STRIDE, last)
+    i = proj.i
+    cx, cy = pxl[i] - proj.px, pyl[i] - proj.py
+    reach = radius - math.sqrt(e2) - math.sqrt(cx * cx + cy * cy) - INSIDE_MARGIN
+    first = min(max(1, int(reach / (LOOKAHEAD_STRIDE * ds))), n)  # samples j < first are inside
+    for j in range(first, n + 1):
+        ij = min(i + j * LOOKAHEAD_STRIDE, last)
         cx, cy = pxl[ij] - x, pyl[ij] - y
         if cx * cx + cy * cy >= r2:
             wl = row.w_list
@@ -323,7 +346,7 @@ def _lookahead_one(row, x: float, y: float, proj: Projection, radius: float, n: 
             return _crossing(LocalCurve(row.taylor[ij], hi), x, y, lo, hi, radius, SCALAR)
         if ij == last:
             break
-    end = min(proj.i + n * LOOKAHEAD_STRIDE, last)  # no sample outside: the search's last sample
+    end = min(i + n * LOOKAHEAD_STRIDE, last)  # no sample outside: the search's last sample
     return pxl[end], pyl[end]
 
 

@@ -264,6 +264,33 @@ def test_one_fish_on_floats_follows_any_path_of_a_table(degree, dtype):
     assert table.row(0) is table.row0
 
 
+@pytest.mark.parametrize("degree", [3, 6, 10])
+def test_one_fish_skips_only_look_ahead_samples_inside_the_circle(degree, monkeypatch):
+    """One fish's search for q on floats starts past the samples it can prove inside the circle:
+    its q is exactly the q of the search that tests every sample from P on (INSIDE_MARGIN so large
+    that nothing is skipped), near the path (where most are skipped), off it and by the end."""
+    rng = np.random.default_rng(80 + degree)
+    c = random_curve(rng, degree)
+    table = path.build([c])
+    n = 300
+    w = rng.uniform(0, 1.05, n)
+    base = np.stack([evaluate(c, np.array([min(wi, 1.0)]))[0][0] for wi in w])
+    off = rng.uniform(-1, 1, (n, 2)) * rng.choice([0.002, 0.05, 0.3, 0.6], (n, 1))
+    pts = base + off
+    span = int(round(geometry.LOOKAHEAD_SPAN / (table.ds * geometry.LOOKAHEAD_STRIDE)))
+    skipped = 0
+    for x, y in pts.tolist():
+        proj = geometry.locate(table, x, y)
+        q = geometry.lookahead(table, x, y, proj)
+        ex, ey, cx, cy = proj.px - x, proj.py - y, table.row0.px_list[proj.i] - proj.px, table.row0.py_list[proj.i] - proj.py
+        reach = R_E - math.hypot(ex, ey) - math.hypot(cx, cy) - geometry.INSIDE_MARGIN
+        skipped += min(max(1, int(reach / (geometry.LOOKAHEAD_STRIDE * table.ds))), span) > 1
+        with monkeypatch.context() as m:
+            m.setattr(geometry, "INSIDE_MARGIN", 10.0)
+            assert geometry.lookahead(table, x, y, proj) == q
+    assert skipped > n // 3
+
+
 @pytest.mark.parametrize("backend", ["numpy", "torch"])
 def test_search_windows_read_the_clamped_samples(backend):
     """A batch's search window, a view of the padded sample rows, holds exactly the samples
