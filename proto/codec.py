@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import types
 import typing
 from typing import Any
@@ -85,7 +86,17 @@ def encode(msg: Any) -> bytes:
         name = _NAME_OF[type(msg)]
     except KeyError:
         raise TypeError(f"not a proto message: {type(msg).__name__}") from None
-    return msgpack.packb(_ENCODERS[name](msg), use_bin_type=True)
+    body = _ENCODERS[name](msg)
+    try:
+        packer = _PACKERS.packer
+    except AttributeError:
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack(body)
+
+
+_PACKERS = threading.local()
+"""One msgpack Packer per thread, kept (packb makes one per call: a third of a small message's
+packing time); a packer starts afresh after a failed pack."""
 
 
 def _encoder(name: str):
@@ -226,7 +237,8 @@ def decode(type_name: str, payload: bytes) -> Any:
     Raises DecodeError naming the problem: oversize payload, not msgpack, not a map, wrong or
     missing schema, a missing or mistyped field, or a value outside its documented set.
     """
-    if type_name not in _SPECS:
+    decode_body = _DECODERS.get(type_name)
+    if decode_body is None:
         raise DecodeError(f"unknown message type {type_name!r}")
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise DecodeError(f"{type_name}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
@@ -234,22 +246,22 @@ def decode(type_name: str, payload: bytes) -> Any:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated exception types
         raise DecodeError(f"{type_name}: not msgpack ({type(exc).__name__}: {exc})") from None
-    if not isinstance(body, dict):
+    if type(body) is not dict:
         raise DecodeError(f"{type_name}: expected a msgpack map, got {type(body).__name__}")
     schema = body.get("schema")
-    if isinstance(schema, bool) or not isinstance(schema, int):
-        raise DecodeError(f"{type_name}.schema: missing or not an integer")
-    if schema != SCHEMA_VERSION:
+    if type(schema) is not int or schema != SCHEMA_VERSION:
+        if isinstance(schema, bool) or not isinstance(schema, int):
+            raise DecodeError(f"{type_name}.schema: missing or not an integer")
         raise DecodeError(f"{type_name}.schema: version {schema} is not supported (expected {SCHEMA_VERSION})")
-    msg = _DECODERS[type_name](body)
+    msg = decode_body(body)
     semantics = _SEMANTICS.get(type_name)
     if semantics is not None:
         semantics(msg)
     return msg
 
 
-_FAST_CHECK = {float: "type(v) is float and isfinite(v)", int: "type(v) is int", str: "type(v) is str",
-               bool: "type(v) is bool"}
+_FAST_CHECK = {float: "type({v}) is float and isfinite({v})", int: "type({v}) is int", str: "type({v}) is str",
+               bool: "type({v}) is bool"}
 
 
 def _decoder(name: str):
@@ -258,22 +270,30 @@ def _decoder(name: str):
     exactly the field's type passes at once, anything else goes through `_check_value` (which
     converts an integer real, lets a nullable nil through, or raises naming the field). Generated
     straight-line code, because a service decodes every message it receives."""
-    lines = ["def decode_body(body):", "    values = {}"]
-    for i, spec in enumerate(_SPECS[name]):
-        lines.append(f"    v = body.get({spec.name!r}, _MISSING)")
+    specs = _SPECS[name]
+    fields = {f.name: f for f in dataclasses.fields(MESSAGE_TYPES[name])}
+    lines = ["def decode_body(body):"]
+    scope = {"_MISSING": _MISSING, "DecodeError": DecodeError, "_check_value": _check_value, "_S": specs,
+             "_cls": MESSAGE_TYPES[name], "isfinite": math.isfinite}
+    for i, spec in enumerate(specs):
+        lines.append(f"    v{i} = body.get({spec.name!r}, _MISSING)")
         if spec.required:
-            lines.append(f"    if v is _MISSING: raise DecodeError({f'{name}.{spec.name}: missing'!r})")
+            lines.append(f"    if v{i} is _MISSING: raise DecodeError({f'{name}.{spec.name}: missing'!r})")
             pad = "    "
-        else:
-            lines.append("    if v is not _MISSING:")
+        else:  # missing: the dataclass's default (its factory's value, made anew)
+            f = fields[spec.name]
+            if f.default_factory is not dataclasses.MISSING:
+                scope[f"_default{i}"] = f.default_factory
+                lines.append(f"    if v{i} is _MISSING: v{i} = _default{i}()")
+            else:
+                scope[f"_default{i}"] = f.default
+                lines.append(f"    if v{i} is _MISSING: v{i} = _default{i}")
+            lines.append("    else:")
             pad = "        "
         fast = _FAST_CHECK.get(spec.base)
-        check = f"v = _check_value({name!r}, _S[{i}], v)"
-        lines.append(f"{pad}if not ({fast}): {check}" if fast else f"{pad}{check}")
-        lines.append(f"{pad}values[{spec.name!r}] = v")
-    lines.append("    return _cls(**values)")
-    scope = {"_MISSING": _MISSING, "DecodeError": DecodeError, "_check_value": _check_value, "_S": _SPECS[name],
-             "_cls": MESSAGE_TYPES[name], "isfinite": math.isfinite}
+        check = f"v{i} = _check_value({name!r}, _S[{i}], v{i})"
+        lines.append(f"{pad}if not ({fast.format(v=f'v{i}')}): {check}" if fast else f"{pad}{check}")
+    lines.append(f"    return _cls({', '.join(f'v{i}' for i in range(len(specs)))})")
     exec("\n".join(lines), scope)
     return scope["decode_body"]
 

@@ -125,3 +125,51 @@ def test_encoder_refuses_non_finite_reals(bad):
         encode(Obs("fish1", 1, 0, 0.0, 0, 0.1, bad, 0.0, 0.0, 0.0, False, None, "p"))
     with pytest.raises(EncodeError, match=r"path.control_points\[1\]\[0\]"):
         encode(Path("fish1", "p", [[0.0, 0.0], [bad, 1.0]]))
+
+
+@pytest.mark.parametrize("schema,words", [(True, "not an integer"), (None, "not an integer"), (1.0, "not an integer"),
+                                          (0, "version 0 is not supported")])
+def test_a_schema_that_is_not_the_integer_1_is_named(schema, words):
+    body = raw("action")
+    body["schema"] = schema
+    with pytest.raises(DecodeError, match=rf"action\.schema: .*{words}"):
+        decode("action", msgpack.packb(body))
+
+
+def test_missing_optional_fields_take_their_defaults_each_their_own():
+    """A field left out gets its dataclass default; a mutable one (a factory's) is new per message."""
+    body = raw("info")
+    del body["counters"], body["state"]
+    a, b = decode("info", msgpack.packb(body)), decode("info", msgpack.packb(body))
+    assert a.counters == {} and a.state == {} and a.counters is not b.counters
+    body = raw("pose")
+    del body["k"], body["quality"]
+    msg = decode("pose", msgpack.packb(body))
+    assert msg.k is None and msg.quality is None and msg.t == 1.5
+
+
+def test_a_failed_encoding_leaves_the_next_one_whole():
+    """The encoder keeps one msgpack packer per thread: a message it cannot pack (a value msgpack
+    has no type for) raises, and the next message's bytes are exactly its own, on any thread."""
+    import threading
+
+    want = {name: msgpack.packb(msgpack.unpackb(encode(msg)), use_bin_type=True) for name, msg in SAMPLES.items()}
+    with pytest.raises(TypeError):
+        encode(Info("sim", "h-1", "0.1.0", {"bad": object()}, {}, {}))
+    assert {name: encode(msg) for name, msg in SAMPLES.items()} == want
+    got, errors = [], []
+
+    def worker():
+        try:
+            for _ in range(200):
+                for name, msg in SAMPLES.items():
+                    got.append(encode(msg) == want[name])
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(got) == 4 * 200 * len(SAMPLES) and all(got)
