@@ -17,7 +17,7 @@ from typing import Any
 import msgpack
 
 from koi.proto.messages import (FISH_STATES, GATEWAY_STATES, LINK_STATES, MESSAGE_TYPES, MODES, POLICY_FORMATS,
-                                POSE_SOURCES, REASONS, SCHEMA_VERSION, Path)
+                                POSE_SOURCES, REASONS, SCHEMA_VERSION)
 
 MAX_PAYLOAD_BYTES = 1 << 20
 """Largest payload the decoder accepts (1 MiB); anything larger is rejected unread."""
