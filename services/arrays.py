@@ -27,6 +27,12 @@ from array_api_compat import array_namespace as _compat_namespace
 def array_namespace(*arrays):
     """numpy for numpy arrays, SCALAR for plain Python floats (and ints, bools), else
     array_api_compat's namespace for the arrays (remembered per array type when they share one)."""
+    if len(arrays) == 1:  # the common call: one array's namespace
+        kind = type(arrays[0])
+        if kind is np.ndarray:
+            return np
+        if kind is float or kind is int or kind is bool:
+            return SCALAR
     for a in arrays:
         if type(a) is not np.ndarray:
             break
