@@ -73,25 +73,30 @@ def relay(role: str, endpoint: str) -> None:
         s.close()
 
 
+POLL_S = 0.2
+"""s: how often the listening client files what came while its run goes on (Koi's `driver.POLL_S`)."""
+
+
 def drive(endpoint: str, steps: int, runs: int, listen: bool = False) -> dict:
     """Run `runs` lockstep runs of `steps` steps; step rate and pose stamp -> action latency.
 
     listen=True: the driving client also hears every pose and obs, as Koi's driver (koi up's, the
-    loop benchmark's) does: each decoded on Zenoh's thread and handed to the main thread, which
-    files it by run and step. Without it the client hears the actions only."""
-    import queue
+    loop benchmark's) does: each decoded on Zenoh's thread and left for the main thread, which
+    wakes when the run ends or every POLL_S and files them by run and step.
+    Without it the client hears the actions only."""
+    from collections import deque
 
     s = session(endpoint)
     go = declare_publisher(s, f"{PREFIX}/go")
     lat, done = [], threading.Event()
     state = {"run": -1}
-    inbox: queue.Queue = queue.Queue()
+    inbox: deque = deque()
     filed: dict = {}
 
     def on_action(sample) -> None:
         msg = msgpack.unpackb(sample.payload.to_bytes())
         if listen:
-            inbox.put(("action", msg, time.time()))
+            inbox.append(("action", msg, time.time()))
         if msg["run"] != state["run"]:
             return
         lat.append(time.time() - msg["stamp"])
@@ -100,7 +105,7 @@ def drive(endpoint: str, steps: int, runs: int, listen: bool = False) -> dict:
 
     def on_other(topic: str):
         def cb(sample) -> None:
-            inbox.put((topic, msgpack.unpackb(sample.payload.to_bytes()), time.time()))
+            inbox.append((topic, msgpack.unpackb(sample.payload.to_bytes()), time.time()))
         return cb
 
     subs = [s.declare_subscriber(f"{PREFIX}/action", on_action)]
@@ -116,14 +121,15 @@ def drive(endpoint: str, steps: int, runs: int, listen: bool = False) -> dict:
         deadline = time.monotonic() + 30
         if not listen and not done.wait(30):
             raise RuntimeError(f"bare run {r} stalled")
-        while not done.is_set():
+        while listen:
+            ended = done.wait(POLL_S)
+            while inbox:
+                topic, msg, t_rx = inbox.popleft()
+                filed.setdefault((topic, msg["run"]), {})[msg["k"]] = (msg, t_rx)
+            if ended:
+                break
             if time.monotonic() > deadline:
                 raise RuntimeError(f"bare run {r} stalled")
-            try:
-                topic, msg, t_rx = inbox.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            filed.setdefault((topic, msg["run"]), {})[msg["k"]] = (msg, t_rx)
         total += time.perf_counter() - t
     del subs
     s.close()

@@ -8,9 +8,9 @@ in force (path, run, reset stamp, last step seen), so a guidance that restarts r
 
 from __future__ import annotations
 
-import queue
+import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 
 import zenoh
@@ -19,6 +19,12 @@ from koi.proto import DecodeError, Keys, Path, Reset, Task, decode, encode
 from koi.services.runtime.bus import MSGPACK, declare_publisher
 from koi.services.runtime.node import query_info
 from koi.services.up.procs import UpError
+
+
+POLL_S = 0.2
+"""s: how often a run's messages are filed, progress and check() looked at, while no done obs comes."""
+REST_POLL_S = 0.002
+"""s: how often the rest of a finished run (messages that arrive after its done obs) is looked for."""
 
 
 @dataclass
@@ -38,7 +44,12 @@ class Driver:
         self.session, self.keys, self.fish = session, keys, fish
         self.runs: dict[int, RunLog] = defaultdict(RunLog)
         self.current_run: int | None = None
-        self.events: queue.Queue = queue.Queue()
+        # Zenoh's threads append (topic, msg, receive time) and wake the main thread only for a
+        # done obs; the main thread files them (`_file`) when woken or every POLL_S. A wake per
+        # message cost the driver about as much CPU as a service's work (2-core VM), which the
+        # services' own steps then lacked.
+        self._inbox: deque = deque()
+        self._done_came = threading.Event()
         self.dropped = 0
         self._subs = [session.declare_subscriber(keys.fish(fish, t), self._on(t)) for t in ("pose", "obs", "action")]
         self._pub = {t: declare_publisher(session, keys.fish(fish, t)) for t in ("path", "reset")}
@@ -65,22 +76,19 @@ class Driver:
             except DecodeError:
                 self.dropped += 1
                 return
-            self.events.put((topic, msg, t))
+            self._inbox.append((topic, msg, t))
+            if topic == "obs" and msg.done:
+                self._done_came.set()
 
         return cb
 
-    def _drain(self, timeout: float) -> bool:
-        """Move queued messages into the run logs; False if nothing arrived within timeout."""
-        try:
-            topic, msg, t = self.events.get(timeout=timeout)
-        except queue.Empty:
-            return False
-        while True:
-            self._store(topic, msg, t)
-            try:
-                topic, msg, t = self.events.get_nowait()
-            except queue.Empty:
-                return True
+    def _file(self) -> bool:
+        """Move the messages that arrived into the run logs; whether there were any."""
+        inbox, filed = self._inbox, False
+        while inbox:
+            self._store(*inbox.popleft())
+            filed = True
+        return filed
 
     def _store(self, topic: str, msg, t: float) -> None:
         if topic == "pose" and (msg.k is None or msg.run is None):
@@ -129,18 +137,25 @@ class Driver:
         last = time.monotonic()
         log = self.runs[run]
         self.current_run = run
-        while log.done is None:
-            check()
-            if self._drain(0.2):
+        while True:
+            if self._file():
                 last = time.monotonic()
-            elif time.monotonic() - last > progress_timeout:
+            if log.done is not None:
+                break
+            if time.monotonic() - last > progress_timeout:
                 k = max(log.poses) if log.poses else None
                 raise UpError(f"no progress in run {run} for {progress_timeout:.0f} s (last pose k={k})")
+            check()
+            # a done obs wakes this thread; cleared before filing, so one that comes meanwhile is
+            # filed now or wakes the next wait
+            self._done_came.wait(POLL_S)
+            self._done_came.clear()
         # messages from different publishers can arrive out of order: wait for the rest of the run
         # (the action for the last observation never comes: a done obs ends the run)
         deadline = time.monotonic() + 2.0
         while not complete(log) and time.monotonic() < deadline:
-            self._drain(0.05)
+            time.sleep(REST_POLL_S)
+            self._file()
         return log
 
     def close(self) -> None:
