@@ -19,6 +19,7 @@ floats, as `Follower` and `SurrogateFish` do) to 0.07 ms, and a surrogate step f
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 from array_api_compat import array_namespace as _compat_namespace
@@ -71,6 +72,13 @@ def windows(a, width: int, step: int = 1):
     if isinstance(a, np.ndarray):
         return np.lib.stride_tricks.sliding_window_view(a, span)[:, ::step]
     return a.unfold(0, span, 1)[:, ::step]  # torch (unfold, unlike as_strided, compiles)
+
+
+def compiling() -> bool:
+    """Whether torch.compile is tracing this call (False where torch is not even imported: the
+    services on floats). Code may then write the same result in the form a compiled loop runs fastest."""
+    torch = sys.modules.get("torch")
+    return torch is not None and torch.compiler.is_compiling()
 
 
 def dtype_of(a):

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from koi.services.arrays import SCALAR, array_namespace, windows
+from koi.services.arrays import SCALAR, array_namespace, compiling, windows
 from koi.services.guidance.bezier import LocalCurve, evaluate_local
 from koi.services.guidance.path import COARSE, PathTable
 from koi.services.angles import wrap_angle
@@ -179,12 +179,31 @@ def _refine(table: PathTable, x, y, start, width: int, rows, xp) -> Projection:
     cx, cy = _samples(table, start, width, rows, xp)
     dist2 = (cx - x[:, None]) ** 2 + (cy - y[:, None]) ** 2
     last = _row(table.n_valid, rows)[:, None] - 1
-    i = xp.minimum(xp.clip(start[:, None] + xp.argmin(dist2, axis=1)[:, None], 0, None), last)  # [N, 1] nearest sample
+    i = xp.minimum(xp.clip(start[:, None] + _argmin_rows(dist2, xp)[:, None], 0, None), last)  # [N, 1] nearest sample
     lo = _gather(table.w, xp.clip(i - 1, 0, None), rows, xp)[:, 0]
     hi = _gather(table.w, xp.minimum(i + 1, last), rows, xp)[:, 0]
     w = _gather(table.w, i, rows, xp)[:, 0]
     w, px, py, tx, ty = _per_fish(_foot, table, rows, (i[:, 0], w), (x, y, w, lo, hi), xp)
     return Projection(px, py, w, tx, ty, i[:, 0], w >= 1.0)
+
+
+def _argmin_rows(dist2, xp):
+    """argmin of each row of dist2 [N, J], squared distances (>= 0, or NaN): the index of the first
+    of its smallest values.
+
+    Compiled in float32, one integer min instead, with the same index: a non-negative float32's bits
+    read as an integer order as its value, so (bits << b) | j is least over a row at the first
+    smallest value. (A NaN's bits lie above every number's; a row holds NaN only when the point is
+    NaN, and then only NaN: j = 0, as argmin.) The compiler's argmin reduction was a fifth of a
+    compiled curve step's time (perf, 65,536 fish); this min takes the step's graph to 0.81 of it."""
+    if not (compiling() and dist2.dtype == xp.float32):
+        return xp.argmin(dist2, axis=1)
+    import torch
+
+    width = dist2.shape[1]
+    b = max(1, (width - 1).bit_length())
+    key = (dist2.view(torch.int32).to(torch.int64) << b) | torch.arange(width, dtype=torch.int64, device=dist2.device)
+    return torch.amin(key, dim=1) & ((1 << b) - 1)
 
 
 def _refine_one(row, x: float, y: float, lo: int, hi: int) -> Projection:

@@ -320,3 +320,52 @@ def test_search_windows_read_the_clamped_samples(backend):
         np.testing.assert_array_equal(got[1], want_y)
     with pytest.raises(ValueError, match="padding"):
         geometry.project(table, np.zeros(2), np.zeros(2), np.zeros(2, dtype=np.int64), None, back=1.0)
+
+
+def test_the_compiled_float32_argmin_is_argmins_index():
+    """`_argmin_rows` compiled in float32 (an integer min over bits and index) gives torch.argmin's
+    index: the first of equal smallest values (ties made on purpose, zeros, a whole row equal),
+    rows of inf, a NaN row, and widths of a window (111) and of a whole path's search (311)."""
+    torch = pytest.importorskip("torch")
+    import array_api_compat.torch as xp
+
+    compiled = torch.compile(lambda a: geometry._argmin_rows(a, xp), dynamic=False)
+    gen = torch.Generator().manual_seed(0)
+    for width in (111, 311):
+        a = torch.rand(256, width, generator=gen, dtype=torch.float32) ** 2 * 4.0
+        for r in range(0, 200, 2):  # a tie of the row's minimum at a later index, or at an earlier one
+            j, k = sorted(torch.randint(0, width, (2,), generator=gen).tolist())
+            a[r, k] = a[r, j] = a[r].min() * (0.5 if r % 4 else 1.0)
+        a[201] = 0.0
+        a[202] = 1.25
+        a[203] = math.inf
+        a[204, 7:] = math.inf
+        a[205] = math.nan
+        a[206, :5] = 0.0
+        got, want = compiled(a), torch.argmin(a, dim=1)
+        assert torch.equal(got, want), (got != want).nonzero()[:5]
+        assert int(got[201]) == 0 and int(got[206]) == 0 and int(got[204]) < 7 and int(got[205]) == 0
+
+
+def test_a_compiled_float32_projection_gives_the_eager_samples():
+    """project and locate compiled in float32 pick the eager batch's nearest samples (argmin) on
+    random curves, poses up to 0.3 m off, windows reaching past both ends."""
+    torch = pytest.importorskip("torch")
+    import array_api_compat.torch as xp
+
+    rng = np.random.default_rng(4)
+    table = path.build([random_curve(rng, d) for d in (6, 8, 10)]).to(xp, dtype=torch.float32)
+    n = 3 * 400
+    rows = torch.arange(n) % 3
+    i_prev = torch.as_tensor(rng.integers(0, table.n_samples, n))
+    at = torch.minimum(i_prev, table.n_valid[rows] - 1)
+    x = table.px[rows, at] + torch.as_tensor(rng.uniform(-0.3, 0.3, n), dtype=torch.float32)
+    y = table.py[rows, at] + torch.as_tensor(rng.uniform(-0.3, 0.3, n), dtype=torch.float32)
+
+    def both(x, y, i_prev, rows):
+        return geometry.project(table, x, y, i_prev, rows).i, geometry.locate(table, x, y, rows).i
+
+    eager = both(x, y, i_prev, rows)
+    compiled = torch.compile(both, dynamic=False)(x, y, i_prev, rows)
+    for e, c in zip(eager, compiled):
+        assert torch.equal(e, c)
