@@ -46,21 +46,18 @@ def _run(bus, monkeypatch, stale_done: bool):
     assert wait_matched(list(fish.pub.values()) + [drv._pub["reset"]], 10.0)
     calls = []
     result = {}
-    t0 = time.monotonic()
     runner = threading.Thread(target=lambda: result.update(log=drv.run_episode(2, (0.0, 0.0, 0.0), 20.0,
                                                                                lambda: calls.append(1))),
                               daemon=True)
     runner.start()
     runner.join(30)
-    elapsed = time.monotonic() - t0
     drv.close()
-    return result.get("log"), elapsed, calls, drv
+    return result.get("log"), calls, drv
 
 
 def test_a_run_is_filed_whole_and_its_done_obs_wakes_the_driver(bus, monkeypatch):
-    log, elapsed, calls, drv = _run(bus, monkeypatch, stale_done=False)
-    assert log is not None, "run_episode did not return: the done obs did not wake the driver"
-    assert elapsed < 30
+    log, calls, drv = _run(bus, monkeypatch, stale_done=False)
+    assert log is not None, "run_episode did not return within 30 s: the done obs did not wake the driver"
     assert log.done.k == K and complete(log)
     steps = steps_of(log)
     assert [s["k"] for s in steps] == list(range(K + 1))
@@ -70,6 +67,6 @@ def test_a_run_is_filed_whole_and_its_done_obs_wakes_the_driver(bus, monkeypatch
 
 
 def test_a_done_obs_of_another_run_does_not_end_this_one(bus, monkeypatch):
-    log, _, _, drv = _run(bus, monkeypatch, stale_done=True)
+    log, _, drv = _run(bus, monkeypatch, stale_done=True)
     assert log is not None and log.done.run == 2 and log.done.k == K and complete(log)
     assert drv.runs[1].done.k == 5  # filed under its own run
