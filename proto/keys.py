@@ -52,6 +52,10 @@ class Keys:
         """Queryable answering the instance's version, effective config and counters."""
         return self.token(service, instance) + "/info"
 
+    def infos(self, service: str) -> str:
+        """The info queryables of every instance of `service` (a key expression, for a query)."""
+        return f"{self.prefix}/svc/{check_chunk('service', service)}/*/info"
+
     def policy(self, name: str) -> str:
         """`<prefix>/policy/<name>`: learned policies for the policy services serving `name`."""
         return f"{self.prefix}/policy/{check_chunk('policy name', name)}"

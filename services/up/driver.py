@@ -109,7 +109,7 @@ class Driver:
 
     def guidance_path_id(self, timeout: float = 1.0) -> set:
         """The path ids the guidance instances for this fish report."""
-        infos = query_info(self.session, f"{self.keys.prefix}/svc/guidance/*/info", timeout)
+        infos = query_info(self.session, self.keys.infos("guidance"), timeout)
         return {i.state.get("path_id") for i in infos if i.config.get("fish") == self.fish}
 
     def send_path(self, path_id: str, control_points, timeout: float = 10.0) -> None:
