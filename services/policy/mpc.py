@@ -13,6 +13,12 @@ the predicted distances to the path (m: e_bar is their mean) plus a terminal ter
 last predicted heading against the line-of-sight heading towards the path (rad, times Delta in m,
 so it is a distance too): without it a 2-step horizon happily points the fish across the path.
 A sequence that leaves the path (|d| >= R_E) costs R_E per remaining step on top, the worst case.
+A sequence whose predicted pose reaches the path's end has ended there, as the run does
+(`task.termination`): that pose's |d| (its distance to the end point) is its last term, with no
+terminal heading term. Charging the poses past the end as well made the plan near the end
+swerve to stay close to the end point, and the run's last pose then landed beside it (on
+`koi eval`'s curves with starts 0.05-0.2 m either side, the 2-step plan's mean e_max went from
+0.132 to 0.129 m and its e_bar from 0.895 to 0.867 of LOS's).
 
 The model is exact on the surrogate fish (the same table and effects); on the physics fish or the
 robot it is the controller's model of them, as LOS's table is LOS's. It needs the pose and the
@@ -101,15 +107,16 @@ def plan(table: path_mod.PathTable, model_D, model_A, ramp_base: float, h: float
 def score_pose(table: path_mod.PathTable, cost, alive, x, y, yaw, i_last, rows, j: int, cfg: MPCConfig):
     """Predicted pose j (0-based; x, y, yaw in m, rad) of each sequence against the path: projected
     in the planning window (PLAN_BACK, PLAN_AHEAD) from sample i_last, and J's term for it: |d|, or
-    R_E for this and every remaining step once the sequence has left the path. Returns the new
-    (cost, alive) and the pose's d (m), alpha (rad) and sample index."""
+    R_E for this and every remaining step once the sequence has left the path. A sequence that has
+    left the path or reached its end is no longer alive: its later poses cost nothing more. Returns
+    the new (cost, alive) and the pose's d (m), alpha (rad) and sample index."""
     xp = array_namespace(x)
     proj = geometry.project(table, x, y, i_last, rows, PLAN_BACK, PLAN_AHEAD)
     d = geometry.signed_distance(x, y, proj)
     alpha = wrap_angle(yaw - geometry.path_angle(proj))
     off = xp.abs(d) >= R_E
     here = xp.minimum(xp.abs(d), R_E * xp.ones_like(d)) + xp.where(off, R_E * (cfg.horizon - j - 1), 0.0)
-    return cost + xp.where(alive, here, xp.zeros_like(here)), alive & ~off, d, alpha, proj.i
+    return cost + xp.where(alive, here, xp.zeros_like(here)), alive & ~off & ~proj.at_end, d, alpha, proj.i
 
 
 def add_terminal_cost(cost, alive, d, alpha, cfg: MPCConfig):

@@ -110,3 +110,25 @@ def test_the_batched_plan_takes_each_fishs_own_effects():
                           x[s], y[s], yaw[s], k[s], m_prev[s], turn_prev[s], i_prev[s], np.zeros(1, dtype=np.int64), cfg)
         assert int(best[0]) == int(best_t[j])
         np.testing.assert_allclose(cost[0], cost_t[j].numpy(), atol=1e-9)
+
+
+def test_a_sequence_that_reaches_the_paths_end_has_ended_there():
+    """A fish 5 cm before the end of a line, heading along it, at full speed: every first action
+    takes it past the end, where the run ends; each first action then costs that pose's distance to
+    the end point alone (no second step, no terminal heading term), and the plan takes the action
+    that lands nearest the end."""
+    from koi.services.sim.effects import StepState, advance
+
+    model = SurrogateModel.default()
+    table = path.build([np.array([[0.5, 1.0], [1.5, 1.0]])])
+    x, y, yaw, k = np.full(7, 1.45), np.full(7, 1.0), np.zeros(7), np.full(7, 20)
+    m_prev, turn_prev = np.full(7, 3), np.zeros(7)
+    best, cost = plan(table, model.D, model.A, model.ramp_base, model.h, model.effects, x[:1], y[:1], yaw[:1], k[:1],
+                      m_prev[:1], turn_prev[:1], np.array([90]), np.zeros(1, dtype=np.int64), MPCConfig(horizon=2))
+    m = np.arange(7)
+    x1, y1, _, _ = advance(x, y, yaw, m, StepState(k, m_prev, turn_prev, k * model.h), model.D, model.A,
+                           model.ramp_base, model.h, model.effects)
+    assert np.all(x1 > 1.5)  # past the end
+    to_end = np.hypot(x1 - 1.5, y1 - 1.0)
+    np.testing.assert_allclose(cost[0], to_end, atol=1e-9)
+    assert int(best[0]) == int(np.argmin(to_end))
