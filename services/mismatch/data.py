@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from koi.services.record.mcapfile import Recording, RecordingError
+from koi.services.sim.surrogate import ramp_factor
 
 TAUS = np.array([0.25, 0.5, 0.75, 1.0])
 """Fractions of a step at which the measured pose is compared with the simulator's."""
@@ -261,7 +262,7 @@ def with_reference(steps: Steps, table, s_ref: np.ndarray, a_ref: np.ndarray, ro
     D = np.broadcast_to(table.D, (n, 7, 2)).copy()
     A = np.broadcast_to(table.A, (n, 7, 2)).copy()
     ta = steps.k % 2
-    ramp = 1.0 - table.ramp_base ** (-(steps.k.astype(np.float64) + 1.0))
+    ramp = ramp_factor(steps.k, table.ramp_base, np.float64)
     rows = np.arange(n)
     prev = steps.m_prev >= 0
     D[rows[prev], steps.m_prev[prev], ta[prev]] = s_ref[prev, 1] / ramp[prev]

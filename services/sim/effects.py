@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from koi.services.arrays import array_namespace, dtype_of
 
 from koi.services.guidance.curves import TANK
-from koi.services.sim.surrogate import arc_pose, step_increments
+from koi.services.sim.surrogate import arc_pose, ramp_factor, step_increments
 
 VOCABULARY = ("current", "pump_current", "actuation_delay", "yaw_inertia", "turn_speed_loss",
               "speed_dependent_turning", "wall_effect", "battery_fade", "actuator_bias", "table_misfit")
@@ -248,7 +248,7 @@ def increments(k, m, D, A, ramp_base: float, eff: Effects, x, y, t_session, turn
         for entry in tm["actions"]:
             a = xp.where(m_safe == entry["m"], a * entry["turn_factor"], a)
     if "speed_dependent_turning" in on:
-        r = 1.0 - ramp_base ** (-(xp.astype(k, dtype_of(s)) + 1.0))
+        r = ramp_factor(k, ramp_base, dtype_of(s))
         a = a * r ** on["speed_dependent_turning"]["gain"]
     if "battery_fade" in on:
         b = on["battery_fade"]

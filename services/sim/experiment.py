@@ -30,7 +30,7 @@ from koi.services.sim.fishmodel import FishModel, FishModelError
 from koi.services.sim.fit import Fit, Run, fit
 from koi.services.sim.physics import PhysicsFish
 from koi.services.angles import wrap_angle
-from koi.services.sim.surrogate import N_ACTIONS, ModelError, SurrogateModel, arc_pose, step_increments
+from koi.services.sim.surrogate import N_ACTIONS, ModelError, SurrogateModel, arc_pose, speed, step_increments
 from koi.services.helpfmt import HelpFormatter
 
 M, G_R, K_R, G_C, K_C = 7, 5, 23, 3, 59
@@ -163,7 +163,7 @@ def speed_plot(runs: list[Run], f: Fit, out: Path) -> None:
     n = min(len(c) for c in curves)
     ax.plot(np.arange(1, n + 1), np.mean([c[:n] for c in curves], axis=0), "k-", lw=1.5, label="mean")
     k = np.arange(0, n + 1)
-    ax.plot(k, f.model.V_max * (1 - f.model.ramp_base ** (-k.astype(float))), "r--", lw=1.5,
+    ax.plot(k, speed(k, f.model.V_max, f.model.ramp_base), "r--", lw=1.5,
             label=f"eq. 5: V_max {f.model.V_max:.3f} m/s, b {f.model.ramp_base:.3f}")
     ax.set_xlabel("step k")
     ax.set_ylabel("speed |p(k) - p(k-1)| / h (m/s)")

@@ -99,3 +99,23 @@ def test_unreadable_and_non_json_files(tmp_path):
     (tmp_path / "x.json").write_text("{nope")
     with pytest.raises(ModelError, match="not JSON"):
         SurrogateModel.load(tmp_path / "x.json")
+
+
+def test_the_ramp_factor_is_eq_5s_power_in_every_namespace():
+    """1 - b^-(k+1), computed through exp: to 1e-15 in float64 (numpy, torch, one int), to 2 float32
+    ulps of 1 in float32, for the steps of a run and far past them."""
+    import math
+
+    import torch
+
+    from koi.services.sim.surrogate import ramp_factor
+
+    k = np.arange(0, 400)
+    for b in (1.15, 1.02, 3.0):
+        want = 1.0 - b ** (-(k + 1.0))
+        np.testing.assert_allclose(ramp_factor(k, b, np.float64), want, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(ramp_factor(torch.as_tensor(k), b, torch.float64).numpy(), want, rtol=0, atol=1e-15)
+        assert all(abs(ramp_factor(int(j), b, float) - want[j]) <= 1e-15 for j in (0, 1, 7, 99))
+        f32 = ramp_factor(torch.as_tensor(k), b, torch.float32).numpy().astype(np.float64)
+        np.testing.assert_allclose(f32, want, rtol=0, atol=2 * float(np.finfo(np.float32).eps))
+    assert math.isclose(float(speed(np.array([1]), 0.3, 1.15)[0]), 0.3 * (1 - 1 / 1.15), rel_tol=1e-15)
