@@ -165,7 +165,8 @@ def ramp_factor(k, ramp_base: float, dtype):
     ramp_base > 1, for step indices k (an array of any namespace, or one number) in `dtype`.
 
     Computed as 1 - exp(-(k+1) ln b), the same number to a few ulps: a compiled kernel's exp costs
-    a fraction of its pow (the compiled line environment stepped 1.055 x faster at 65,536 fish)."""
+    a fraction of its pow (the compiled line environment stepped 1.055 and 1.069 x faster at 65,536
+    fish in two A/Bs in one process)."""
     xp = array_namespace(k)
     return 1.0 - xp.exp((xp.astype(k, dtype) + 1.0) * -math.log(ramp_base))
 
