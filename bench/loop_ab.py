@@ -24,18 +24,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import zenoh
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from koi.proto import Keys  # noqa: E402
 from koi.services.guidance.curves import episode_curve  # noqa: E402
-from koi.services.runtime.bus import AliveWatch  # noqa: E402
-from koi.services.runtime.flags import zenoh_config  # noqa: E402
 from koi.services.up import procs  # noqa: E402
-from koi.services.up.driver import Driver  # noqa: E402
-from koi.services.up.main import parser as up_parser  # noqa: E402
-from koi.services.up.main import plan_lab, start_lab, wait_alive  # noqa: E402
+from loop_bench import start_sim_lab  # noqa: E402
 
 WARM_EPISODES = 3
 """Episodes each lab runs before the measured ones (not counted)."""
@@ -64,24 +58,14 @@ def import_root(root: Path, scratch: Path) -> dict[str, str]:
 
 
 def start(name: str, env: dict, children: list, out: Path):
-    """Start one lab (koi up --sim's processes with `env`), wait for its services; (session, driver)."""
-    d = out / name
-    logs = d / "logs"
-    logs.mkdir(parents=True)
+    """Start one lab (koi up --sim's processes with `env` set) on a free port; (session, driver)."""
     saved = dict(os.environ)
     os.environ.update(env)
     try:
-        args = up_parser().parse_args(["--sim", "--out", str(d), "--port", str(procs.free_port())])
-        ns = start_lab(args, plan_lab(args, d), logs, children)
+        return start_sim_lab(out / name, children, ["--port", str(procs.free_port())])
     finally:
         os.environ.clear()
         os.environ.update(saved)
-    s = zenoh.open(zenoh_config(ns))
-    keys = Keys()
-    watch = AliveWatch(s, keys.all_tokens)
-    wait_alive(watch, children, 20)
-    watch.close()
-    return s, Driver(s, keys, "fish1")
 
 
 def main() -> int:

@@ -51,21 +51,12 @@ def main() -> int:
     a = ap.parse_args()
     out = Path(tempfile.mkdtemp(prefix="koi-bench-"))
     logs = out / "logs"
-    logs.mkdir()
-    up_args = up_parser().parse_args(["--sim", "--policy", a.policy, "--out", str(out)])
     children = []
     rounds = max(1, min(a.rounds, a.episodes))
     latencies, step_times, n_steps = [], [], 0
     koi_rates, bare_rates, bare_lat = [], {False: [], True: []}, {False: [], True: []}
     try:
-        lab = plan_lab(up_args, out)
-        ns = start_lab(up_args, lab, logs, children)
-        s = zenoh.open(zenoh_config(ns))
-        keys = Keys()
-        watch = AliveWatch(s, keys.all_tokens)
-        wait_alive(watch, children, 20)
-        watch.close()
-        driver = Driver(s, keys, "fish1")
+        s, driver = start_sim_lab(out, children, ["--policy", a.policy])
         plan = [episode_curve(a.curve, a.seed, i) for i in range(a.episodes)]
         for r in range(rounds):
             round_steps, loop_s = 0, 0.0
@@ -112,6 +103,24 @@ def main() -> int:
         print(f"  Koi / bare: rate {med(ratios):.2f} (median of the rounds' ratios: {', '.join(f'{q:.2f}' for q in ratios)}), "
               f"p99 {np.percentile(lat, 99) / np.percentile(blat, 99):.2f} x")
     return 0
+
+
+def start_sim_lab(out: Path, children: list, up_args=()) -> tuple:
+    """Start `koi up --sim`'s processes (with the more koi up flags `up_args`; logs in out/logs),
+    appended to `children` as they start, and wait until every service is alive. Returns a
+    session on the lab's router and a `Driver` of fish1 on it."""
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    args = up_parser().parse_args(["--sim", "--out", str(out), *up_args])
+    ns = start_lab(args, plan_lab(args, out), logs, children)
+    s = zenoh.open(zenoh_config(ns))
+    keys = Keys()
+    watch = AliveWatch(s, keys.all_tokens)
+    try:
+        wait_alive(watch, children, 20)
+    finally:
+        watch.close()
+    return s, Driver(s, keys, "fish1")
 
 
 def bare_topology(runs: int, logs: Path, listen: bool = False) -> dict:
