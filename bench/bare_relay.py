@@ -77,13 +77,17 @@ POLL_S = 0.2
 """s: how often the listening client files what came while its run goes on (Koi's `driver.POLL_S`)."""
 
 
-def drive(endpoint: str, steps: int, runs: int, listen: bool = False) -> dict:
-    """Run `runs` lockstep runs of `steps` steps; step rate and pose stamp -> action latency.
+def drive(endpoint: str, steps: int, runs: int, listen: bool = False, lengths: list[int] | None = None) -> dict:
+    """Run `runs` lockstep runs of `steps` steps, or one run of each length (in steps) in `lengths`;
+    step rate and pose stamp -> action latency. Each run pays a start (the `go`, pose 0) and an end
+    (the client waking for it), as each of Koi's episodes pays its reset and done obs: the same
+    lengths as a set of Koi's episodes make the like-for-like figure.
 
     listen=True: the driving client also hears every pose and obs, as Koi's driver (koi up's, the
-    loop benchmark's) does: each decoded on Zenoh's thread and left for the main thread, which
-    wakes when the run ends or every POLL_S and files them by run and step.
-    Without it the client hears the actions only."""
+    loop benchmark's) does, and ends a run as it does, on the done obs (the obs of pose K): each
+    message decoded on Zenoh's thread and left for the main thread, which wakes for the done obs
+    or every POLL_S and files them by run and step. Without it the client hears the actions only
+    and a run ends on action K-1."""
     from collections import deque
 
     s = session(endpoint)
@@ -95,45 +99,58 @@ def drive(endpoint: str, steps: int, runs: int, listen: bool = False) -> dict:
 
     def on_action(sample) -> None:
         msg = msgpack.unpackb(sample.payload.to_bytes())
-        if listen:
-            inbox.append(("action", msg, time.time()))
         if msg["run"] != state["run"]:
             return
         lat.append(time.time() - msg["stamp"])
         if msg["k"] + 1 >= msg["K"]:
             done.set()
 
-    def on_other(topic: str):
+    def on_heard(topic: str):
         def cb(sample) -> None:
-            inbox.append((topic, msgpack.unpackb(sample.payload.to_bytes()), time.time()))
+            msg = msgpack.unpackb(sample.payload.to_bytes())
+            inbox.append((topic, msg, time.time()))
+            if topic == "obs" and msg["done"] and msg["run"] == state["run"]:
+                done.set()
         return cb
 
-    subs = [s.declare_subscriber(f"{PREFIX}/action", on_action)]
+    def file() -> bool:
+        """File what came; whether the current run's done obs was among it."""
+        ended = False
+        while inbox:
+            topic, msg, t_rx = inbox.popleft()
+            if topic == "action" and msg["run"] == state["run"]:
+                lat.append(t_rx - msg["stamp"])
+            filed.setdefault((topic, msg["run"]), {})[msg["k"]] = (msg, t_rx)
+            ended = ended or (topic == "obs" and msg["done"] and msg["run"] == state["run"])
+        return ended
+
     if listen:
-        subs += [s.declare_subscriber(f"{PREFIX}/{t}", on_other(t)) for t in ("pose", "obs")]
+        subs = [s.declare_subscriber(f"{PREFIX}/{t}", on_heard(t)) for t in ("pose", "obs", "action")]
+    else:
+        subs = [s.declare_subscriber(f"{PREFIX}/action", on_action)]
     time.sleep(0.5)
     total = 0.0
-    for r in range(runs):
+    lengths = list(lengths) if lengths is not None else [steps] * runs
+    for r, K in enumerate(lengths):
         state["run"] = r
         done.clear()
         t = time.perf_counter()
-        go.put(msgpack.packb({"run": r, "K": steps}))
+        go.put(msgpack.packb({"run": r, "K": K}))
         deadline = time.monotonic() + 30
         if not listen and not done.wait(30):
             raise RuntimeError(f"bare run {r} stalled")
         while listen:
-            ended = done.wait(POLL_S)
-            while inbox:
-                topic, msg, t_rx = inbox.popleft()
-                filed.setdefault((topic, msg["run"]), {})[msg["k"]] = (msg, t_rx)
-            if ended:
+            # cleared before filing: a done obs that comes meanwhile is filed now or wakes the next wait
+            done.wait(POLL_S)
+            done.clear()
+            if file():
                 break
             if time.monotonic() > deadline:
                 raise RuntimeError(f"bare run {r} stalled")
         total += time.perf_counter() - t
     del subs
     s.close()
-    return {"steps": steps * runs, "seconds": total, "latency_s": lat}
+    return {"steps": sum(lengths), "seconds": total, "latency_s": lat}
 
 
 def main() -> int:

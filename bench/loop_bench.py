@@ -3,12 +3,15 @@ published (its `stamp`, set by the sim) to the action for it arriving (at this c
 
 Starts the processes of `koi up --sim` (the compose file's sim profile, open, without a recorder:
 `koi.services.up.main.plan_lab` / `start_lab`) on loopback and drives --episodes seeded episodes
-(curve kind --curve). Then, in the same
-run, the bare topology (bench/bare_relay.py: a router and three processes relaying msgpack maps,
-no work) for as many steps, twice: with a client that hears only the actions, and with one that
-also hears every pose and obs as Koi's driver does (the like-for-like figure: both clients then
-take the same messages); and prints Koi's rate as a share of each bare rate, and the p99s.
-Medians and percentiles over all steps of one run.
+(curve kind --curve), in --rounds rounds. After each round, in the same run, the bare topology
+(bench/bare_relay.py: a router and three processes relaying msgpack maps, no work) three times:
+runs of the round's episode lengths with a client that hears only the actions; the same with one
+that also hears every pose and obs and ends each run on its done obs, as Koi's driver does (the
+like-for-like figure: both clients take the same messages, and each run pays one start and one end
+as each of Koi's episodes does); and that listening client on runs of 100 steps (the figure before
+2026-12-24: a run's start and end then weigh 100 steps, not the ~20-30 of a paper episode). It
+prints Koi's rate as a share of each bare rate, and the p99s. Medians and percentiles over all
+steps of one run.
 
     python bench/loop_bench.py [--episodes 30] [--rounds 3] [--curve paper] [--policy los|mpc]
 """
@@ -54,12 +57,13 @@ def main() -> int:
     children = []
     rounds = max(1, min(a.rounds, a.episodes))
     latencies, step_times, n_steps = [], [], 0
-    koi_rates, bare_rates, bare_lat = [], {False: [], True: []}, {False: [], True: []}
+    BARE = (("actions", False, None), ("listen", True, None), ("listen100", True, 100))
+    koi_rates, bare_rates, bare_lat = [], {b[0]: [] for b in BARE}, {b[0]: [] for b in BARE}
     try:
         s, driver = start_sim_lab(out, children, ["--policy", a.policy])
         plan = [episode_curve(a.curve, a.seed, i) for i in range(a.episodes)]
         for r in range(rounds):
-            round_steps, loop_s = 0, 0.0
+            round_steps, loop_s, lengths = 0, 0.0, []
             for i in range(r, a.episodes, rounds):
                 P, start = plan[i]
                 driver.send_path(f"b{i}", P)
@@ -68,15 +72,17 @@ def main() -> int:
                 loop_s += time.perf_counter() - t0
                 K = log.done.k
                 round_steps += K
+                lengths.append(K)
                 for k in range(K):
                     latencies.append(log.received["action"][k] - log.poses[k].stamp)
                     step_times.append(log.poses[k + 1].stamp - log.poses[k].stamp)
             n_steps += round_steps
             koi_rates.append(round_steps / loop_s)
-            for listen in (False, True):
-                bare = bare_topology(max(1, round_steps // 100), logs, listen)
-                bare_rates[listen].append(bare["steps"] / bare["seconds"])
-                bare_lat[listen] += bare["latency_s"]
+            for name, listen, run_steps in BARE:
+                runs = lengths if run_steps is None else [run_steps] * max(1, round_steps // run_steps)
+                bare = bare_topology(runs, logs, listen)
+                bare_rates[name].append(bare["steps"] / bare["seconds"])
+                bare_lat[name] += bare["latency_s"]
         driver.close()
         s.close()
     finally:
@@ -92,10 +98,12 @@ def main() -> int:
     print(f"pose published -> action received: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
           f"max {lat.max():.2f} ms")
     print(f"pose k -> pose k+1 (one full step round): p50 {np.percentile(st, 50):.2f} ms, p99 {np.percentile(st, 99):.2f} ms")
-    for listen, who in ((False, "the client hears the actions only"),
-                        (True, "the client also hears every pose and obs, as Koi's driver does")):
-        rates = bare_rates[listen]
-        blat = np.array(bare_lat[listen]) * 1e3
+    for name, who in (("actions", "runs as long as Koi's episodes; the client hears the actions only"),
+                      ("listen", "runs as long as Koi's episodes; the client also hears every pose and obs and ends "
+                                 "a run on its done obs, as Koi's driver does: like for like"),
+                      ("listen100", "the same client on runs of 100 steps, the figure before 2026-12-24")):
+        rates = bare_rates[name]
+        blat = np.array(bare_lat[name]) * 1e3
         ratios = [k / b for k, b in zip(koi_rates, rates)]
         print(f"bare topology (router + 3 relay processes, msgpack maps, no work; {who}): {med(rates):.0f} steps/s "
               f"({', '.join(f'{r:.0f}' for r in rates)}); pose -> action p50 {np.percentile(blat, 50):.2f} ms, "
@@ -123,9 +131,9 @@ def start_sim_lab(out: Path, children: list, up_args=()) -> tuple:
     return s, Driver(s, keys, "fish1")
 
 
-def bare_topology(runs: int, logs: Path, listen: bool = False) -> dict:
-    """Run bench/bare_relay.py's topology for `runs` runs of 100 steps; its drive() figures (listen:
-    the client also hears poses and obs, see bare_relay.drive)."""
+def bare_topology(lengths: list[int], logs: Path, listen: bool = False) -> dict:
+    """Run bench/bare_relay.py's topology for one run of each length (steps) in `lengths`; its
+    drive() figures (listen: the client also hears poses and obs, see bare_relay.drive)."""
     import subprocess
 
     here = Path(__file__).resolve().parent
@@ -144,7 +152,7 @@ def bare_topology(runs: int, logs: Path, listen: bool = False) -> dict:
             relays.append(p)
             if p.stdout.readline().strip() != "ready":
                 raise RuntimeError(f"bare {role} relay did not start (see {logs})")
-        return bare_relay.drive(endpoint, 100, runs, listen)
+        return bare_relay.drive(endpoint, 100, len(lengths), listen, lengths)
     finally:
         for p in relays:
             p.kill()
