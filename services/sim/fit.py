@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from koi.services.angles import wrap_angle
-from koi.services.sim.surrogate import N_ACTIONS, SurrogateModel
+from koi.services.sim.surrogate import N_ACTIONS, SurrogateModel, ramp_factor
 
 
 @dataclass
@@ -67,7 +67,7 @@ def step_table(runs: list[Run]) -> dict[str, np.ndarray]:
 
 
 def _d_tilde(st: dict, b: float) -> tuple[np.ndarray, float]:
-    s = 1.0 - b ** (-(st["k"] + 1.0))
+    s = ramp_factor(st["k"], b, np.float64)
     D = np.zeros((N_ACTIONS, 2))
     for m in range(N_ACTIONS):
         for ta in (0, 1):
