@@ -56,6 +56,11 @@ class Keys:
         """The info queryables of every instance of `service` (a key expression, for a query)."""
         return f"{self.prefix}/svc/{check_chunk('service', service)}/*/info"
 
+    @property
+    def all_infos(self) -> str:
+        """The info queryables of every instance of every service (a key expression, for a query)."""
+        return f"{self.prefix}/svc/*/*/info"
+
     def policy(self, name: str) -> str:
         """`<prefix>/policy/<name>`: learned policies for the policy services serving `name`."""
         return f"{self.prefix}/policy/{check_chunk('policy name', name)}"

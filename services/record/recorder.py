@@ -71,7 +71,7 @@ class Recorder:
         node.at_close(self.finish)
 
     def _services(self) -> dict:
-        infos = query_info(self.node.session, f"{self.node.keys.prefix}/svc/*/*/info", timeout=0.5)
+        infos = query_info(self.node.session, self.node.keys.all_infos, timeout=0.5)
         return {f"{i.service}/{i.instance}": {"version": i.version, "config": i.config} for i in infos}
 
     def _refresh_services(self) -> None:

@@ -179,7 +179,7 @@ def summary(episodes: list[dict]) -> dict:
 def service_infos(session, keys: Keys) -> dict:
     return {i.service: {"instance": i.instance, "version": i.version, "config": i.config, "counters": i.counters,
                         "restarts": (i.state or {}).get("restarts", 0)}
-            for i in query_info(session, f"{keys.prefix}/svc/*/*/info")}
+            for i in query_info(session, keys.all_infos)}
 
 
 def wait_alive(watch: AliveWatch, children, timeout: float, services=SERVICES) -> None:

@@ -11,6 +11,7 @@ def test_fish_and_service_keys():
     assert k.token("sim", "a-1") == "koi/svc/sim/a-1"
     assert k.info("sim", "a-1") == "koi/svc/sim/a-1/info"
     assert k.infos("guidance") == "koi/svc/guidance/*/info"
+    assert k.all_infos == "koi/svc/*/*/info" and Keys("lab/a").all_infos == "lab/a/svc/*/*/info"
     assert Keys("lab/tank2").fish("f", "action") == "lab/tank2/f/action"
 
 
