@@ -77,9 +77,9 @@ POLL_S = 0.2
 """s: how often the listening client files what came while its run goes on (Koi's `driver.POLL_S`)."""
 
 
-def drive(endpoint: str, steps: int, runs: int, listen: bool = False, lengths: list[int] | None = None) -> dict:
-    """Run `runs` lockstep runs of `steps` steps, or one run of each length (in steps) in `lengths`;
-    step rate and pose stamp -> action latency. Each run pays a start (the `go`, pose 0) and an end
+def drive(endpoint: str, lengths: list[int], listen: bool = False) -> dict:
+    """Run one lockstep run of each length (in steps) in `lengths`; step rate and pose stamp ->
+    action latency. Each run pays a start (the `go`, pose 0) and an end
     (the client waking for it), as each of Koi's episodes pays its reset and done obs: the same
     lengths as a set of Koi's episodes make the like-for-like figure.
 
@@ -130,7 +130,6 @@ def drive(endpoint: str, steps: int, runs: int, listen: bool = False, lengths: l
         subs = [s.declare_subscriber(f"{PREFIX}/action", on_action)]
     time.sleep(0.5)
     total = 0.0
-    lengths = list(lengths) if lengths is not None else [steps] * runs
     for r, K in enumerate(lengths):
         state["run"] = r
         done.clear()
@@ -162,7 +161,7 @@ def main() -> int:
     ap.add_argument("--listen", action="store_true", help="drive: also hear every pose and obs, as Koi's driver does")
     a = ap.parse_args()
     if a.role == "drive":
-        print(json.dumps(drive(a.endpoint, a.steps, a.runs, a.listen)))
+        print(json.dumps(drive(a.endpoint, [a.steps] * a.runs, a.listen)))
         return 0
     relay(a.role, a.endpoint)
     return 0

@@ -152,7 +152,7 @@ def bare_topology(lengths: list[int], logs: Path, listen: bool = False) -> dict:
             relays.append(p)
             if p.stdout.readline().strip() != "ready":
                 raise RuntimeError(f"bare {role} relay did not start (see {logs})")
-        return bare_relay.drive(endpoint, 100, len(lengths), listen, lengths)
+        return bare_relay.drive(endpoint, lengths, listen)
     finally:
         for p in relays:
             p.kill()
