@@ -96,8 +96,11 @@ class GuidanceService:
                            f", run {task.run} after step {task.k}" if task.run is not None else "")
 
     def state(self) -> dict:
+        """path_id; run and k of the last obs; done: whether that obs ended its run (a lockstep sim
+        asks before it sends a step's pose again: `koi.services.sim.service`)."""
         return {"path_id": self.path_id, "run": self.last[0] if self.last else None,
-                "k": self.last[1] if self.last else None}
+                "k": self.last[1] if self.last else None,
+                "done": self.last is not None and self.last[0] in self.ended}
 
     def run_in_progress(self) -> bool:
         return self.in_run is not None and time.monotonic() - self.run_active_at < RUN_STALE_S

@@ -41,19 +41,23 @@ nothing on `pose`: a synthetic camera (`koi tracker --source synthetic:`) render
 tracker publishes the poses (guidance runs with `--step-clock`).
 
 Stalls (lockstep): when no action for the current step arrives for RESEND_S seconds (a policy
-that restarted mid-run, say), the sim publishes the step's pose again, every RESEND_S seconds
-until an action comes or the run ends (its done obs); the stall is logged once.
+that restarted mid-run, say), the sim asks guidance's info whether the run has ended (its done
+obs: `state.done`) and, unless it has, publishes the step's pose again, every RESEND_S seconds
+until an action comes or the run ends; the stall is logged once. A lockstep sim does not
+subscribe to obs: the done obs is the only one it would need, and hearing every obs cost the
+loop a delivery and a decode each step (about 3 % of the lockstep loop's rate on 2 cores).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
 from collections import deque
 
 from koi.proto import Pose
-from koi.services.runtime import Node, add_zenoh_flags
+from koi.services.runtime import Node, add_zenoh_flags, query_info
 from koi.services.sim.camera import FRAME_PERIOD, SOURCE, Camera
 from koi.services.sim.engines import RadioPhysicsFish, add_engine_flags, camera_spec, load_engine, make_fish
 from koi.services.sim.fishmodel import FishModel, FishModelError
@@ -64,6 +68,9 @@ IDLE_M = 3
 """Action in force before a run's first action: u = 0."""
 RESEND_S = 0.5
 """Lockstep: seconds without an action before the step's pose is sent again."""
+ASK_S = 0.5
+"""Lockstep: seconds a stalled sim waits for guidance's info (has the run ended?) before it
+sends the step's pose again anyway."""
 EARLY_S = 0.1
 """Real time: an action of the next step this close (s) before the step starts is kept for it."""
 
@@ -77,7 +84,9 @@ class SimService:
         self.truth = truth
         self.failsafe_s = failsafe_s
         self.stopped: str | None = None  # end_of_run | failsafe, latched until the next reset
-        self.run_over = True  # no run yet, or its done obs was seen
+        self.run_over = True  # no run yet, or its done obs was seen (lockstep: guidance said so)
+        self.resets = 0  # resets so far: tells a stall's answer from guidance for an earlier run
+        self.asking = False  # lockstep: a question to guidance (has the run ended?) is on its way
         self.last_action_at = 0.0  # time.monotonic() of the last valid action (or the reset)
         self.last_step_pose: Pose | None = None  # lockstep: the pose that starts the step waited for
         self.stalled = False
@@ -98,7 +107,8 @@ class SimService:
             node.every(FRAME_PERIOD / 2, self.on_tick_radio)
             return
         node.subscribe("action", self.on_action)
-        node.subscribe("obs", self.on_obs)
+        if not lockstep:
+            node.subscribe("obs", self.on_obs)
         if lockstep:
             node.every(0.1, self.on_watch)
         else:
@@ -152,6 +162,7 @@ class SimService:
         self.early = None
         self.pending.clear()
         self.stopped, self.run_over, self.stalled = None, False, False
+        self.resets += 1
         self.last_action_at = time.monotonic()
         self.node.log.info("reset: run %d at (%.3f, %.3f, %.3f)", msg.run, msg.x, msg.y, msg.yaw)
         if not self.lockstep:
@@ -211,11 +222,37 @@ class SimService:
                 self.stop("end_of_run")
 
     def on_watch(self, _now: float) -> None:
-        """Lockstep: send the step's pose again while no action comes for it."""
-        if self.run_over or self.last_step_pose is None or self.last_step_pose.run != self.fish.run:
+        """Lockstep: when no action has come for the step for RESEND_S, ask guidance whether the
+        run has ended (on a thread of its own: the loop never waits on the bus); `_after_ask`
+        then sends the step's pose again unless it has."""
+        if self.run_over or self.asking or self.last_step_pose is None or self.last_step_pose.run != self.fish.run:
             return
         if time.monotonic() - self.last_action_at < RESEND_S:
             return
+        self.asking = True
+        threading.Thread(target=self._ask_guidance, args=(self.resets, self.fish.run), daemon=True,
+                         name="sim-ask-guidance").start()
+
+    def _ask_guidance(self, resets: int, run: int) -> None:
+        try:
+            infos = query_info(self.node.session, self.node.keys.infos("guidance"), timeout=ASK_S)
+        except Exception:  # the session closing: no answer, as from a guidance that is not there
+            infos = []
+        ended = any(i.config.get("fish") == self.node.fish and i.state.get("run") == run and i.state.get("done") is True
+                    for i in infos)
+        self.node.call_soon(self._after_ask, resets, ended)
+
+    def _after_ask(self, resets: int, ended: bool) -> None:
+        """Guidance's answer (ended: it sent the run's done obs; False also when no guidance
+        answered): latch the run's end, or send the step's pose again if the stall goes on."""
+        self.asking = False
+        if resets != self.resets or self.run_over:
+            return  # a reset came meanwhile: the answer is about a run that is gone
+        if ended:
+            self.run_over = True
+            return
+        if time.monotonic() - self.last_action_at < RESEND_S:
+            return  # the action came meanwhile
         if not self.stalled:
             self.stalled = True
             self.node.log.warning("run %d: no action for step %d for %.1f s; sending pose %d again every %.1f s",

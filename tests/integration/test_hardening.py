@@ -194,6 +194,44 @@ def test_lockstep_survives_a_policy_restart_mid_run(bus):
     assert log.count("no action for obs") == 1  # the stall is logged once
 
 
+def test_a_lockstep_sim_hears_no_obs_and_asks_guidance_before_sending_a_pose_again(bus):
+    """After a run's done obs no action comes: the lockstep sim, which does not subscribe to obs,
+    asks guidance, learns the run has ended and sends nothing more; a stall with nobody to ask
+    (the sim alone) still sends the step's pose again."""
+    from koi.proto import decode
+    from koi.services.guidance.curves import episode_curve
+
+    bus.start("sim", "koi.services.sim", ["--lockstep"])
+    bus.start("guidance", "koi.services.guidance")
+    bus.start("policy", "koi.services.policy")
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "guidance", "policy"})
+    P, start = episode_curve("paper", 1, 0)
+    s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "p", P.tolist())))
+    assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "p")
+    obs = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "obs"), lambda smp: obs.append(decode("obs", smp.payload.to_bytes())))
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, *start)))
+    assert wait_for(lambda: any(o.done for o in obs), 30)
+    time.sleep(1.5)  # three stall periods of the sim's watch
+    sub.undeclare()
+    g = info_of(s, "guidance")
+    assert g.state["run"] == 1 and g.state["done"] is True
+    sim = info_of(s, "sim")
+    assert sim.counters.get("rx.obs", 0) == 0
+    assert sim.counters.get("resent.pose", 0) == 0
+    assert sum(o.done for o in obs) == 1  # guidance was not asked for its done obs again
+    assert "no action for step" not in (bus.log_dir / "sim.log").read_text()
+
+    for name in ("guidance", "policy"):  # nobody left to ask, nobody to act: the stall resends
+        child = next(c for c in bus.children if c.name == name)
+        child.proc.kill()
+        child.proc.wait()
+        bus.children.remove(child)
+    s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 2, *start)))
+    assert wait_for(lambda: info_of(s, "sim").counters.get("resent.pose", 0) >= 2, 10)
+
+
 def test_a_restarted_guidance_rejoins_the_run_through_the_task_queryable(bus):
     """SIGKILL guidance mid-run (lockstep): the new one asks koi up's driver for the task, takes the
     path and the run, and the run finishes."""
