@@ -42,6 +42,10 @@ def test_floats_torch_and_numpy_batches_give_the_same_numbers():
     got_t = evaluate(torch.from_numpy(P), torch.from_numpy(w), 2)
     for r, t in zip(ref, got_t):
         np.testing.assert_allclose(t.numpy(), r, rtol=0, atol=1e-12)
+    for f in range(4):  # one curve alone ([n+1, 2]: one matrix product) gives its batch row's numbers
+        for got in (evaluate(P[f], w[f:f + 1], 2), evaluate(torch.from_numpy(P[f]), torch.from_numpy(w[f:f + 1]), 2)):
+            for g, r in zip(got, ref):
+                np.testing.assert_allclose(np.asarray(g)[0], r[f], rtol=0, atol=1e-12)
     for f in range(4):  # one fish on plain floats, as guidance's one-fish path runs it (about a nearby w0)
         w0 = float(w[f]) - 0.004
         c = taylor_coefficients(P[f], np.array([w0]), 8)[0]
