@@ -48,6 +48,8 @@ _SIGNAL_POLL_S = 0.2
 """The loop wakes at least this often to look at the flag a SIGINT/SIGTERM sets (Python runs signal
 handlers on the main thread only, and a signal the kernel hands to one of zenoh's threads would
 otherwise wait for the next message)."""
+INFO_WAIT_S = 0.2
+"""s: the longest an info query waits for the handler running when it came (then it answers anyway)."""
 
 
 class Node:
@@ -93,8 +95,17 @@ class Node:
         return state
 
     def _on_info(self, query: zenoh.Query) -> None:
+        # a snapshot between two handlers: a query that comes while one runs (guidance building a
+        # path's table) is answered after it, so whoever published a message and then asks sees
+        # its effect at the first ask; never waits longer than INFO_WAIT_S (a long handler)
+        locked = self._lock.acquire(timeout=INFO_WAIT_S)
         try:
-            query.reply(self._info_key, encode(self.info()), encoding=MSGPACK)
+            info = self.info()
+        finally:
+            if locked:
+                self._lock.release()
+        try:
+            query.reply(self._info_key, encode(info), encoding=MSGPACK)
         except Exception as exc:  # a reply to a vanished querier must not kill the thread
             self.log.warning("info reply failed: %s", exc)
 

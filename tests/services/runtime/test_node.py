@@ -99,3 +99,50 @@ def test_inline_handlers_run_one_at_a_time_and_never_nest(bus):
     assert state["timer_runs"] > 20
     assert node.counters["dropped.obs"] == 1 and node.counters["errors"] == 0
     assert state["msg_threads"] - set(loop_thread)  # messages were handled off the loop thread
+
+
+def test_an_info_query_that_comes_while_a_handler_runs_is_answered_after_it(bus):
+    """Info is a snapshot between two handlers: a client that publishes a message and asks at once
+    sees the message's effect in the first answer (koi up's driver sends a path and asks guidance
+    whether it holds it), even when the handler takes a while; a handler that runs for longer than
+    INFO_WAIT_S does not hold the answer back for longer than that."""
+    import threading
+    import time
+
+    from koi.proto import Obs, encode
+    from koi.services.runtime import query_info
+    from koi.services.runtime.bus import declare_publisher
+    from koi.services.runtime.node import INFO_WAIT_S
+
+    ap = argparse.ArgumentParser()
+    add_zenoh_flags(ap)
+    args = ap.parse_args(["--mode", "client", "--connect", bus.endpoint, "--instance", "t"])
+    seen = {"k": None}
+    node = Node("test", args, state=lambda: dict(seen), inline=True)
+    key = node.keys.fish("fish1", "obs")
+    hold = {"s": 0.05}
+
+    def on_obs(msg, _key):
+        time.sleep(hold["s"])  # a path's table being built
+        seen["k"] = msg.k
+
+    node.subscribe("obs", on_obs, key=key)
+    runner = threading.Thread(target=node.run)
+    runner.start()
+    try:
+        client = bus.client()
+        pub = declare_publisher(client, key)  # as the driver's (express: sent at once, in order)
+        time.sleep(0.5)
+        for k in range(5):
+            pub.put(encode(Obs("fish1", 0, k, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, False, None, "p")))
+            infos = query_info(client, node.keys.infos("test"))
+            assert [i.state["k"] for i in infos] == [k]
+        hold["s"] = INFO_WAIT_S * 5
+        pub.put(encode(Obs("fish1", 0, 99, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, False, None, "p")))
+        time.sleep(0.1)
+        t = time.monotonic()
+        infos = query_info(client, node.keys.infos("test"))
+        assert time.monotonic() - t < INFO_WAIT_S * 3 and [i.state["k"] for i in infos] == [4]
+    finally:
+        node.stop()
+        runner.join(5)
