@@ -56,7 +56,7 @@ def main() -> int:
     logs = out / "logs"
     children = []
     rounds = max(1, min(a.rounds, a.episodes))
-    latencies, step_times, n_steps = [], [], 0
+    latencies, step_times, n_steps, setups = [], [], 0, []
     BARE = (("actions", False, None), ("listen", True, None), ("listen100", True, 100))
     koi_rates, bare_rates, bare_lat = [], {b[0]: [] for b in BARE}, {b[0]: [] for b in BARE}
     try:
@@ -66,8 +66,10 @@ def main() -> int:
             round_steps, loop_s, lengths = 0, 0.0, []
             for i in range(r, a.episodes, rounds):
                 P, start = plan[i]
+                t_path = time.perf_counter()
                 driver.send_path(f"b{i}", P)
                 t0 = time.perf_counter()
+                setups.append(t0 - t_path)
                 log = driver.run_episode(i, start, 15.0)
                 loop_s += time.perf_counter() - t0
                 K = log.done.k
@@ -95,6 +97,10 @@ def main() -> int:
     print(f"episodes: {a.episodes} ({a.curve}) in {rounds} rounds, steps: {n_steps}")
     print(f"lockstep loop: {med(koi_rates):.0f} steps/s, median of the rounds ({', '.join(f'{r:.0f}' for r in koi_rates)}; "
           "episode time only, path set-up excluded)")
+    setup_ms = np.array(setups) * 1e3
+    print(f"path set-up per episode (path published, guidance's table built, its info confirms it): p50 "
+          f"{np.percentile(setup_ms, 50):.2f} ms, p99 {np.percentile(setup_ms, 99):.2f} ms; with it the session made "
+          f"{n_steps / (sum(setups) + n_steps / med(koi_rates)):.0f} steps/s")
     print(f"pose published -> action received: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
           f"max {lat.max():.2f} ms")
     print(f"pose k -> pose k+1 (one full step round): p50 {np.percentile(st, 50):.2f} ms, p99 {np.percentile(st, 99):.2f} ms")

@@ -122,7 +122,7 @@ class Driver:
         while path_id not in self.guidance_path_id():
             if time.monotonic() > deadline:
                 raise UpError(f"guidance did not take path {path_id} within {timeout:.0f} s")
-            time.sleep(0.01)
+            time.sleep(0.002)
 
     def run_episode(self, run: int, start, progress_timeout: float, check=lambda: None) -> RunLog:
         """Reset the fish to `start` = (x, y, yaw) as run `run` and collect until the run is done.
