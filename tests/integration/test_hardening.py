@@ -158,25 +158,32 @@ def test_realtime_failsafe_stops_the_fish_and_latches(bus):
     sub.undeclare()
 
 
+def lockstep_lab(bus, curve: str, seed: int):
+    """A lockstep sim, guidance and LOS policy up, guidance holding path "p" (episode 0 of `curve`
+    under `seed`); (client session, the episode's start, the obs heard so far, their subscriber)."""
+    from koi.proto import decode
+    from koi.services.guidance.curves import episode_curve
+
+    bus.start("sim", "koi.services.sim", ["--lockstep"])
+    bus.start("guidance", "koi.services.guidance")
+    bus.start("policy", "koi.services.policy")
+    s = bus.client()
+    bus.wait_alive(s, {"sim", "guidance", "policy"})
+    P, start = episode_curve(curve, seed, 0)
+    s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "p", P.tolist())))
+    assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "p")
+    obs = []
+    sub = s.declare_subscriber(KEYS.fish("fish1", "obs"), lambda smp: obs.append(decode("obs", smp.payload.to_bytes())))
+    return s, start, obs, sub
+
+
 def test_lockstep_survives_a_policy_restart_mid_run(bus):
     """SIGKILL the policy mid-run in lockstep: guidance sends the waiting obs again and the sim its
     pose, and the restarted policy finishes the run."""
     import signal
 
-    from koi.services.guidance.curves import episode_curve
-
-    bus.start("sim", "koi.services.sim", ["--lockstep"])
-    bus.start("guidance", "koi.services.guidance")
-    policy = bus.start("policy", "koi.services.policy")
-    s = bus.client()
-    bus.wait_alive(s, {"sim", "guidance", "policy"})
-    P, start = episode_curve("bezier6", 3, 0)
-    s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "p", P.tolist())))
-    assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "p")
-    from koi.proto import decode
-
-    obs = []
-    sub = s.declare_subscriber(KEYS.fish("fish1", "obs"), lambda smp: obs.append(decode("obs", smp.payload.to_bytes())))
+    s, start, obs, sub = lockstep_lab(bus, "bezier6", 3)
+    policy = next(c for c in bus.children if c.name == "policy")
     policy.proc.send_signal(signal.SIGSTOP)  # frozen: the run waits at step 0
     s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, *start)))
     time.sleep(1.3)
@@ -198,19 +205,7 @@ def test_a_lockstep_sim_hears_no_obs_and_asks_guidance_before_sending_a_pose_aga
     """After a run's done obs no action comes: the lockstep sim, which does not subscribe to obs,
     asks guidance, learns the run has ended and sends nothing more; a stall with nobody to ask
     (the sim alone) still sends the step's pose again."""
-    from koi.proto import decode
-    from koi.services.guidance.curves import episode_curve
-
-    bus.start("sim", "koi.services.sim", ["--lockstep"])
-    bus.start("guidance", "koi.services.guidance")
-    bus.start("policy", "koi.services.policy")
-    s = bus.client()
-    bus.wait_alive(s, {"sim", "guidance", "policy"})
-    P, start = episode_curve("paper", 1, 0)
-    s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "p", P.tolist())))
-    assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "p")
-    obs = []
-    sub = s.declare_subscriber(KEYS.fish("fish1", "obs"), lambda smp: obs.append(decode("obs", smp.payload.to_bytes())))
+    s, start, obs, sub = lockstep_lab(bus, "paper", 1)
     s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 1, *start)))
     assert wait_for(lambda: any(o.done for o in obs), 30)
     time.sleep(1.5)  # three stall periods of the sim's watch
