@@ -45,7 +45,7 @@ that restarted mid-run, say), the sim asks guidance's info whether the run has e
 obs: `state.done`) and, unless it has, publishes the step's pose again, every RESEND_S seconds
 until an action comes or the run ends; the stall is logged once. A lockstep sim does not
 subscribe to obs: the done obs is the only one it would need, and hearing every obs cost the
-loop a delivery and a decode each step (about 3 % of the lockstep loop's rate on 2 cores).
+loop a delivery and a decode each step (about 5 % of the lockstep loop's rate on 2 cores).
 """
 
 from __future__ import annotations
@@ -107,11 +107,10 @@ class SimService:
             node.every(FRAME_PERIOD / 2, self.on_tick_radio)
             return
         node.subscribe("action", self.on_action)
-        if not lockstep:
-            node.subscribe("obs", self.on_obs)
         if lockstep:
             node.every(0.1, self.on_watch)
         else:
+            node.subscribe("obs", self.on_obs)
             node.every(FRAME_PERIOD / 2, self.on_tick)
 
     def state(self) -> dict:
