@@ -135,6 +135,7 @@ def test_an_info_query_that_comes_while_a_handler_runs_is_answered_after_it(bus)
         time.sleep(0.5)
         for k in range(5):
             pub.put(encode(Obs("fish1", 0, k, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, False, None, "p")))
+            time.sleep(0.005)  # the handler is running (for 50 ms) when the query comes
             infos = query_info(client, node.keys.infos("test"))
             assert [i.state["k"] for i in infos] == [k]
         hold["s"] = INFO_WAIT_S * 5
