@@ -215,10 +215,10 @@ class SimService:
             self.next_frame += 1
 
     def on_obs(self, msg, _key) -> None:
+        """Real time (a lockstep sim does not subscribe to obs): the run's done obs stops the fish."""
         if msg.done and msg.run == self.fish.run:
             self.run_over = True
-            if not self.lockstep:
-                self.stop("end_of_run")
+            self.stop("end_of_run")
 
     def on_watch(self, _now: float) -> None:
         """Lockstep: when no action has come for the step for RESEND_S, ask guidance whether the
