@@ -338,4 +338,9 @@ def query_info(session: zenoh.Session, key_expr: str, timeout: float = 2.0) -> l
     return out
 
 
+def fish_infos(session: zenoh.Session, keys: Keys, service: str, fish: str, timeout: float = 2.0) -> list[Info]:
+    """The Info replies of the instances of `service` that serve `fish` (their config's `fish`)."""
+    return [i for i in query_info(session, keys.infos(service), timeout) if i.config.get("fish") == fish]
+
+
 logging.getLogger("zenoh").setLevel(logging.WARNING)

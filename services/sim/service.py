@@ -57,7 +57,7 @@ import time
 from collections import deque
 
 from koi.proto import Pose
-from koi.services.runtime import Node, add_zenoh_flags, query_info
+from koi.services.runtime import Node, add_zenoh_flags, fish_infos
 from koi.services.sim.camera import FRAME_PERIOD, SOURCE, Camera
 from koi.services.sim.engines import RadioPhysicsFish, add_engine_flags, camera_spec, load_engine, make_fish
 from koi.services.sim.fishmodel import FishModel, FishModelError
@@ -234,11 +234,10 @@ class SimService:
 
     def _ask_guidance(self, resets: int, run: int) -> None:
         try:
-            infos = query_info(self.node.session, self.node.keys.infos("guidance"), timeout=ASK_S)
+            infos = fish_infos(self.node.session, self.node.keys, "guidance", self.node.fish, timeout=ASK_S)
         except Exception:  # the session closing: no answer, as from a guidance that is not there
             infos = []
-        ended = any(i.config.get("fish") == self.node.fish and i.state.get("run") == run and i.state.get("done") is True
-                    for i in infos)
+        ended = any(i.state.get("run") == run and i.state.get("done") is True for i in infos)
         self.node.call_soon(self._after_ask, resets, ended)
 
     def _after_ask(self, resets: int, ended: bool) -> None:

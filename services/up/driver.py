@@ -17,7 +17,7 @@ import zenoh
 
 from koi.proto import DecodeError, Keys, Path, Reset, Task, decode, encode
 from koi.services.runtime.bus import MSGPACK, declare_publisher
-from koi.services.runtime.node import query_info
+from koi.services.runtime.node import fish_infos
 from koi.services.up.procs import UpError
 
 
@@ -109,8 +109,7 @@ class Driver:
 
     def guidance_path_id(self, timeout: float = 1.0) -> set:
         """The path ids the guidance instances for this fish report."""
-        infos = query_info(self.session, self.keys.infos("guidance"), timeout)
-        return {i.state.get("path_id") for i in infos if i.config.get("fish") == self.fish}
+        return {i.state.get("path_id") for i in fish_infos(self.session, self.keys, "guidance", self.fish, timeout)}
 
     def send_path(self, path_id: str, control_points, timeout: float = 10.0) -> None:
         """Publish the path and wait until guidance holds it."""
