@@ -57,7 +57,12 @@ def main() -> int:
     children = []
     rounds = max(1, min(a.rounds, a.episodes))
     latencies, step_times, n_steps, setups = [], [], 0, []
-    BARE = (("actions", False, None), ("listen", True, None), ("listen100", True, 100))
+    BARE = (("actions", False, None, "runs as long as Koi's episodes; the client hears the actions only"),
+            ("listen", True, None, "runs as long as Koi's episodes; the client also hears every pose and obs and ends "
+                                   "a run on its done obs, as Koi's driver does: like for like"),
+            ("listen100", True, 100, "the same client on runs of 100 steps, the figure before 2026-12-24"))
+    """The bare loops each round is compared with: (name, the client listens, run length or None for
+    the round's episode lengths, what the printout calls it)."""
     koi_rates, bare_rates, bare_lat = [], {b[0]: [] for b in BARE}, {b[0]: [] for b in BARE}
     try:
         s, driver = start_sim_lab(out, children, ["--policy", a.policy])
@@ -80,7 +85,7 @@ def main() -> int:
                     step_times.append(log.poses[k + 1].stamp - log.poses[k].stamp)
             n_steps += round_steps
             koi_rates.append(round_steps / loop_s)
-            for name, listen, run_steps in BARE:
+            for name, listen, run_steps, _ in BARE:
                 runs = lengths if run_steps is None else [run_steps] * max(1, round_steps // run_steps)
                 bare = bare_topology(runs, logs, listen)
                 bare_rates[name].append(bare["steps"] / bare["seconds"])
@@ -104,10 +109,7 @@ def main() -> int:
     print(f"pose published -> action received: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
           f"max {lat.max():.2f} ms")
     print(f"pose k -> pose k+1 (one full step round): p50 {np.percentile(st, 50):.2f} ms, p99 {np.percentile(st, 99):.2f} ms")
-    for name, who in (("actions", "runs as long as Koi's episodes; the client hears the actions only"),
-                      ("listen", "runs as long as Koi's episodes; the client also hears every pose and obs and ends "
-                                 "a run on its done obs, as Koi's driver does: like for like"),
-                      ("listen100", "the same client on runs of 100 steps, the figure before 2026-12-24")):
+    for name, _, _, who in BARE:
         rates = bare_rates[name]
         blat = np.array(bare_lat[name]) * 1e3
         ratios = [k / b for k, b in zip(koi_rates, rates)]
