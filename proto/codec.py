@@ -180,6 +180,8 @@ def _obs_semantics(msg) -> None:
         raise DecodeError(f"obs.t_a: must be 0 or 1, got {msg.t_a}")
     if msg.reason is not None and msg.reason not in REASONS:
         raise DecodeError(f"obs.reason: {msg.reason!r} is not one of {', '.join(REASONS)}")
+    if msg.s_left is not None and msg.s_left < 0:
+        raise DecodeError(f"obs.s_left: must be >= 0 m, got {msg.s_left}")
 
 
 def _action_semantics(msg) -> None:

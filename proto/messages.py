@@ -70,6 +70,7 @@ class Obs:
     reason: str | None
     path_id: str
     seq: int | None = None
+    s_left: float | None = None
 
 
 @dataclass

@@ -15,7 +15,7 @@ from koi.proto.messages import MESSAGE_TYPES, POLICY_FORMATS, POSE_SOURCES, REAS
 
 _ENUMS = {("pose", "source"): list(POSE_SOURCES), ("obs", "reason"): list(REASONS),
           ("policy", "format"): list(POLICY_FORMATS)}
-_RANGES = {("action", "m"): (0, 6), ("obs", "t_a"): (0, 1)}
+_RANGES = {("action", "m"): (0, 6), ("obs", "t_a"): (0, 1), ("obs", "s_left"): (0.0, None)}
 
 
 def _field_schema(type_name: str, name: str, base: type, json_form: bool) -> dict:
@@ -39,7 +39,10 @@ def _field_schema(type_name: str, name: str, base: type, json_form: bool) -> dic
     if (type_name, name) in _ENUMS:
         s["enum"] = _ENUMS[(type_name, name)]
     if (type_name, name) in _RANGES:
-        s["minimum"], s["maximum"] = _RANGES[(type_name, name)]
+        lo, hi = _RANGES[(type_name, name)]
+        s["minimum"] = lo
+        if hi is not None:
+            s["maximum"] = hi
     return s
 
 

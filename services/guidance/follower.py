@@ -6,6 +6,7 @@ observation of `koi.services.guidance.task.observe`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,8 @@ class StepResult:
     done: bool
     reason: str | None
     at_end: bool
+    s_left: float = math.inf
+    """Arc length from the projection P to the path's end, m (inf where the end does not count)."""
 
 
 class Follower:
@@ -68,9 +71,10 @@ class Follower:
                             first=np.array([first]))
             o = StepObs(*(int(f[0]) if f.dtype.kind in "iub" else float(f[0]) for f in (a.t_a, a.v, a.d, a.alpha, a.beta,
                                                                                           a.reward, a.done)),
-                        proj=Projection(*(f[0].item() for f in (getattr(a.proj, n) for n in FIELDS))))
+                        proj=Projection(*(f[0].item() for f in (getattr(a.proj, n) for n in FIELDS))),
+                        s_left=float(a.s_left[0]))
         v = o.v / n_steps  # 0 on the first pose seen: nothing to measure from
         self._last = (k, x, y, int(o.proj.i))
         code = int(o.done)
         return StepResult(k, int(o.t_a), v, o.d, o.alpha, o.beta, o.reward, code != 0, REASON_NAMES[code],
-                          bool(o.proj.at_end))
+                          bool(o.proj.at_end), o.s_left)

@@ -275,6 +275,17 @@ def signed_distance(x, y, proj: Projection):
     return xp.where(cross > 0, -r, r)  # (not a sign times r: numpy makes the sign float64, and d with it)
 
 
+def arc_left(table: PathTable, i, rows=None):
+    """The arc length from the projection P to the path's end, m (>= 0), for P's nearest sample i
+    (`Projection.i`): the path's length less sample i's arc length i * ds, so to within ds / 2; 0
+    at the end point (the last sample's i * ds is at least the length)."""
+    xp = array_namespace(i)
+    if xp is SCALAR:
+        return max(_path_row(table, rows).length - i * table.ds, 0.0)
+    L = _row(table.length, rows)
+    return xp.clip(L - xp.astype(i, L.dtype) * table.ds, 0.0, None)
+
+
 def path_angle(proj: Projection):
     """Direction of the tangent ray l_P, rad."""
     xp = array_namespace(proj.tx)

@@ -76,7 +76,7 @@ class PathTable:
         t = np.asarray(self.taylor[:, :, :n], dtype=np.float64)  # path 0's samples come first
         taylor = (t[:, 0] + 1j * t[:, 1]).T.tolist()
         line = None if self.line is None else tuple(np.asarray(self.line[0], dtype=np.float64).tolist())
-        return PathRow(line, px, py, px.tolist(), py.tolist(), w.tolist(), taylor, n - 1)
+        return PathRow(line, px, py, px.tolist(), py.tolist(), w.tolist(), taylor, n - 1, float(self.length[0]))
 
     def row(self, r: int) -> "PathRow":
         """Path r for one fish on floats: `row0` for path 0; any other path read in place from the
@@ -92,7 +92,7 @@ class PathTable:
             line = None if self.line is None else tuple(np.asarray(self.line[r], dtype=np.float64).tolist())
             px, py = self.px[r, :n], self.py[r, :n]
             row = self._rows[r] = PathRow(line, px, py, _Floats(px), _Floats(py), _Floats(self.w[r, :n]),
-                                          _TaylorAt(self.taylor, r * S), n - 1)
+                                          _TaylorAt(self.taylor, r * S), n - 1, float(self.length[r]))
         return row
 
     @cached_property
@@ -137,7 +137,8 @@ class PathRow:
     (ax, ay, tx, ty, L) as floats for a straight path (None for a curve), the valid samples as numpy
     arrays (px, py: window searches) and as sequences of floats (px_list, py_list, w_list: single
     samples), taylor the Taylor coefficients of each valid sample as complex numbers x + iy (a
-    `bezier.LocalCurve` on floats), `last` the index of the last valid sample. Path 0's (`row0`)
+    `bezier.LocalCurve` on floats), `last` the index of the last valid sample, `length` the arc
+    length (m). Path 0's (`row0`)
     are lists, made once; another path's (`PathTable.row`) convert each sample as it is read."""
 
     line: tuple | None
@@ -148,6 +149,7 @@ class PathRow:
     w_list: object
     taylor: object
     last: int
+    length: float
 
 
 class _Floats:

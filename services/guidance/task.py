@@ -5,14 +5,17 @@ pose k; action k is decided on observation k and moves the fish to pose k+1; the
 k+1 is r_k. v(k) is measured: |p(k) - p(k-1)| / h, 0 at k = 0.
 
 `observe` is the one implementation of s_k = [t_a, v, d, alpha, beta] and the reward and
-termination of a pose; the guidance service and the batched trainer both call it.
+termination of a pose; the guidance service and the batched trainer both call it. Beside s_k it
+gives s_left, the arc length still ahead of the projection P (m): what a policy that sees the
+path's end (`see_end`) reads besides s_k, since s_k holds no distance along the path.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-from koi.services.arrays import array_namespace, dtype_of
+from koi.services.arrays import SCALAR, array_namespace, dtype_of
 
 from koi.services.guidance import geometry
 from koi.services.guidance.geometry import R_E
@@ -47,6 +50,16 @@ def termination(d, k, at_end, k_max: int = K_MAX, R_E: float = R_E, end_counts=T
     return xp.where(xp.abs(d) >= R_E, OFF_PATH, code)
 
 
+def end_ahead(table: PathTable, i, rows=None, end_counts=True):
+    """s_left: the arc length from the projection P (nearest sample i) to the path's end, m
+    (`geometry.arc_left`); inf where the end does not count (end_counts False: open water)."""
+    left = geometry.arc_left(table, i, rows)
+    if end_counts:
+        return left
+    xp = array_namespace(left)
+    return math.inf if xp is SCALAR else xp.full_like(left, math.inf)
+
+
 @dataclass
 class StepObs:
     """Everything guidance derives from the pose that starts step k, each field shaped [N]."""
@@ -59,6 +72,7 @@ class StepObs:
     reward: object  # reward of this pose (0 at k = 0)
     done: object  # termination code (NOT_DONE, OFF_PATH, ...)
     proj: geometry.Projection
+    s_left: object = None  # arc length from P to the path's end, m (inf where the end does not count)
 
     def vector(self):
         """s_k as an [N, 5] array in OBS_ORDER (one fish on floats: a list of 5)."""
@@ -95,4 +109,4 @@ def observe(table: PathTable, x, y, yaw, k, x_prev, y_prev, i_prev, h: float = 0
     v = xp.where(zero, xp.zeros_like(x), xp.sqrt((x - x_prev) ** 2 + (y - y_prev) ** 2) / h)
     r = xp.where(zero, xp.zeros_like(x), reward(d))
     done = termination(d, k, proj.at_end, k_max, end_counts=end_counts)
-    return StepObs(k % 2, v, d, alpha, beta, r, done, proj)
+    return StepObs(k % 2, v, d, alpha, beta, r, done, proj, end_ahead(table, proj.i, rows, end_counts))

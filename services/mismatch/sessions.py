@@ -170,9 +170,12 @@ def generate(spec: SessionSpec, out: Path) -> dict:
                 z = (seen[-1].x, seen[-1].y, seen[-1].yaw)
             o = follower.observe(run, k, *z)
             put("obs", Obs(fish=spec.fish, run=run, k=k, stamp=tick + 0.005, t_a=o.t_a, v=o.v, d=o.d, alpha=o.alpha,
-                           beta=o.beta, reward=o.reward, done=o.done, reason=o.reason, path_id=f"run{run}"), tick + 0.005)
+                           beta=o.beta, reward=o.reward, done=o.done, reason=o.reason, path_id=f"run{run}",
+                           s_left=o.s_left), tick + 0.005)
             if o.done:
                 break
+            if getattr(policy, "see_end", False):
+                policy.see_s_left(o.s_left)
             m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
             t_act = tick + spec.loop_latency
             # the step in force runs on to the action's stamp, then the new one starts

@@ -2,7 +2,9 @@
 
 Subscribes `<prefix>/<fish>/obs`, publishes `<prefix>/<fish>/action` for every observation that
 is not `done`, with the same `run` and `k` and the deciding policy's name and version in
-`policy`. The policy's per-run state is reset at k = 0.
+`policy`. The policy's per-run state is reset at k = 0. A learned policy trained with `see_end`
+is handed each obs's `s_left` (the arc length to the path's end) before it decides; an obs
+without it leaves the policy's input at its default (an end too far ahead to matter).
 
 Hot swap: the service also subscribes `<prefix>/policy/<name>` (`--name`, default the fish's
 name). An update is checked off the event loop by one worker thread (sha256 of the blob, it loads,
@@ -119,6 +121,8 @@ class PolicyService:
         for a step whose pose or path has not arrived (counted `nopose.obs`, `nopath.obs`)."""
         p, fb = self.policy, self.fallback
         obs = (msg.t_a, msg.v, msg.d, msg.alpha, msg.beta)
+        if getattr(p, "see_end", False):
+            p.see_s_left(msg.s_left)  # nil (an obs from a guidance that does not send it): the input's default
         if not getattr(p, "needs_pose", False):
             return p.act(*obs), p.name
         if msg.path_id != self.path_id:

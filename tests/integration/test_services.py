@@ -10,6 +10,7 @@ import pytest
 
 from koi.proto import Action, Keys, Path, Reset, decode, encode
 from koi.services.guidance.curves import episode_curve
+from koi.services.guidance.follower import Follower
 from koi.services.loop import run_episode
 from koi.services.policy.los import LOSPolicy
 from koi.services.sim.surrogate import SurrogateModel
@@ -44,11 +45,12 @@ def test_own_client_replaces_the_policy(bus):
     P, start = episode_curve("bezier6", 21, 0)
     policy = LOSPolicy()
     model = SurrogateModel.default()
-    poses, done = {}, threading.Event()
+    poses, lefts, done = {}, {}, threading.Event()
     act_pub = s.declare_publisher(KEYS.fish("fish1", "action"))
 
     def on_obs(sample):
         o = decode("obs", sample.payload.to_bytes())
+        lefts[o.k] = o.s_left
         if o.done:
             done.set()
             return
@@ -69,6 +71,9 @@ def test_own_client_replaces_the_policy(bus):
     ref = run_episode(model, P, start, LOSPolicy())
     expected = [(st["x"], st["y"], st["yaw"]) for st in ref["steps"]]
     assert [poses[k] for k in range(len(ref["steps"]))] == expected
+    follower = Follower(P)  # each obs carries s_left, the arc length to the path's end
+    assert [lefts[k] for k in range(len(expected))] == [follower.observe(1, k, *p).s_left for k, p in enumerate(expected)]
+    assert lefts[len(expected) - 1] == 0.0
     # the same run number again starts afresh
     done.clear()
     poses.clear()

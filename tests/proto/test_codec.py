@@ -9,7 +9,7 @@ from koi.proto import MAX_PAYLOAD_BYTES, Action, DecodeError, Info, Obs, Path, P
 
 SAMPLES = {
     "pose": Pose("fish1", 7, 1.7e9, 1.25, 0.5, -3.0, "sim", k=3, run=2, t=1.5),
-    "obs": Obs("fish1", 2, 3, 1.7e9, 1, 0.29, -0.05, 0.1, -0.2, 0.92, False, None, "p1", seq=4),
+    "obs": Obs("fish1", 2, 3, 1.7e9, 1, 0.29, -0.05, 0.1, -0.2, 0.92, False, None, "p1", seq=4, s_left=1.25),
     "action": Action("fish1", 2, 3, 1.7e9, 6, 0.35, "los/1", seq=9),
     "path": Path("fish1", "p1", [[0.3, 1.0], [1.5, 1.8], [2.7, 1.0]]),
     "reset": Reset("fish1", 2, 0.3, 0.9, 0.1),
@@ -36,6 +36,15 @@ def test_optional_fields_may_be_absent_or_nil():
     body["run"] = None
     msg = decode("pose", msgpack.packb(body))
     assert msg.k is None and msg.run is None and msg.t == 1.5
+
+
+def test_an_obs_without_s_left_decodes_and_a_negative_one_is_refused():
+    body = raw("obs")
+    del body["s_left"]  # a guidance that does not send it
+    assert decode("obs", msgpack.packb(body)).s_left is None
+    body["s_left"] = -0.01
+    with pytest.raises(DecodeError, match=r"obs\.s_left: must be >= 0"):
+        decode("obs", msgpack.packb(body))
 
 
 def test_unknown_fields_are_ignored():

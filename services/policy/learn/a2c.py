@@ -128,7 +128,8 @@ def greedy_eval(actor: nn.Module, env: FishEnv) -> float:
     result = torch.full((env.n,), float("nan"))
     with torch.no_grad():
         for _ in range(env.cfg.k_max + 1):
-            a = torch.argmax(actor(obs.float(), env.last_actions(), obs_delta(obs, prev).float()), dim=-1)
+            a = torch.argmax(actor(obs.float(), env.last_actions(), obs_delta(obs, prev).float(), env.ends_ahead()),
+                             dim=-1)
             new, _, done, info = env.step(a)
             prev, obs = torch.where(done[:, None], new, obs), new
             first = done & torch.isnan(result)

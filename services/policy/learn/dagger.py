@@ -5,7 +5,8 @@ torch over every fish of the batched environment): it knows the pose, the path a
 student sees only s_k = [t_a, v, d, alpha, beta] (with the camera-like noise of the recipe) and,
 if its net has `last_action`, the action its fish swam in the previous step (exact: the policy
 service knows what it sent), and if it has `last_obs`, the change of what it saw since the
-previous step (`obs_delta`, noise and all, as the policy service computes it). Each round the fish
+previous step (`obs_delta`, noise and all, as the policy service computes it), and if it has
+`see_end`, the arc length left to its path's end (`s_left`, as guidance sends it). Each round the fish
 swim `steps_per_round` steps; the teacher labels every state they visit; the student is fitted to
 all labels so far (cross-entropy against soft labels: the softmin of the teacher's least cost of
 each first action, temperature `tau` metres, so near-ties between actions teach a near-even choice
@@ -89,8 +90,9 @@ class Dagger:
         for _ in range(self.cfg.steps_per_round):
             for j, env in enumerate(envs):
                 m_t, cost = self.label(env)
-                # [N, 11]: s_k, m_prev, s_k - s_{k-1}
-                seen = torch.cat([obs[j].float(), env.last_actions(), obs_delta(obs[j], prev[j]).float()], dim=1)
+                # [N, 12]: s_k, m_prev, s_k - s_{k-1}, s_left
+                seen = torch.cat([obs[j].float(), env.last_actions(), obs_delta(obs[j], prev[j]).float(),
+                                  env.ends_ahead()], dim=1)
                 self.obs.append(seen.cpu())
                 self.labels.append(soft_labels(cost, self.cfg.tau).float().cpu())
                 self.physics.append(isinstance(env, PhysicsFishEnv))
@@ -120,10 +122,10 @@ class Dagger:
         return teacher(env, self.mpc)
 
     def _logits(self, seen: torch.Tensor) -> torch.Tensor:
-        """The student's logits for stored inputs [B, 11] (s_k, m_prev, obs_delta; a net reads
-        what it was built with)."""
+        """The student's logits for stored inputs [B, 12] (s_k, m_prev, obs_delta, s_left; a net
+        reads what it was built with)."""
         seen = seen.to(next(self.actor.parameters()).device)
-        return self.actor(seen[:, :5], seen[:, 5:6], seen[:, 6:11])
+        return self.actor(seen[:, :5], seen[:, 5:6], seen[:, 6:11], seen[:, 11:12])
 
     def fit(self, updates: int) -> float:
         """`updates` minibatch steps of cross-entropy on all labels so far; the last minibatch's loss."""

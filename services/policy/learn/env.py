@@ -363,6 +363,11 @@ class FishEnv:
         as a float [N, 1], M_PREV_DEFAULT (the straight action) before its first step."""
         return torch.where(self.m_prev < 0, M_PREV_DEFAULT, self.m_prev).to(torch.float32)[:, None]
 
+    def ends_ahead(self):
+        """What a policy with `see_end` is given beside s_k: each fish's s_left [N, 1] float32, the
+        arc length from its projection P to its path's end (m; `task.end_ahead`), inf on open water."""
+        return task.end_ahead(self.table, self.i_prev, self.rows, self.end_counts).to(torch.float32)[:, None]
+
     # --- step -----------------------------------------------------------------------------------
     def _motion(self, x0, y0, yaw0, k0, m, D, A, m_prev, turn_prev, t_session):
         """Where every fish's step under action m [N] takes it: (x, y, yaw, the step's turn); here

@@ -7,7 +7,9 @@ step's action index, 0..6), with an initializer default [[3]] (M_PREV_DEFAULT): 
 only `obs` as the model's input and `m_prev` among its overridable initializers, so a caller that
 knows nothing of it still runs the model (as if every step followed the straight action), and the
 policy service feeds the action it sent. A net with `last_obs` has likewise `obs_delta` float32
-[batch or 1, 5] (s_k - s_{k-1}), default zeros [1, 5] (no change: a run's first step)."""
+[batch or 1, 5] (s_k - s_{k-1}), default zeros [1, 5] (no change: a run's first step), and a net
+with `see_end` `s_left` float32 [batch or 1, 1] (the arc length from P to the path's end, m),
+default [[S_LEFT_FAR]] (an end too far ahead to matter)."""
 
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ import numpy as np
 import torch
 
 from koi.services.policy.base import M_PREV_DEFAULT
-from koi.services.policy.learn.nets import PolicyNet
+from koi.services.policy.learn.nets import S_LEFT_FAR, PolicyNet
 
 OPSET = 18
 
@@ -37,6 +39,8 @@ def export_onnx(actor: PolicyNet, path: str | Path, metadata: dict | None = None
         extra["m_prev"] = np.full((1, 1), M_PREV_DEFAULT, np.float32)
     if actor.last_obs:
         extra["obs_delta"] = np.zeros((1, 5), np.float32)
+    if actor.see_end:
+        extra["s_left"] = np.full((1, 1), S_LEFT_FAR, np.float32)
     kwargs = {name: torch.from_numpy(np.repeat(v, 2, axis=0)) for name, v in extra.items()}
     for name in extra:
         names.append(name)
@@ -75,8 +79,9 @@ def export_onnx(actor: PolicyNet, path: str | Path, metadata: dict | None = None
 
 
 class OnnxPolicyRunner:
-    """Runs a policy.onnx with onnxruntime: obs [B, 5] (and m_prev [B, 1], obs_delta [B, 5], where
-    the model has those overridable inputs: `last_action`, `last_obs`) -> logits [B, 7] (numpy float32)."""
+    """Runs a policy.onnx with onnxruntime: obs [B, 5] (and m_prev [B, 1], obs_delta [B, 5], s_left
+    [B, 1], where the model has those overridable inputs: `last_action`, `last_obs`, `see_end`) ->
+    logits [B, 7] (numpy float32)."""
 
     def __init__(self, source):
         import onnxruntime as ort
@@ -92,11 +97,14 @@ class OnnxPolicyRunner:
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         overridable = {i.name for i in self.session.get_overridable_initializers()}
         self.last_action, self.last_obs = "m_prev" in overridable, "obs_delta" in overridable
+        self.see_end = "s_left" in overridable
 
-    def __call__(self, obs, m_prev=None, obs_delta=None):
+    def __call__(self, obs, m_prev=None, obs_delta=None, s_left=None):
         feed = {"obs": np.asarray(obs, dtype=np.float32)}
         if m_prev is not None and self.last_action:
             feed["m_prev"] = np.asarray(m_prev, dtype=np.float32)
         if obs_delta is not None and self.last_obs:
             feed["obs_delta"] = np.asarray(obs_delta, dtype=np.float32)
+        if s_left is not None and self.see_end:
+            feed["s_left"] = np.asarray(s_left, dtype=np.float32)
         return self.session.run(None, feed)[0]

@@ -12,7 +12,11 @@ One built with `last_obs` also sees obs_delta = s_k - s_{k-1} (`koi.services.pol
 zeros at a run's first step), scaled by OBS_DELTA_SCALE, through its own weights `delta`
 (Linear(5, first hidden), no bias): how the fish's heading, distance and speed are changing,
 which a body's turn rate and beat show and one observation does not. Its default, zeros [1, 5],
-adds nothing.
+adds nothing. One built with `see_end` also sees s_left, the arc length from the projection P to
+the path's end (m; `koi.services.guidance.task.end_ahead`), as 1 - min(s_left, S_END) / S_END
+through its own weights `end` (Linear(1, first hidden), no bias): 0 while the end is S_END or
+more ahead (its default, S_LEFT_FAR, and inf on open water add nothing), 1 at the end. s_k holds
+no distance along the path, so without it a policy cannot plan where its last stride lands.
 
 A checkpoint (`policy.pt`, torch.save of a dict of plain types and tensors, loadable with
 weights_only=True) holds: format "koi-policy", format_version, algo, net (hidden sizes,
@@ -39,6 +43,12 @@ OBS_SCALE = (1.0, 0.3, R_E, math.pi, math.pi)
 """Each observation is divided by this before the first layer: t_a, v (m/s), d (m), alpha, beta (rad)."""
 OBS_DELTA_SCALE = (1.0, 0.06, R_E / 5, math.pi / 5, math.pi / 5)
 """obs_delta is divided by this: a step's changes are a fifth or less of the observation's range."""
+S_END = 0.6
+"""How far ahead a net with `see_end` sees the path's end, m: about 3.5 strides of the fastest
+action (0.17 m), the teacher's 3-step look-ahead and a little more."""
+S_LEFT_FAR = 1000.0
+"""The s_left a net with `see_end` is given where none is known (the ONNX input's default), m:
+far enough that the end adds nothing."""
 N_ACTIONS = 7
 FORMAT = "koi-policy"
 FORMAT_VERSION = 1
@@ -57,31 +67,39 @@ def mlp(n_in: int, n_out: int, hidden: tuple[int, ...], activation: str) -> nn.S
 
 class PolicyNet(nn.Module):
     """Actor: obs [B, 5] (and, with `last_action`, m_prev [B, 1] or [1, 1]; with `last_obs`,
-    obs_delta [B, 5] or [1, 5]) -> logits [B, 7]. The paper's network: one hidden layer of 20
-    units, neither extra input."""
+    obs_delta [B, 5] or [1, 5]; with `see_end`, s_left [B, 1] or [1, 1]) -> logits [B, 7]. The
+    paper's network: one hidden layer of 20 units, no extra input."""
 
     def __init__(self, hidden: tuple[int, ...] = (20,), activation: str = "tanh", last_action: bool = False,
-                 last_obs: bool = False):
+                 last_obs: bool = False, see_end: bool = False):
         super().__init__()
         self.hidden, self.activation = tuple(hidden), activation
-        self.last_action, self.last_obs = bool(last_action), bool(last_obs)
+        self.last_action, self.last_obs, self.see_end = bool(last_action), bool(last_obs), bool(see_end)
         self.register_buffer("obs_scale", torch.tensor(OBS_SCALE, dtype=torch.float32))
         self.mlp = mlp(5, N_ACTIONS, self.hidden, activation)
-        if (self.last_action or self.last_obs) and not self.hidden:
-            raise ValueError("a policy with last_action or last_obs needs a hidden layer")
+        if self.extra_inputs and not self.hidden:
+            raise ValueError("a policy with last_action, last_obs or see_end needs a hidden layer")
         if self.last_action:
             self.prev = nn.Linear(1, self.hidden[0], bias=False)
         if self.last_obs:
             self.register_buffer("delta_scale", torch.tensor(OBS_DELTA_SCALE, dtype=torch.float32))
             self.delta = nn.Linear(5, self.hidden[0], bias=False)
+        if self.see_end:
+            self.end = nn.Linear(1, self.hidden[0], bias=False)
+
+    @property
+    def extra_inputs(self) -> bool:
+        """Whether the net reads anything beside obs."""
+        return self.last_action or self.last_obs or self.see_end
 
     def forward(self, obs: torch.Tensor, m_prev: torch.Tensor | None = None,
-                obs_delta: torch.Tensor | None = None) -> torch.Tensor:
+                obs_delta: torch.Tensor | None = None, s_left: torch.Tensor | None = None) -> torch.Tensor:
         """m_prev (action indices as floats, [B, 1] or [1, 1]; default M_PREV_DEFAULT) is used only by
         a net with `last_action`, obs_delta ([B, 5] or [1, 5]; default zeros) only by one with
-        `last_obs`; the others ignore them."""
+        `last_obs`, s_left (m, [B, 1] or [1, 1]; default S_LEFT_FAR) only by one with `see_end`; the
+        others ignore them."""
         x = obs / self.obs_scale
-        if not (self.last_action or self.last_obs):
+        if not self.extra_inputs:
             return self.mlp(x)
         h = self.mlp[0](x)
         if self.last_action:
@@ -90,13 +108,15 @@ class PolicyNet(nn.Module):
             h = h + self.prev((m_prev.to(x.dtype) - 3.0) / 3.0)
         if self.last_obs and obs_delta is not None:
             h = h + self.delta(obs_delta.to(x.dtype) / self.delta_scale)
+        if self.see_end and s_left is not None:
+            h = h + self.end(1.0 - torch.clamp(s_left.to(x.dtype), max=S_END) / S_END)
         return self.mlp[1:](h)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, m_prev: torch.Tensor | None = None,
-            obs_delta: torch.Tensor | None = None) -> torch.Tensor:
+            obs_delta: torch.Tensor | None = None, s_left: torch.Tensor | None = None) -> torch.Tensor:
         """Greedy action indices [B] (the deployment rule: highest probability)."""
-        return torch.argmax(self(obs, m_prev, obs_delta), dim=-1)
+        return torch.argmax(self(obs, m_prev, obs_delta, s_left), dim=-1)
 
 
 class ValueNet(nn.Module):
@@ -138,7 +158,7 @@ def make_checkpoint(actor: PolicyNet, algo: str, actions, model: dict, config: d
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION, "algo": algo,
         "net": {"hidden": list(actor.hidden), "activation": actor.activation, "last_action": actor.last_action,
-                "last_obs": actor.last_obs},
+                "last_obs": actor.last_obs, "see_end": actor.see_end},
         "actor": {k: v.detach().cpu() for k, v in actor.state_dict().items()},
         "critic": {k: v.detach().cpu() for k, v in critic.state_dict().items()} if critic is not None else None,
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
@@ -169,7 +189,7 @@ def load_checkpoint(source) -> tuple[PolicyNet, dict]:
     try:
         net = ck["net"]
         actor = PolicyNet(tuple(net["hidden"]), net["activation"], bool(net.get("last_action", False)),
-                          bool(net.get("last_obs", False)))
+                          bool(net.get("last_obs", False)), bool(net.get("see_end", False)))
         actor.load_state_dict(ck["actor"])
     except Exception as exc:
         raise CheckpointError(f"checkpoint weights do not fit the network ({str(exc)[:200]})") from None

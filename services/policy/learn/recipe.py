@@ -41,7 +41,11 @@ Why each choice (the figures are in the README and on the learning issue):
   observation since the previous step (`last_obs`, `--last-obs on|off`, on: a third ONNX input
   `obs_delta`, default zeros), which shows how fast the heading and distance are changing: with
   it the student follows the physics fish at 0.939 x LOS (95 % 0.907-0.971) instead of 0.968
-  (0.932-1.007), the surrogate at 0.848 instead of 0.864.
+  (0.932-1.007), the surrogate at 0.848 instead of 0.864. And the arc length from its projection
+  to the path's end (`see_end`, `--see-end on|off`, on: a fourth ONNX input `s_left`, default
+  far; guidance sends it in each obs): s_k holds no distance along the path, so without it the
+  student cannot plan where its last stride lands, the pose whose distance to the end point is
+  the run's last |d| and often its e_max; its teacher, which sees the path, does.
 - Physics rounds (`physics_rounds` 3, `--physics-rounds N`): after the stop rule, N more
   student-driven rounds with `physics_envs` (96) physics fish (the torch port, `--fish-model`)
   beside the surrogate's. Their states are labelled by `physics_teacher` (`--physics-teacher`):
@@ -58,7 +62,7 @@ Why each choice (the figures are in the README and on the learning issue):
   physics fish's labels (0.3 did no better).
 Explicit flags override the recipe (`--envs`, `--hidden`, `--lr`, `--obs-noise`, `--randomize-D`,
 `--randomize-A`, `--randomize-speed`, `--d0`, `--alpha0`, `--curve`, `--max-seconds`,
-`--teacher-horizon`, `--recoil`, `--last-action`, `--last-obs`, `--physics-rounds`, `--physics-envs`,
+`--teacher-horizon`, `--recoil`, `--last-action`, `--last-obs`, `--see-end`, `--physics-rounds`, `--physics-envs`,
 `--physics-teacher`, `--physics-share`, ...);
 train.json records the recipe and what was overridden. SIGINT or SIGTERM ends the round in
 progress and writes the policy so far (train.json: `"complete": false`; exit status 128 + signal).
@@ -105,6 +109,7 @@ DEPLOY = {
     "recoil": [0.0, 0.0],
     "last_action": True,
     "last_obs": True,
+    "see_end": True,
     "physics_rounds": 3,
     "physics_envs": 96,
     "physics_teacher": "oracle",
@@ -117,7 +122,7 @@ OVERRIDABLE = {"envs": "envs", "curve": "curve", "d0": "d0", "alpha0": "alpha0",
                "randomize_D": "randomize_D", "randomize_A": "randomize_A", "randomize_bias": "randomize_bias",
                "randomize_split": "randomize_split", "randomize_speed": "randomize_speed", "hidden": "hidden", "lr": "lr",
                "teacher_horizon": "teacher_horizon", "recoil": "recoil", "last_action": "last_action",
-               "last_obs": "last_obs",
+               "last_obs": "last_obs", "see_end": "see_end",
                "physics_rounds": "physics_rounds", "physics_envs": "physics_envs",
                "physics_teacher": "physics_teacher", "physics_share": "physics_share", "max_seconds": "max_seconds"}
 """Recipe setting -> the koi train flag (argparse dest) that overrides it."""
@@ -143,7 +148,7 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
     from koi.services.policy.learn.train import _cpu_copy, write_outputs
 
     rec, over = settings(explicit)
-    for key in ("last_action", "last_obs"):
+    for key in ("last_action", "last_obs", "see_end"):
         if isinstance(rec[key], str):  # the flag's on / off
             rec[key] = rec[key] == "on"
     torch.manual_seed(a.seed)
@@ -163,7 +168,8 @@ def run(a, explicit: dict, model, out: Path, log=print, fish_model=None) -> dict
     if n_line:
         envs.append(FishEnv(EnvConfig(n_envs=n_line, curve="line", d0=tuple(rec["line_d0"]), seed=a.seed * 1000 + 1,
                                       **common)))
-    actor = PolicyNet(tuple(rec["hidden"]), last_action=rec["last_action"], last_obs=rec["last_obs"]).to(a.device)
+    actor = PolicyNet(tuple(rec["hidden"]), last_action=rec["last_action"], last_obs=rec["last_obs"],
+                      see_end=rec["see_end"]).to(a.device)
     cfg = DaggerConfig(horizon=rec["teacher_horizon"], lr=rec["lr"], physics_share=rec["physics_share"])
     mpc = MPCConfig(horizon=cfg.horizon)
     oracle = MPCConfig(horizon=ORACLE_HORIZON) if rec["physics_teacher"] == "oracle" else None

@@ -102,6 +102,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--last-obs", choices=("on", "off"), help="--recipe deploy: on: the policy also sees how its "
                     "observation changed since the previous step (a third ONNX input, obs_delta, default zeros; the "
                     "policy service keeps the previous observation) (default on)")
+    ap.add_argument("--see-end", choices=("on", "off"), help="--recipe deploy: on: the policy also sees the arc "
+                    "length from its projection to the path's end (a fourth ONNX input, s_left, m, default far; "
+                    "guidance sends it in each obs), so it can plan where its last stride lands (default on)")
     ap.add_argument("--physics-rounds", type=COUNT, metavar="N", help="--recipe deploy: N more "
                     "student-driven rounds after its stop rule with the physics fish's torch port beside the "
                     "surrogate's fish (--physics-teacher labels its states; --fish-model picks the fish; none if "
@@ -223,8 +226,8 @@ def main(argv=None) -> int:
         ap.error(f"--randomize-speed: {problem}")
     if a.recipe:
         return _main_recipe(ap, a, argv)
-    for flag in ("teacher_horizon", "recoil", "last_action", "last_obs", "physics_rounds", "physics_envs", "physics_teacher",
-                 "physics_share"):
+    for flag in ("teacher_horizon", "recoil", "last_action", "last_obs", "see_end", "physics_rounds", "physics_envs",
+                 "physics_teacher", "physics_share"):
         if getattr(a, flag) is not None:
             ap.error(f"--{flag.replace('_', '-')} belongs to --recipe deploy")
     d = DEFAULTS[a.algo]
@@ -520,7 +523,7 @@ def write_outputs(out: Path, ck: dict, actor_cpu: PolicyNet, history: list[float
 
 def _cpu_copy(actor: torch.nn.Module) -> PolicyNet:
     """The actor's weights in a PolicyNet on the CPU, in eval mode (training goes on with the original)."""
-    net = PolicyNet(tuple(actor.hidden), actor.activation, actor.last_action, actor.last_obs)
+    net = PolicyNet(tuple(actor.hidden), actor.activation, actor.last_action, actor.last_obs, actor.see_end)
     net.load_state_dict({k: v.detach().cpu() for k, v in actor.state_dict().items()})
     return net.eval()
 

@@ -222,10 +222,10 @@ def test_one_fish_as_plain_floats_gives_the_batchs_numbers(degree):
             for f in range(n):
                 s = task.observe(table, float(pts[f, 0]), float(pts[f, 1]), float(yaw[f]), int(k[f]), float(prev[f, 0]),
                                  float(prev[f, 1]), int(i0[f]), first=first)
-                got = [s.t_a, s.v, s.d, s.alpha, s.beta, s.reward, s.proj.px, s.proj.py, s.proj.w]
+                got = [s.t_a, s.v, s.d, s.alpha, s.beta, s.reward, s.proj.px, s.proj.py, s.proj.w, s.s_left]
                 assert all(type(v) in (int, float) for v in got)
                 want = [batch.t_a[f], batch.v[f], batch.d[f], batch.alpha[f], batch.beta[f], batch.reward[f],
-                        batch.proj.px[f], batch.proj.py[f], batch.proj.w[f]]
+                        batch.proj.px[f], batch.proj.py[f], batch.proj.w[f], batch.s_left[f]]
                 np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
                 assert s.proj.i == batch.proj.i[f] and s.done == batch.done[f] and s.proj.at_end == batch.proj.at_end[f]
 
@@ -258,8 +258,9 @@ def test_one_fish_on_floats_follows_any_path_of_a_table(degree, dtype):
             vec = s.vector()
             assert type(vec) is list and all(type(v) is float for v in vec)
             np.testing.assert_allclose(vec, batch.vector()[f], rtol=0, atol=tol)
-            np.testing.assert_allclose([s.proj.px, s.proj.py, s.proj.w],
-                                       [batch.proj.px[f], batch.proj.py[f], batch.proj.w[f]], rtol=0, atol=tol)
+            np.testing.assert_allclose([s.proj.px, s.proj.py, s.proj.w, s.s_left],
+                                       [batch.proj.px[f], batch.proj.py[f], batch.proj.w[f], batch.s_left[f]],
+                                       rtol=0, atol=tol)
             assert s.proj.i == batch.proj.i[f] and s.done == batch.done[f]
     assert table.row(0) is table.row0
 

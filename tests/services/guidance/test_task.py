@@ -7,6 +7,7 @@ import pytest
 
 from koi.services.guidance import metrics, task
 from koi.services.guidance.task import END_OF_PATH, NOT_DONE, OFF_PATH, R_B, TIME_LIMIT
+from koi.services.guidance.bezier import evaluate
 from koi.services.guidance.follower import Follower
 
 LINE = np.array([[0.0, 1.0], [3.0, 1.0]])
@@ -55,6 +56,38 @@ def test_off_path_and_end_and_time_limit_through_the_follower():
     tr.observe(3, 0, 0.5, 1.0, 0.0)
     assert tr.observe(3, 9, 0.6, 1.0, 0.0).reason is None
     assert tr.observe(3, 10, 0.7, 1.0, 0.0).reason == "time_limit"
+
+
+def test_s_left_is_the_arc_length_still_ahead_of_P():
+    """s_left: the path's length less P's arc length, to within ds / 2 (P's nearest sample); 0 at
+    the end point and past it; inf on open water (the end does not count); the same for one fish on
+    floats as for a batch, and for torch."""
+    import torch
+
+    from koi.services.guidance import path
+
+    tr = Follower(LINE)
+    s = [tr.observe(1, k, x, 1.1, 0.0).s_left for k, x in enumerate([-0.2, 0.0, 0.754, 1.5, 2.996, 3.2])]
+    np.testing.assert_allclose(s, [3.0, 3.0, 3.0 - 0.754, 1.5, 0.004, 0.0], atol=0.005 + 1e-12)
+    assert s[-1] == 0.0 and type(s[0]) is float
+    assert math.isinf(Follower(LINE, end_counts=False).observe(1, 0, 1.0, 1.0, 0.0).s_left)
+    curve = np.array([[0.0, 0.0], [1.0, 1.5], [2.0, -1.0], [3.0, 0.5]])
+    table = path.build([curve])
+    pts, tangent = evaluate(curve, np.linspace(0, 1, 20001), 1)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    j = np.arange(0, 20001, 997)
+    normal = np.stack([tangent[j, 1], -tangent[j, 0]], axis=1) / np.hypot(*tangent[j].T)[:, None]
+    x, y = (pts[j] + 0.05 * normal).T  # 0.05 m to the right: P is the curve's point
+    n = len(j)
+    o = task.observe(table, x, y, np.zeros(n), np.zeros(n, dtype=np.int64), x, y, np.zeros(n, dtype=np.int64))
+    np.testing.assert_allclose(o.s_left, table.length[0] - arc[j], atol=0.005 + 1e-6)
+    assert np.all(np.diff(o.s_left) <= 0)
+    t = task.observe(table.to(torch), torch.tensor(x), torch.tensor(y), torch.zeros(n), torch.zeros(n, dtype=torch.int64),
+                     torch.tensor(x), torch.tensor(y), torch.zeros(n, dtype=torch.int64))
+    np.testing.assert_allclose(t.s_left.numpy(), o.s_left, rtol=0, atol=1e-12)
+    open_water = task.observe(table, x, y, np.zeros(n), np.zeros(n, dtype=np.int64), x, y, np.zeros(n, dtype=np.int64),
+                              end_counts=False)
+    assert np.all(np.isinf(open_water.s_left))
 
 
 def test_metrics_of_table_2():

@@ -111,8 +111,8 @@ def test_the_policy_feeds_the_change_since_its_previous_observation(fmt, tmp_pat
 
 
 def test_the_student_stores_each_fishs_change_and_starts_a_reset_fish_afresh():
-    """Dagger.collect keeps [s_k, m_prev, s_k - s_{k-1}] per label; a fish's first step (and the
-    first after its reset) has no change."""
+    """Dagger.collect keeps [s_k, m_prev, s_k - s_{k-1}, s_left] per label; a fish's first step (and
+    the first after its reset) has no change."""
     from koi.services.policy.learn.dagger import Dagger, DaggerConfig
     from koi.services.policy.learn.env import EnvConfig, FishEnv
     from koi.services.policy.mpc import MPCConfig
@@ -121,15 +121,16 @@ def test_the_student_stores_each_fishs_change_and_starts_a_reset_fish_afresh():
     trainer = Dagger(PolicyNet((8,), last_action=True, last_obs=True), DaggerConfig(steps_per_round=7),
                      MPCConfig(horizon=1), seed=0)
     trainer.collect([env], student_drives=False)
-    X = torch.stack(trainer.obs)  # [steps, fish, 11]
-    assert X.shape == (7, 5, 11)
-    assert not torch.any(X[0, :, 6:])  # the first step
+    X = torch.stack(trainer.obs)  # [steps, fish, 12]
+    assert X.shape == (7, 5, 12)
+    assert not torch.any(X[0, :, 6:11])  # the first step
+    assert bool(torch.all(torch.isinf(X[..., 11])))  # the training line is open water: no end ahead
     # k_max 4: every fish's run ends at step 4 at the latest, so step 4 or 5 starts a run afresh
-    restarted = (X[1:, :, 6:] == 0).all(dim=-1)
+    restarted = (X[1:, :, 6:11] == 0).all(dim=-1)
     assert bool(restarted.any(dim=0).all())
     moving = ~restarted
     ref = obs_delta(X[1:, :, :5], X[:-1, :, :5])
-    assert torch.allclose(X[1:, :, 6:][moving], ref[moving].float())
+    assert torch.allclose(X[1:, :, 6:11][moving], ref[moving].float())
 
 
 def test_a_hot_swap_mid_run_hands_the_new_policy_the_obs_answered_last(tmp_path):

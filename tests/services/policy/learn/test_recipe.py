@@ -59,7 +59,8 @@ def test_flags_of_the_rl_protocols_are_refused(flag, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("flag", [["--teacher-horizon", "2"], ["--recoil", "0", "0.3"], ["--last-action", "on"],
-                                  ["--last-obs", "on"], ["--physics-teacher", "oracle"], ["--physics-share", "0.5"]])
+                                  ["--last-obs", "on"], ["--see-end", "on"], ["--physics-teacher", "oracle"],
+                                  ["--physics-share", "0.5"]])
 def test_the_recipes_own_flags_belong_to_the_recipe(flag, tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main([*flag, "--out", str(tmp_path)])
@@ -96,8 +97,9 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
     """With --physics-rounds the student swims the physics fish (beside the surrogate's) for that
     many more rounds once the surrogate rounds have stopped by their rule: here after one round (a
     short DaggerConfig), then two rounds of 5 steps with 32 + 16 surrogate fish and 8 physics fish.
-    By the recipe's defaults (--last-action on, --last-obs on) the policy sees m_prev and obs_delta:
-    in the checkpoint and as the ONNX model's inputs with defaults (onnxruntime lists only obs)."""
+    By the recipe's defaults (--last-action on, --last-obs on, --see-end on) the policy sees m_prev,
+    obs_delta and s_left: in the checkpoint and as the ONNX model's inputs with defaults
+    (onnxruntime lists only obs)."""
     import onnxruntime as ort
 
     from koi.services.policy.learn import recipe
@@ -106,6 +108,7 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
 
     assert short_recipe[1]["config"]["settings"]["last_action"] is True  # the recipe's defaults
     assert short_recipe[1]["config"]["settings"]["last_obs"] is True
+    assert short_recipe[1]["config"]["settings"]["see_end"] is True
 
     monkeypatch.setattr(recipe, "DaggerConfig", lambda **kw: DaggerConfig(
         **kw, steps_per_round=5, first_updates=5, updates=5, max_rounds=1, min_rounds=0))
@@ -126,11 +129,13 @@ def test_physics_rounds_and_the_last_action(short_recipe, tmp_path, monkeypatch,
     assert doc["config"]["settings"]["last_action"] is True and "last_action" not in doc["config"]["overridden"]
     actor, ck = load_checkpoint(out / "policy.pt")
     assert actor.last_action and ck["net"]["last_action"] is True and actor.last_obs and ck["net"]["last_obs"] is True
+    assert actor.see_end and ck["net"]["see_end"] is True
     sess = ort.InferenceSession(str(out / "policy.onnx"), providers=["CPUExecutionProvider"])
     assert [i.name for i in sess.get_inputs()] == ["obs"]
-    assert sorted(i.name for i in sess.get_overridable_initializers()) == ["m_prev", "obs_delta"]
+    assert sorted(i.name for i in sess.get_overridable_initializers()) == ["m_prev", "obs_delta", "s_left"]
     for f in ("policy.onnx", "policy.pt"):
-        assert load_policy_file(out / f).last_action and load_policy_file(out / f).last_obs
+        p = load_policy_file(out / f)
+        assert p.last_action and p.last_obs and p.see_end
 
 
 def test_the_oracle_teaches_the_physics_rounds(tmp_path, monkeypatch):
