@@ -163,3 +163,38 @@ def test_trainer_publishes_to_a_running_policy_service(bus, tmp_path, koi):
             break
         time.sleep(0.2)
     assert state["policy"] == f"a2c/{version}"
+
+
+def straight_until_the_end() -> PolicyNet:
+    """A policy that reads only s_left: straight (action 3) while the path's end is 0.6 m or more
+    ahead, action 4 from a little nearer on."""
+    net = PolicyNet((4,), see_end=True)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+        net.end.weight[0, 0] = 5.0
+        net.mlp[-1].bias[3] = 1.0
+        net.mlp[-1].weight[4, 0] = 3.0
+    return net.eval()
+
+
+def test_up_feeds_a_see_end_policy_the_path_end_as_the_in_process_loop_does(tmp_path, koi):
+    """A policy that reads s_left, served by `koi up` (guidance sends s_left in each obs, the policy
+    service hands it over): the run's actions are the in-process loop's for the same curve and
+    start, and they change near the end, as they would not without s_left."""
+    from koi.services.guidance.curves import episode_curve
+    from koi.services.loop import run_episode
+    from koi.services.policy.learn.export import export_onnx
+    from koi.services.policy.learned import load_policy_file
+
+    export_onnx(straight_until_the_end(), tmp_path / "end.onnx", {"koi_policy": "dagger/end"})
+    p = koi("up", "--sim", "--episodes", "1", "--curve", "line", "--seed", "1", "--policy", str(tmp_path / "end.onnx"),
+            "--out", str(tmp_path / "o"), "--no-plots")
+    assert p.returncode == 0, p.stderr
+    steps = json.loads((tmp_path / "o" / "metrics.json").read_text())["episodes"][0]["steps"]
+    P, start = episode_curve("line", 1, 0)
+    ref = run_episode(SurrogateModel.default(), P, start, load_policy_file(tmp_path / "end.onnx"))
+    assert ref["reason"] == "end_of_path"
+    ms = [s["m"] for s in steps[:-1]]
+    assert ms == [s["m"] for s in ref["steps"][:-1]]
+    assert ms[:10] == [3] * 10 and ms[-1] == 4  # straight, then the end's action
