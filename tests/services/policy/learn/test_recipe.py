@@ -223,3 +223,28 @@ def test_soft_labels_prefer_the_cheaper_action():
     assert abs(float(p.sum()) - 1) < 1e-6
     assert float(p[0]) == pytest.approx(float(p[3])) and p[0] > p[1] > p[2] > p[4]
     assert np.isclose(float(p[1] / p[0]), np.exp(-1.0))
+
+
+def test_the_extra_inputs_can_be_turned_off(tmp_path, monkeypatch):
+    """--see-end off --last-obs off: the student reads obs and m_prev only, and its ONNX model has
+    just m_prev among its defaulted inputs; train.json records what was overridden."""
+    import onnxruntime as ort
+
+    from koi.services.policy.learn import recipe
+    from koi.services.policy.learn.dagger import DaggerConfig
+    from koi.services.policy.learn.nets import load_checkpoint
+
+    monkeypatch.setattr(recipe, "DaggerConfig", lambda **kw: DaggerConfig(
+        **kw, steps_per_round=3, first_updates=5, updates=5, max_rounds=1, min_rounds=0))
+    out = tmp_path / "off"
+    rc = train.main(["--recipe", "deploy", "--envs", "32", "--teacher-horizon", "1", "--physics-rounds", "0",
+                     "--see-end", "off", "--last-obs", "off", "--seed", "1", "--eval-episodes", "10", "--no-progress",
+                     "--out", str(out)])
+    assert rc == 0
+    doc = json.loads((out / "train.json").read_text())
+    assert doc["config"]["settings"]["see_end"] is False and "see_end" in doc["config"]["overridden"]
+    actor, ck = load_checkpoint(out / "policy.pt")
+    assert not actor.see_end and ck["net"]["see_end"] is False and not actor.last_obs and actor.last_action
+    sess = ort.InferenceSession(str(out / "policy.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_overridable_initializers()] == ["m_prev"]
+    assert not load_policy_file(out / "policy.onnx").see_end
