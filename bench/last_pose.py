@@ -7,7 +7,7 @@ Prints per controller: mean e_max, the last pose's mean and median |d|, in how m
 is at the last pose (and larger than the start's own offset), and the mean of e_max less the
 start's |d| (what the controller added to the start's offset).
 
-    python bench/last_pose.py [DIR/policy.pt ...] [--eval-seeds 100 101 102 103 104] [--mpc]
+    python bench/last_pose.py [DIR/policy.pt ...] [--eval-seeds 100 101 102 103 104] [--mpc] [--blind]
 """
 
 from __future__ import annotations
@@ -28,12 +28,29 @@ from koi.services.policy.mpc import MPCPolicy  # noqa: E402
 from koi.services.sim.surrogate import SurrogateModel  # noqa: E402
 
 
+class Blind:
+    """A learned policy run as a caller that knows only `obs` runs it: s_left is never handed over."""
+
+    see_end = False
+
+    def __init__(self, policy):
+        self.policy, self.name = policy, policy.name
+
+    def reset(self):
+        self.policy.reset()
+
+    def act(self, *obs):
+        return self.policy.act(*obs)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("policies", nargs="*", help="policy.pt or policy.onnx files")
     ap.add_argument("--eval-seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--mpc", action="store_true", help="the MPC too (slower)")
+    ap.add_argument("--blind", action="store_true", help="each policy also as a caller that feeds it only obs "
+                    "would run it: never handed s_left (its input stays at the far default)")
     a = ap.parse_args()
     model = SurrogateModel.default()
     makers = {"los": lambda: LOSPolicy(model=model)}
@@ -41,6 +58,8 @@ def main() -> int:
         makers["mpc"] = lambda: MPCPolicy(model)
     for p in a.policies:
         makers[str(p)] = load_policy_file(p).fresh
+        if a.blind:
+            makers[f"{p} (blind to s_left)"] = lambda p=p: Blind(load_policy_file(p))
     tasks = [(P, st) for es in a.eval_seeds for _, P, starts in eval_curves(es, 1, a.repeats, (0.05, 0.2), 0.3)
              for st in starts]
     print(f"{len(tasks)} runs each on the surrogate: evaluation seeds {a.eval_seeds}, {a.repeats} starts per curve")
