@@ -33,7 +33,6 @@ real-time pose source nothing waits on an action: the next step's obs follows h 
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 from koi.proto import Obs
@@ -155,7 +154,7 @@ class GuidanceService:
             self.in_run = None
         self.seq += 1
         obs = Obs(self.node.fish, run, k, time.time(), o.t_a, o.v, o.d, o.alpha, o.beta, o.reward, o.done, o.reason,
-                  self.path_id, seq=self.seq, s_left=o.s_left if math.isfinite(o.s_left) else None)
+                  self.path_id, seq=self.seq, s_left=o.s_left)
         self.node.publish("obs", obs)
         self.last_obs = obs
 
