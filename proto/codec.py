@@ -269,8 +269,8 @@ _FAST_CHECK = {float: "type({v}) is float and isfinite({v})", int: "type({v}) is
 def _decoder(name: str):
     """The function msgpack map -> message of type `name`, generated from its field specs: each
     field in order, missing -> DecodeError if required (else the dataclass default); a value of
-    exactly the field's type passes at once, anything else goes through `_check_value` (which
-    converts an integer real, lets a nullable nil through, or raises naming the field). Generated
+    exactly the field's type, or nil in a nullable field, passes at once, anything else goes through
+    `_check_value` (which converts an integer real, or raises naming the field). Generated
     straight-line code, because a service decodes every message it receives."""
     specs = _SPECS[name]
     fields = {f.name: f for f in dataclasses.fields(MESSAGE_TYPES[name])}
@@ -293,6 +293,8 @@ def _decoder(name: str):
             lines.append("    else:")
             pad = "        "
         fast = _FAST_CHECK.get(spec.base)
+        if fast and spec.nullable:  # nil, what such a field mostly carries, passes at once too
+            fast = "{v} is None or " + fast
         check = f"v{i} = _check_value({name!r}, _S[{i}], v{i})"
         lines.append(f"{pad}if not ({fast.format(v=f'v{i}')}): {check}" if fast else f"{pad}{check}")
     lines.append(f"    return _cls({', '.join(f'v{i}' for i in range(len(specs)))})")

@@ -124,12 +124,16 @@ class Node:
         key = key or self.keys.fish(self.fish, topic)
         fixed = not any(c in key for c in "*$")  # a key without wildcards: every sample comes on it
         rx, type_name = f"rx.{topic}", topic_type(topic)
+        owner_of_key = _owner(topic, key) if fixed else None  # worked out once for a fixed key
 
         def on_sample(sample: zenoh.Sample) -> None:
             key_expr = key if fixed else str(sample.key_expr)
             try:
                 msg = decode(type_name, sample.payload.to_bytes())
-                _check_owner(topic, msg, key_expr)
+                owner = owner_of_key if fixed else _owner(topic, key_expr)
+                if owner is not None and getattr(msg, owner[0]) != owner[1]:
+                    raise DecodeError(f"{topic}.{owner[0]} {getattr(msg, owner[0])!r} is not the {owner[0]} of its key "
+                                      f"{key_expr!r}")
             except DecodeError as exc:
                 self.count_and_log(f"dropped.{topic}", "dropped bad %s on %s: %s", topic, key_expr, exc)
                 return
@@ -315,13 +319,15 @@ class Node:
         self.log.info("stopped (%s)", ", ".join(f"{k}={v}" for k, v in sorted(self.counters.items())) or "no traffic")
 
 
-def _check_owner(topic: str, msg, key_expr: str) -> None:
-    """A message names the fish (or policy) its key is for: a mismatch is a bad message."""
+def _owner(topic: str, key_expr: str) -> tuple[str, str] | None:
+    """(field, value): a message names the fish (or policy) its key is for, in that field; a
+    message whose field says otherwise is a bad message. None: the key names no owner."""
     parts = key_expr.split("/")
-    if topic in FISH_TOPICS and len(parts) >= 3 and msg.fish != parts[-2]:
-        raise DecodeError(f"{topic}.fish {msg.fish!r} is not the fish of its key {key_expr!r}")
-    if topic == "policy" and msg.name != parts[-1]:
-        raise DecodeError(f"policy.name {msg.name!r} is not the name of its key {key_expr!r}")
+    if topic in FISH_TOPICS and len(parts) >= 3:
+        return "fish", parts[-2]
+    if topic == "policy":
+        return "name", parts[-1]
+    return None
 
 
 def query_info(session: zenoh.Session, key_expr: str, timeout: float = 2.0) -> list[Info]:

@@ -147,3 +147,45 @@ def test_an_info_query_that_comes_while_a_handler_runs_is_answered_after_it(bus)
     finally:
         node.stop()
         runner.join(5)
+
+
+def test_a_message_for_another_fish_than_its_key_names_is_dropped(bus, caplog):
+    """A message names the fish its key is for: on a fixed key (worked out once) and on a wildcard
+    key (from each sample's key), one that names another fish is counted `dropped.<topic>` with a
+    line naming the field, and the others are handled."""
+    import threading
+    import time
+
+    from koi.proto import Obs, encode
+    from koi.services.runtime.bus import declare_publisher
+
+    ap = argparse.ArgumentParser()
+    add_zenoh_flags(ap)
+    args = ap.parse_args(["--mode", "client", "--connect", bus.endpoint, "--instance", "t"])
+    node = Node("test", args, inline=True)
+    got = {"fixed": [], "wild": []}
+    runner = threading.Thread(target=node.run)
+    try:
+        node.subscribe("obs", lambda msg, key: got["fixed"].append((msg.fish, key)), key=node.keys.fish("fish1", "obs"))
+        node.subscribe("obs", lambda msg, key: got["wild"].append((msg.fish, key)), key=f"{node.keys.prefix}/*/obs")
+        runner.start()
+        client = bus.client()
+        pubs = {f: declare_publisher(client, node.keys.fish(f, "obs")) for f in ("fish1", "fish2")}
+        time.sleep(0.5)
+        with caplog.at_level(logging.WARNING):
+            for key_fish, msg_fish in (("fish1", "fish1"), ("fish1", "fish2"), ("fish2", "fish2"), ("fish2", "fish1")):
+                pubs[key_fish].put(encode(Obs(msg_fish, 0, 0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, False, None, "p")))
+            deadline = time.monotonic() + 5
+            while len(got["wild"]) + node.counters["dropped.obs"] < 2 + 3 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.1)
+    finally:
+        if runner.is_alive():
+            node.stop()
+            runner.join(5)
+        else:
+            node.close()
+    assert got["fixed"] == [("fish1", node.keys.fish("fish1", "obs"))]
+    assert got["wild"] == [("fish1", node.keys.fish("fish1", "obs")), ("fish2", node.keys.fish("fish2", "obs"))]
+    assert node.counters["dropped.obs"] == 3  # fish2 on fish1's key (twice: both subscriptions), fish1 on fish2's
+    assert any("obs.fish 'fish2' is not the fish of its key" in r.getMessage() for r in caplog.records)
