@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -73,11 +74,43 @@ def relay(role: str, endpoint: str) -> None:
         s.close()
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """CPU time process `pid` has used so far, s: the sum of its threads' run time in their
+    /proc/<pid>/task/*/schedstat (nanoseconds; /proc/<pid>/stat counts 10 ms ticks, too coarse for
+    one episode). A thread that ends between two readings takes its time with it; Zenoh's threads
+    live as long as the session. None where there is no /proc (not Linux)."""
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    total = 0
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                total += int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue
+    return total / 1e9
+
+
+def cpu_snapshot(pids: dict[str, int]) -> dict[str, float | None]:
+    """cpu_seconds of each named process, and of this one (`client`: time.process_time)."""
+    return {**{name: cpu_seconds(pid) for name, pid in pids.items()}, "client": time.process_time()}
+
+
+def add_cpu(total: dict, before: dict, after: dict) -> None:
+    """total[name] += after[name] - before[name] for each name both readings have."""
+    for name, b in before.items():
+        a = after.get(name)
+        if a is not None and b is not None:
+            total[name] = total.get(name, 0.0) + a - b
+
+
 POLL_S = 0.2
 """s: how often the listening client files what came while its run goes on (Koi's `driver.POLL_S`)."""
 
 
-def drive(endpoint: str, lengths: list[int], listen: bool = False) -> dict:
+def drive(endpoint: str, lengths: list[int], listen: bool = False, pids: dict[str, int] | None = None) -> dict:
     """Run one lockstep run of each length (in steps) in `lengths`; step rate and pose stamp ->
     action latency. Each run pays a start (the `go`, pose 0) and an end
     (the client waking for it), as each of Koi's episodes pays its reset and done obs: the same
@@ -87,7 +120,10 @@ def drive(endpoint: str, lengths: list[int], listen: bool = False) -> dict:
     loop benchmark's) does, and ends a run as it does, on the done obs (the obs of pose K): each
     message decoded on Zenoh's thread and left for the main thread, which wakes for the done obs
     or every POLL_S and files them by run and step. Without it the client hears the actions only
-    and a run ends on action K-1."""
+    and a run ends on action K-1.
+
+    pids: processes (name -> pid) whose CPU time during the runs (`cpu_seconds`, from just before
+    each run's go to its end) the result gives in `cpu_s`, with this process's as `client`."""
     from collections import deque
 
     s = session(endpoint)
@@ -130,9 +166,11 @@ def drive(endpoint: str, lengths: list[int], listen: bool = False) -> dict:
         subs = [s.declare_subscriber(f"{PREFIX}/action", on_action)]
     time.sleep(0.5)
     total = 0.0
+    cpu: dict = {}
     for r, K in enumerate(lengths):
         state["run"] = r
         done.clear()
+        before = cpu_snapshot(pids or {})
         t = time.perf_counter()
         go.put(msgpack.packb({"run": r, "K": K}))
         deadline = time.monotonic() + 30
@@ -147,9 +185,10 @@ def drive(endpoint: str, lengths: list[int], listen: bool = False) -> dict:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"bare run {r} stalled")
         total += time.perf_counter() - t
+        add_cpu(cpu, before, cpu_snapshot(pids or {}))
     del subs
     s.close()
-    return {"steps": sum(lengths), "seconds": total, "latency_s": lat}
+    return {"steps": sum(lengths), "seconds": total, "latency_s": lat, "cpu_s": cpu}
 
 
 def main() -> int:

@@ -11,7 +11,9 @@ like-for-like figure: both clients take the same messages, and each run pays one
 as each of Koi's episodes does); and that listening client on runs of 100 steps (the figure before
 2026-12-24: a run's start and end then weigh 100 steps, not the ~20-30 of a paper episode). It
 prints Koi's rate as a share of each bare rate, and the p99s. Medians and percentiles over all
-steps of one run.
+steps of one run. Last, where the time goes: each process's CPU time per step (the sum of its
+threads' run time from /proc, Linux only), Koi's during its episodes beside the like-for-like bare
+topology's during its runs.
 
     python bench/loop_bench.py [--episodes 30] [--rounds 3] [--curve paper] [--policy los|mpc]
 """
@@ -41,6 +43,9 @@ from koi.services.runtime.bus import AliveWatch  # noqa: E402
 from koi.services.up.main import parser as up_parser  # noqa: E402
 from koi.services.up.main import plan_lab, start_lab, wait_alive  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bare_relay import add_cpu, cpu_snapshot  # noqa: E402
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -64,8 +69,10 @@ def main() -> int:
     """The bare loops each round is compared with: (name, the client listens, run length or None for
     the round's episode lengths, what the printout calls it)."""
     koi_rates, bare_rates, bare_lat = [], {b[0]: [] for b in BARE}, {b[0]: [] for b in BARE}
+    koi_cpu, bare_cpu, bare_steps = {}, {b[0]: {} for b in BARE}, {b[0]: 0 for b in BARE}
     try:
         s, driver = start_sim_lab(out, children, ["--policy", a.policy])
+        pids = {c.name: c.proc.pid for c in children}
         plan = [episode_curve(a.curve, a.seed, i) for i in range(a.episodes)]
         for r in range(rounds):
             round_steps, loop_s, lengths = 0, 0.0, []
@@ -75,8 +82,10 @@ def main() -> int:
                 driver.send_path(f"b{i}", P)
                 t0 = time.perf_counter()
                 setups.append(t0 - t_path)
+                before = cpu_snapshot(pids)
                 log = driver.run_episode(i, start, 15.0)
                 loop_s += time.perf_counter() - t0
+                add_cpu(koi_cpu, before, cpu_snapshot(pids))
                 K = log.done.k
                 round_steps += K
                 lengths.append(K)
@@ -90,6 +99,8 @@ def main() -> int:
                 bare = bare_topology(runs, logs, listen)
                 bare_rates[name].append(bare["steps"] / bare["seconds"])
                 bare_lat[name] += bare["latency_s"]
+                add_cpu(bare_cpu[name], {k: 0.0 for k in bare["cpu_s"]}, bare["cpu_s"])
+                bare_steps[name] += bare["steps"]
         driver.close()
         s.close()
     finally:
@@ -118,7 +129,29 @@ def main() -> int:
               f"p99 {np.percentile(blat, 99):.2f} ms")
         print(f"  Koi / bare: rate {med(ratios):.2f} (median of the rounds' ratios: {', '.join(f'{q:.2f}' for q in ratios)}), "
               f"p99 {np.percentile(lat, 99) / np.percentile(blat, 99):.2f} x")
+    print_cpu(koi_cpu, n_steps, bare_cpu["listen"], bare_steps["listen"])
     return 0
+
+
+CPU_ROWS = ("router", "sim", "guidance", "policy", "client")
+
+
+def print_cpu(koi: dict, koi_steps: int, bare: dict, steps: int) -> None:
+    """CPU time per step of each process, Koi's (during its episodes) beside the like-for-like bare
+    topology's (during its runs): where the loop's time goes. `client`: this process (Koi's
+    driver, the bare driving client)."""
+    if not koi or not bare or "sim" not in koi:
+        print("CPU per step by process: not measured (needs Linux's /proc)")
+        return
+    cells = []
+    for name in CPU_ROWS:
+        k, b = koi.get(name), bare.get(name)
+        if k is not None and b is not None:
+            cells.append(f"{name} {k / koi_steps * 1e6:.0f} / {b / steps * 1e6:.0f}")
+    tk = sum(koi.get(n, 0.0) for n in CPU_ROWS) / koi_steps * 1e6
+    tb = sum(bare.get(n, 0.0) for n in CPU_ROWS) / steps * 1e6
+    print(f"CPU per step by process, us (Koi / bare like for like; the sum of each process's threads' run time): "
+          f"{', '.join(cells)}; all {tk:.0f} / {tb:.0f}")
 
 
 def start_sim_lab(out: Path, children: list, up_args=()) -> tuple:
@@ -145,7 +178,6 @@ def bare_topology(lengths: list[int], logs: Path, listen: bool = False) -> dict:
     import subprocess
 
     here = Path(__file__).resolve().parent
-    sys.path.insert(0, str(here))
     import bare_relay
 
     port = procs.free_port()
@@ -160,7 +192,8 @@ def bare_topology(lengths: list[int], logs: Path, listen: bool = False) -> dict:
             relays.append(p)
             if p.stdout.readline().strip() != "ready":
                 raise RuntimeError(f"bare {role} relay did not start (see {logs})")
-        return bare_relay.drive(endpoint, lengths, listen)
+        pids = {"router": router.proc.pid, **{role: p.pid for role, p in zip(("sim", "guidance", "policy"), relays)}}
+        return bare_relay.drive(endpoint, lengths, listen, pids)
     finally:
         for p in relays:
             p.kill()
