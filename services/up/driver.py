@@ -47,7 +47,10 @@ class Driver:
         # Zenoh's threads append (topic, msg, receive time) and wake the main thread only for a
         # done obs; the main thread files them (`_file`) when woken or every POLL_S. A wake per
         # message cost the driver about as much CPU as a service's work (2-core VM), which the
-        # services' own steps then lacked.
+        # services' own steps then lacked. Only an obs is decoded on Zenoh's thread (its `done`
+        # ends the run); a pose or an action is left as its bytes and decoded when filed, while
+        # the loop's next step is not competing for the CPU (the lockstep loop 1.012 x as fast,
+        # 10 of 10 blocks faster, 2-core VM).
         self._inbox: deque = deque()
         self._done_came = threading.Event()
         self.dropped = 0
@@ -69,7 +72,13 @@ class Driver:
             pass  # the querier went away
 
     def _on(self, topic: str):
-        def cb(sample: zenoh.Sample) -> None:
+        if topic != "obs":
+            def cb(sample: zenoh.Sample) -> None:
+                self._inbox.append((topic, sample.payload.to_bytes(), time.time()))  # decoded when filed
+
+            return cb
+
+        def cb_obs(sample: zenoh.Sample) -> None:
             t = time.time()
             try:
                 msg = decode(topic, sample.payload.to_bytes())
@@ -77,16 +86,24 @@ class Driver:
                 self.dropped += 1
                 return
             self._inbox.append((topic, msg, t))
-            if topic == "obs" and msg.done:
+            if msg.done:
                 self._done_came.set()
 
-        return cb
+        return cb_obs
 
     def _file(self) -> bool:
-        """Move the messages that arrived into the run logs; whether there were any."""
+        """Move the messages that arrived into the run logs (decoding those that came as bytes; a
+        bad one is counted in `dropped`); whether there were any."""
         inbox, filed = self._inbox, False
         while inbox:
-            self._store(*inbox.popleft())
+            topic, msg, t = inbox.popleft()
+            if type(msg) is bytes:
+                try:
+                    msg = decode(topic, msg)
+                except DecodeError:
+                    self.dropped += 1
+                    continue
+            self._store(topic, msg, t)
             filed = True
         return filed
 
