@@ -125,7 +125,7 @@ def greedy_eval(actor: nn.Module, env: FishEnv) -> float:
     """Mean episode reward of the greedy policy over one fresh episode of each of env's fish."""
     obs = env.reset()
     prev = obs
-    result = torch.full((env.n,), float("nan"))
+    result = torch.full((env.n,), float("nan"), device=env.device)  # the env's device: its `done` indexes it
     with torch.no_grad():
         for _ in range(env.cfg.k_max + 1):
             a = torch.argmax(actor(obs.float(), env.last_actions(), obs_delta(obs, prev).float(), env.ends_ahead()),
@@ -133,7 +133,7 @@ def greedy_eval(actor: nn.Module, env: FishEnv) -> float:
             new, _, done, info = env.step(a)
             prev, obs = torch.where(done[:, None], new, obs), new
             first = done & torch.isnan(result)
-            result[first] = info["episode_reward"][first].float().cpu()
+            result[first] = info["episode_reward"][first].float()
             if not bool(torch.isnan(result).any()):
                 break
     return float(result.mean())

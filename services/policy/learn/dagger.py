@@ -144,18 +144,19 @@ class Dagger:
 
     def _sampler(self):
         """A function drawing one minibatch's indices into the stored labels: uniformly, or with
-        `physics_share` of them among the physics fish's labels and the rest among the others."""
+        `physics_share` of them among the physics fish's labels and the rest among the others. On the
+        CPU, where the labels are kept (a minibatch goes to the student's device in `fit`)."""
         batch, share = self.cfg.batch, self.cfg.physics_share
-        flags = torch.cat([torch.full((o.shape[0],), p) for o, p in zip(self.obs, self.physics)])
+        flags = torch.cat([torch.full((o.shape[0],), p, device="cpu") for o, p in zip(self.obs, self.physics)])
         n = flags.shape[0]
         if share is None or not bool(flags.any()) or bool(flags.all()):
-            return lambda: torch.randint(0, n, (batch,), generator=self.gen)
+            return lambda: torch.randint(0, n, (batch,), generator=self.gen, device="cpu")
         phys, rest = torch.nonzero(flags)[:, 0], torch.nonzero(~flags)[:, 0]
         k = round(share * batch)
 
         def draw():
-            a = phys[torch.randint(0, phys.shape[0], (k,), generator=self.gen)]
-            b = rest[torch.randint(0, rest.shape[0], (batch - k,), generator=self.gen)]
+            a = phys[torch.randint(0, phys.shape[0], (k,), generator=self.gen, device="cpu")]
+            b = rest[torch.randint(0, rest.shape[0], (batch - k,), generator=self.gen, device="cpu")]
             return torch.cat([a, b])
         return draw
 
