@@ -31,7 +31,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from array_api_compat import device
 
 from koi.services.arrays import SCALAR, array_namespace, compiling, windows
 from koi.services.guidance.bezier import LocalCurve, evaluate_local
@@ -159,7 +158,7 @@ def _offsets(table: PathTable, start, rows, xp):
     row_len = table.pad + table.n_samples + table.pad_after
     if rows is None:
         rows = xp.zeros_like(start) if table.n_paths == 1 else xp.arange(start.shape[0], dtype=start.dtype,
-                                                                         device=device(start))
+                                                                         device=start.device)
     return rows * row_len + (table.pad + start)
 
 
@@ -224,7 +223,7 @@ def _local(table: PathTable, i, w0, rows, xp) -> LocalCurve:
     coefficients there, gathered once for a whole refinement."""
     S = table.px.shape[1]
     if rows is None:
-        flat = i if table.px.shape[0] == 1 else xp.arange(i.shape[0], dtype=i.dtype, device=device(i)) * S + i
+        flat = i if table.px.shape[0] == 1 else xp.arange(i.shape[0], dtype=i.dtype, device=i.device) * S + i
     else:
         flat = rows * S + i
     return LocalCurve(xp.take(table.taylor, flat, axis=2), w0)
@@ -309,7 +308,7 @@ def lookahead(table: PathTable, x, y, proj: Projection, rows=None, radius: float
     i = proj.i[:, None]
     cx, cy = _samples(table, proj.i + LOOKAHEAD_STRIDE, n, rows, xp, LOOKAHEAD_STRIDE)  # samples i + 5, i + 10, ...
     outside = ((cx - x[:, None]) ** 2 + (cy - y[:, None]) ** 2) >= radius * radius
-    first = xp.min(xp.where(outside, xp.arange(n, dtype=i.dtype, device=device(i)), n), axis=1)[:, None]  # n: none outside
+    first = xp.min(xp.where(outside, xp.arange(n, dtype=i.dtype, device=i.device), n), axis=1)[:, None]  # n: none outside
     found = first[:, 0] < n  # (a min over indices: several times faster than any and argmax once compiled)
     j = xp.minimum(i + (first + 1) * LOOKAHEAD_STRIDE, last)  # the first sample outside the circle
     hi = _gather(table.w, j, rows, xp)[:, 0]

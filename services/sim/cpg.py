@@ -16,8 +16,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from array_api_compat import device
-
 from koi.services.arrays import array_namespace
 
 
@@ -71,7 +69,7 @@ def derivatives(state: CPGState, X_c, params: CPGParams, bias, xp=None):
     X_c shaped like the batch (it applies to all three joints). `xp`: the array namespace, found
     from the state when not given."""
     xp = xp or array_namespace(state.r)
-    R = xp.asarray(params.R, dtype=state.r.dtype, device=device(state.r))  # the state's device (a GPU's)
+    R = xp.asarray(params.R, dtype=state.r.dtype, device=state.r.device)  # the state's device (a GPU's)
     dr = params.zeta_r * (R - state.r)
     dx = params.zeta_x * (X_c[..., None] - state.x)
     diff = state.phi[..., :, None] - state.phi[..., None, :] - bias  # [..., i, j]
