@@ -48,9 +48,9 @@ class Driver:
         # done obs; the main thread files them (`_file`) when woken or every POLL_S. A wake per
         # message cost the driver about as much CPU as a service's work (2-core VM), which the
         # services' own steps then lacked. Only an obs is decoded on Zenoh's thread (its `done`
-        # ends the run); a pose or an action is left as its bytes and decoded when filed, while
-        # the loop's next step is not competing for the CPU (the lockstep loop 1.012 x as fast,
-        # 10 of 10 blocks faster, 2-core VM).
+        # ends the run); a pose or an action is left as its bytes and decoded when filed (at the
+        # done obs, or every POLL_S), not beside the services' work in the middle of a step (the
+        # lockstep loop 1.012 x as fast, 10 of 10 blocks faster, 2-core VM).
         self._inbox: deque = deque()
         self._done_came = threading.Event()
         self.dropped = 0
