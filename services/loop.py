@@ -12,7 +12,7 @@ import numpy as np
 from koi.services.guidance import metrics
 from koi.services.guidance.task import K_MAX
 from koi.services.guidance.follower import Follower
-from koi.services.policy.base import Policy
+from koi.services.policy.base import Policy, hand_s_left
 from koi.services.sim.fish import SurrogateFish
 from koi.services.sim.surrogate import SurrogateModel
 
@@ -54,8 +54,7 @@ def run_episode(model: SurrogateModel, control_points, start, policy: Policy, ru
             return episode_record(np.asarray(control_points), start, steps, o.reason)
         if pose_fed:
             policy.see_pose(fish.k, fish.x, fish.y, fish.yaw)
-        if getattr(policy, "see_end", False):
-            policy.see_s_left(o.s_left)
+        hand_s_left(policy, o.s_left)
         m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
         step["m"], step["u"] = m, float(model.X[m])
         fish.step(m)
@@ -107,8 +106,7 @@ def run_episodes_physics(fish_model, table: SurrogateModel, tasks, camera_spec=N
                 policy.see_pose(k, float(x[i]), float(y[i]), float(yaw[i]))
             if getattr(policy, "sees_fish", False):  # an analysis policy that reads the fish's own state
                 policy.see_fish(fish, i)
-            if getattr(policy, "see_end", False):
-                policy.see_s_left(o.s_left)
+            hand_s_left(policy, o.s_left)
             m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
             step["m"], step["u"] = m, float(table.X[m])
             u[i] = table.X[m]

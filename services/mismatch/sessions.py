@@ -30,6 +30,7 @@ from koi.proto.messages import Path as PathMsg
 from koi.services.angles import wrap_angle
 from koi.services.guidance.curves import CurveSpec, episode_curve
 from koi.services.guidance.follower import Follower
+from koi.services.policy.base import hand_s_left
 from koi.services.policy.los import LOSPolicy
 from koi.services.record.mcapfile import SESSION_METADATA, McapSink
 from koi.services.sim.camera import FRAME_PERIOD, CameraSpec
@@ -174,8 +175,7 @@ def generate(spec: SessionSpec, out: Path) -> dict:
                            s_left=o.s_left), tick + 0.005)
             if o.done:
                 break
-            if getattr(policy, "see_end", False):
-                policy.see_s_left(o.s_left)
+            hand_s_left(policy, o.s_left)
             m = policy.act(o.t_a, o.v, o.d, o.alpha, o.beta)
             t_act = tick + spec.loop_latency
             # the step in force runs on to the action's stamp, then the new one starts

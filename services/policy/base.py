@@ -21,6 +21,13 @@ def obs_delta(obs, obs_prev):
     return xp.concat([d[..., :3], wrap_angle(d[..., 3:])], axis=-1)
 
 
+def hand_s_left(policy, s_left) -> None:
+    """Give a policy trained with `see_end` the arc length from P to the path's end (m; None: not
+    known, the input's default) for its next decision. Any other policy has no such input: nothing."""
+    if getattr(policy, "see_end", False):
+        policy.see_s_left(s_left)
+
+
 class Policy(Protocol):
     """A policy decides action m (0..6, index into X^1..X^7) from s_k = [t_a, v, d, alpha, beta]."""
 

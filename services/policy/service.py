@@ -36,6 +36,7 @@ import time
 
 from koi.proto import Action
 from koi.services.guidance import buspath
+from koi.services.policy.base import hand_s_left
 from koi.services.policy.learned import PolicyLoadError, load_policy_bytes, load_policy_file
 from koi.services.policy.los import LOSGains, LOSPolicy
 from koi.services.policy.mpc import MPCConfig, MPCPolicy
@@ -121,8 +122,7 @@ class PolicyService:
         for a step whose pose or path has not arrived (counted `nopose.obs`, `nopath.obs`)."""
         p, fb = self.policy, self.fallback
         obs = (msg.t_a, msg.v, msg.d, msg.alpha, msg.beta)
-        if getattr(p, "see_end", False):
-            p.see_s_left(msg.s_left)  # nil (an obs from a guidance that does not send it): the input's default
+        hand_s_left(p, msg.s_left)  # nil (an obs from a guidance that does not send it): the input's default
         if not getattr(p, "needs_pose", False):
             return p.act(*obs), p.name
         if msg.path_id != self.path_id:
