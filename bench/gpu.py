@@ -1,5 +1,7 @@
 """GPU benchmark in one script: env steps/s at 2^20 fish (line and Bezier, eager and compiled), PPO's
-time to the paper's bar, and `koi train --recipe deploy`'s wall time, printed as one table.
+time to the paper's bar, and `koi train --recipe deploy`'s wall time, printed as one table, with
+each env row's peak memory (on CUDA the row's own peak of allocated device memory; on the CPU the
+process's peak resident size so far, which only grows).
 
 On a machine without CUDA it falls back to the CPU and says so, with smaller batches (2^16 line,
 2^13 Bezier fish) so that it finishes in a few minutes: the same code paths, so a first run on a
@@ -15,6 +17,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -34,6 +37,19 @@ from koi.services.policy.learn.train import DEFAULTS  # noqa: E402
 def sync(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize()
+
+
+def reset_peak(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+
+
+def peak_gib(device: str) -> float:
+    """GiB: the peak of allocated device memory since `reset_peak` (CUDA), or the process's peak
+    resident size (CPU; Linux's ru_maxrss is in KiB)."""
+    if device.startswith("cuda"):
+        return torch.cuda.max_memory_allocated() / 2**30
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
 def env_rate(n: int, curve: str, device: str, steps: int, compile: bool = False, repeats: int = 3) -> float:
@@ -83,15 +99,17 @@ def main() -> int:
     print(f"machine: {platform.node()} {platform.machine()}, device {name}, torch {torch.__version__}", flush=True)
     rows, failed = [], []
 
-    def measure(what: str, n: int, figure) -> None:
+    def measure(what: str, n: int, figure, memory: bool = True) -> None:
         """One row of the table: figure() gives its text; one that raises is a finding, not a crash
-        (the row says how it failed, the other rows are still measured, the exit status is 1)."""
+        (the row says how it failed, the other rows are still measured, the exit status is 1).
+        memory: whether the row's peak memory is this process's (not a training subprocess's)."""
+        reset_peak(device)
         try:
             text = figure()
         except Exception as exc:
             text = f"failed: {type(exc).__name__}: {str(exc)[:160]}"
             failed.append(what)
-        rows.append((what, n, text))
+        rows.append((what, n, text, f"{peak_gib(device):.2f} GiB" if memory else "-"))
         print(rows[-1], flush=True)
 
     for curve, n, steps in (("line", n_line, 50), ("bezier", n_bez, 10)):
@@ -119,13 +137,14 @@ def main() -> int:
             return (f"{t['wall_s']:.0f} s training ({time.perf_counter() - t0:.0f} s with start-up), "
                     f"{len(t['rounds'])} rounds, {t['stopped_by']}, greedy line {t['greedy_eval']['mean_reward']:.3f}")
 
-        measure("PPO to the bar (0.94), median", DEFAULTS["ppo"]["envs"], ppo)
-        measure("koi train --recipe deploy", 512, recipe)
+        measure("PPO to the bar (0.94), median", DEFAULTS["ppo"]["envs"], ppo, memory=False)
+        measure("koi train --recipe deploy", 512, recipe, memory=False)
     print()
-    print(f"| what ({device}) | fish | figure |")
-    print("| --- | ---: | --- |")
-    for what, n, fig in rows:
-        print(f"| {what} | {n} | {fig} |")
+    memory = "peak device memory" if cuda else "peak RSS of the process so far"
+    print(f"| what ({device}) | fish | figure | {memory} |")
+    print("| --- | ---: | --- | ---: |")
+    for what, n, fig, mem in rows:
+        print(f"| {what} | {n} | {fig} | {mem} |")
     if failed:
         print(f"\n{len(failed)} of {len(rows)} rows failed: {', '.join(failed)}", file=sys.stderr)
     return 1 if failed else 0

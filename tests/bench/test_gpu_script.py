@@ -29,6 +29,7 @@ def test_the_fallback_prints_the_table(gpu, capsys):
     for curve in ("line", "bezier"):
         row = next(line for line in out.splitlines() if line.startswith(f"| env {curve}, eager | 32 |"))
         assert float(row.split("|")[3].split()[0]) > 0  # steps/s
+        assert row.endswith(" GiB |") and float(row.split("|")[4].split()[0]) > 0  # the process's peak RSS
 
 
 def test_a_failing_row_is_a_finding_not_a_crash(gpu, capsys, monkeypatch):
@@ -42,7 +43,7 @@ def test_a_failing_row_is_a_finding_not_a_crash(gpu, capsys, monkeypatch):
     monkeypatch.setattr(gpu, "env_rate", env_rate)
     assert gpu.main() == 1
     captured = capsys.readouterr()
-    assert "| env bezier, eager | 32 | failed: RuntimeError: Expected all tensors to be on the same device |" in captured.out
+    assert "| env bezier, eager | 32 | failed: RuntimeError: Expected all tensors to be on the same device | " in captured.out
     assert float(next(line for line in captured.out.splitlines() if line.startswith("| env line, eager"))
                  .split("|")[3].split()[0]) > 0
     assert "1 of 2 rows failed: env bezier, eager" in captured.err
