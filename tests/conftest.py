@@ -4,6 +4,7 @@ multicast scouting off, nothing beyond this machine."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -12,6 +13,13 @@ import zenoh
 
 from koi.services.runtime.flags import zenoh_config
 from koi.services.up import procs
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # several workers share the cores: one compute thread each (and in the processes they start),
+    # or torch's and OpenMP's threads, one pool per core in every worker, spin against each other
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if "torch" in sys.modules:  # read when torch is imported: too late for this worker's own pool
+        sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
 class Bus:

@@ -12,6 +12,7 @@ from koi.proto import Keys, Path, PolicyUpdate, Reset, decode, encode
 from koi.services.policy.learn.nets import PolicyNet, make_checkpoint
 from koi.services.policy.push import policy_update
 from koi.services.runtime import query_info
+from koi.services.runtime.bus import declare_publisher
 from koi.services.sim.surrogate import SurrogateModel
 
 KEYS = Keys()
@@ -65,7 +66,7 @@ def test_hot_swap_in_real_time(bus, tmp_path, koi):
     deadline = time.time() + 20
     while 3 not in actions and time.time() < deadline:
         time.sleep(0.05)
-    pub = s.declare_publisher(KEYS.policy("fish1"))
+    pub = declare_publisher(s, KEYS.policy("fish1"))
     pub.put(encode(policy_update(b_path, "fish1")))  # what koi policy push sends (its own test below)
     while not any(a.policy == b_name for a, _t in list(actions.values())) and time.time() < deadline:
         time.sleep(0.05)  # the swap is in force before the corrupt updates come

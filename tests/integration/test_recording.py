@@ -14,6 +14,7 @@ from koi.proto import Keys, Pose, decode, encode
 from koi.services.record.mcapfile import McapSink, Recording
 from koi.services.record.replay import replay
 from koi.services.runtime import query_info
+from koi.services.runtime.bus import declare_publisher
 from tests.services.record.test_mcapfile import sample_messages
 
 KEYS = Keys()
@@ -56,7 +57,7 @@ def test_every_type_round_trips_through_the_recorder(bus, tmp_path):
 def test_sigkill_loses_at_most_the_last_second(bus, tmp_path, koi):
     out = tmp_path / "k.mcap"
     child, s = start_recorder(bus, out)
-    pub = s.declare_publisher("koi/fish1/pose")
+    pub = declare_publisher(s, "koi/fish1/pose")
     stop = threading.Event()
     sent = []
 
@@ -195,7 +196,7 @@ def test_up_record_and_report(tmp_path, koi):
 def test_rotation_by_size(bus, tmp_path):
     out = tmp_path / "rot.mcap"
     child, s = start_recorder(bus, out, "--rotate-mb", "0.02")
-    pub = s.declare_publisher("koi/fish1/pose")
+    pub = declare_publisher(s, "koi/fish1/pose")
     for i in range(1500):
         pub.put(encode(Pose("fish1", i + 1, time.time(), 1.0, 1.0, 0.0, "sim")))
         if i % 100 == 0:
@@ -282,7 +283,7 @@ def test_a_restarted_recorder_keeps_the_previous_recording_whole(bus, tmp_path):
     out = tmp_path / "session.mcap"
     for run in (1, 2):
         child, s = start_recorder(bus, out)
-        pub = s.declare_publisher("koi/fish1/pose")
+        pub = declare_publisher(s, "koi/fish1/pose")
         for i in range(20):
             pub.put(encode(Pose("fish1", i + 1, time.time(), float(run), 1.0, 0.0, "sim")))
         time.sleep(0.5)

@@ -15,6 +15,7 @@ from koi.services.loop import run_episode
 from koi.services.policy.los import LOSPolicy
 from koi.services.sim.surrogate import SurrogateModel
 from koi.services.runtime import query_info
+from koi.services.runtime.bus import declare_publisher
 from koi.services.tools.status import collect
 
 KEYS = Keys()
@@ -46,7 +47,7 @@ def test_own_client_replaces_the_policy(bus):
     policy = LOSPolicy()
     model = SurrogateModel.default()
     poses, lefts, done = {}, {}, threading.Event()
-    act_pub = s.declare_publisher(KEYS.fish("fish1", "action"))
+    act_pub = declare_publisher(s, KEYS.fish("fish1", "action"))
 
     def on_obs(sample):
         o = decode("obs", sample.payload.to_bytes())

@@ -13,6 +13,9 @@ from koi.proto.keys import Keys
 
 KEYS = Keys("koi")
 
+# its module fixture is built once: under xdist (--dist loadgroup) the whole module runs on one worker
+pytestmark = pytest.mark.xdist_group("tracker_video")
+
 
 @pytest.fixture(scope="module")
 def video(tmp_path_factory):

@@ -9,6 +9,9 @@ from koi.services.loop import run_episode
 from koi.services.policy.los import LOSPolicy
 from koi.services.sim.surrogate import SurrogateModel
 
+# its module fixture is built once: under xdist (--dist loadgroup) the whole module runs on one worker
+pytestmark = pytest.mark.xdist_group("up_run")
+
 
 @pytest.fixture(scope="module")
 def up_run(tmp_path_factory):

@@ -5,6 +5,7 @@ import argparse
 import logging
 
 from koi.services.runtime import Node, add_zenoh_flags
+from koi.services.runtime.bus import declare_publisher
 
 
 def test_handler_errors_are_counted_and_rate_limited(caplog):
@@ -82,7 +83,7 @@ def test_inline_handlers_run_one_at_a_time_and_never_nest(bus):
     runner.start()
     try:
         client = bus.client()
-        pub = client.declare_publisher(key)
+        pub = declare_publisher(client, key)
         time.sleep(0.5)
         for k in range(200):
             pub.put(encode(Obs("fish1", 0, k, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, False, None, "p")))
@@ -111,7 +112,6 @@ def test_an_info_query_that_comes_while_a_handler_runs_is_answered_after_it(bus)
 
     from koi.proto import Obs, encode
     from koi.services.runtime import query_info
-    from koi.services.runtime.bus import declare_publisher
     from koi.services.runtime.node import INFO_WAIT_S
 
     ap = argparse.ArgumentParser()
@@ -157,7 +157,6 @@ def test_a_message_for_another_fish_than_its_key_names_is_dropped(bus, caplog):
     import time
 
     from koi.proto import Obs, encode
-    from koi.services.runtime.bus import declare_publisher
 
     ap = argparse.ArgumentParser()
     add_zenoh_flags(ap)

@@ -12,6 +12,9 @@ from koi.services.policy.learned import load_policy_file
 from koi.services.policy.los import LOSPolicy
 from koi.services.sim.surrogate import SurrogateModel
 
+# its module fixture is built once: under xdist (--dist loadgroup) the whole module runs on one worker
+pytestmark = pytest.mark.xdist_group("recipe")
+
 
 @pytest.fixture(scope="module")
 def short_recipe(tmp_path_factory):
