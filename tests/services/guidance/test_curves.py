@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from koi.services.guidance.bezier import curvature, evaluate
-from koi.services.guidance.curves import TANK, CurveError, CurveSpec, acceptable, episode_curve, random_curve, start_near
+from koi.services.guidance.curves import (TANK, CurveError, CurveSpec, acceptable, episode_curve, random_curve,
+                                         start_near)
 from koi.services.guidance.path import arc_length_table
 from koi.services.guidance.follower import Follower
 
