@@ -71,6 +71,7 @@ class Obs:
     path_id: str
     seq: int | None = None
     s_left: float | None = None
+    pose_seq: int | None = None
 
 
 @dataclass

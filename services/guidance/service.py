@@ -154,7 +154,7 @@ class GuidanceService:
             self.in_run = None
         self.seq += 1
         obs = Obs(self.node.fish, run, k, time.time(), o.t_a, o.v, o.d, o.alpha, o.beta, o.reward, o.done, o.reason,
-                  self.path_id, seq=self.seq, s_left=o.s_left)
+                  self.path_id, seq=self.seq, s_left=o.s_left, pose_seq=pose.seq)
         self.node.publish("obs", obs)
         self.last_obs = obs
 

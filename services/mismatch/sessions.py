@@ -172,7 +172,7 @@ def generate(spec: SessionSpec, out: Path) -> dict:
             o = follower.observe(run, k, *z)
             put("obs", Obs(fish=spec.fish, run=run, k=k, stamp=tick + 0.005, t_a=o.t_a, v=o.v, d=o.d, alpha=o.alpha,
                            beta=o.beta, reward=o.reward, done=o.done, reason=o.reason, path_id=f"run{run}",
-                           s_left=o.s_left), tick + 0.005)
+                           s_left=o.s_left, pose_seq=seen[-1].seq if seen else None), tick + 0.005)
             if o.done:
                 break
             hand_s_left(policy, o.s_left)

@@ -184,14 +184,21 @@ class Driver:
 
 def step_pose(log: RunLog, k: int):
     """The pose that starts step k: the one carrying k, or (poses from a camera, guidance on its
-    step clock) the last camera pose received before observation k."""
+    step clock) the camera pose observation k names (`pose_seq`; the last so numbered received
+    before it, should two sources number alike), else the last camera pose received before it.
+    None while that pose has not been filed: each subscriber's callbacks run on their own
+    thread, so a pose can be filed after the observation made from it."""
     if k in log.poses:
         return log.poses[k]
     t_obs = log.received["obs"].get(k)
     if t_obs is None:
         return None
-    before = [p for t, p in log.frames if t <= t_obs]
-    return before[-1] if before else None
+    seq = log.obs[k].pose_seq
+    frames = log.frames if seq is None else [(t, p) for t, p in log.frames if p.seq == seq]
+    before = [p for t, p in frames if t <= t_obs]
+    if before:
+        return before[-1]
+    return frames[0][1] if seq is not None and frames else None
 
 
 def complete(log: RunLog) -> bool:

@@ -192,12 +192,18 @@ def test_step_clock_guidance_numbers_steps_itself(bus):
     bus.wait_alive(s, {"sim", "guidance"})
     obs = []
     sub = s.declare_subscriber(KEYS.fish("fish1", "obs"), lambda smp: obs.append((time.time(), decode("obs", smp.payload.to_bytes()))))
+    poses = {}
+    pose_sub = s.declare_subscriber(KEYS.fish("fish1", "pose"),
+                                    lambda smp: poses.setdefault(decode("pose", smp.payload.to_bytes()).seq, 1))
     s.put(KEYS.fish("fish1", "path"), encode(Path("fish1", "line", [[0.3, 1.0], [2.7, 1.0]])))
     assert wait_for(lambda: info_of(s, "guidance").state["path_id"] == "line")
     t_reset = time.time()
     s.put(KEYS.fish("fish1", "reset"), encode(Reset("fish1", 2, 0.5, 0.9, 0.0)))
     time.sleep(1.8)
     sub.undeclare()
+    pose_sub.undeclare()
+    # each obs names the pose it was made from, one of the sim's frames
+    assert obs and all(o.pose_seq in poses for _, o in obs), ([o.pose_seq for _, o in obs], sorted(poses))
     firsts = {}
     for t, o in obs:  # without a policy guidance sends each obs again after 0.5 s: same seq, keep the first
         firsts.setdefault(o.seq, (t, o))

@@ -9,7 +9,8 @@ from koi.proto import MAX_PAYLOAD_BYTES, Action, DecodeError, Info, Obs, Path, P
 
 SAMPLES = {
     "pose": Pose("fish1", 7, 1.7e9, 1.25, 0.5, -3.0, "sim", k=3, run=2, t=1.5),
-    "obs": Obs("fish1", 2, 3, 1.7e9, 1, 0.29, -0.05, 0.1, -0.2, 0.92, False, None, "p1", seq=4, s_left=1.25),
+    "obs": Obs("fish1", 2, 3, 1.7e9, 1, 0.29, -0.05, 0.1, -0.2, 0.92, False, None, "p1", seq=4, s_left=1.25,
+               pose_seq=41),
     "action": Action("fish1", 2, 3, 1.7e9, 6, 0.35, "los/1", seq=9),
     "path": Path("fish1", "p1", [[0.3, 1.0], [1.5, 1.8], [2.7, 1.0]]),
     "reset": Reset("fish1", 2, 0.3, 0.9, 0.1),

@@ -85,3 +85,25 @@ def test_bad_payloads_are_counted_and_the_run_is_still_filed_whole(bus, monkeypa
     log, _, drv = _run(bus, monkeypatch, stale_done=False, garbage=True)
     assert log is not None and log.done.k == K and complete(log)
     assert drv.dropped == 4
+
+
+def test_a_camera_pose_is_paired_with_its_obs_by_its_seq_whichever_was_filed_first():
+    """With a camera's poses (no k) the step's pose is the one the obs names (`pose_seq`), also
+    when it was received after the obs (each subscriber's callbacks run on their own thread); an
+    obs without pose_seq (an older guidance) takes the last pose received before it; a pose not
+    yet filed is None (the run is not complete yet)."""
+    from koi.services.up.driver import RunLog, step_pose
+
+    def cam(seq, x):
+        return Pose("fish1", seq, 100.0 + seq, x, 0.0, 0.0, "tracker")
+
+    log = RunLog()
+    log.frames = [(10.00, cam(6, 0.6)), (10.05, cam(8, 0.8)), (10.04, cam(7, 0.7))]
+    for k, pose_seq, t in ((0, 7, 10.03), (1, None, 10.045), (2, 9, 10.06)):
+        log.obs[k] = Obs("fish1", 0, k, t, k % 2, 0.1, 0.0, 0.0, 0.0, 0.9, False, None, "p1", pose_seq=pose_seq)
+        log.received["obs"][k] = t
+    assert step_pose(log, 0).x == 0.7  # received 10 ms after its obs
+    assert step_pose(log, 1).x == 0.7  # no pose_seq: the last received before the obs
+    assert step_pose(log, 2) is None
+    log.frames.append((10.07, cam(9, 0.9)))
+    assert step_pose(log, 2).x == 0.9
