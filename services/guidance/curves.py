@@ -53,9 +53,10 @@ def random_curve(rng: np.random.Generator, degree: int, spec: CurveSpec = CurveS
     """Control points [degree+1, 2] of a random curve meeting `spec` (see the module docstring).
 
     Each attempt takes degree + 4 uniform draws from rng (`_walk`) and leaves rng just past the
-    accepted attempt's draws. Attempts are screened a block at a time (`_in_tank`), then the few
-    inside the tank are rebuilt one by one from their draws and checked in order: the curve, and
-    rng's state after it, are those of drawing and checking one attempt after another."""
+    accepted attempt's draws. Attempts are walked a block at a time on numpy's cos and sin and
+    screened for the tank with a slack; the few inside are walked again one by one on math's
+    (which numpy's may differ from in the last bit) and checked in order: the curve, and rng's
+    state after it, are those of drawing and checking one attempt after another."""
     if degree < 1:
         raise ValueError(f"degree must be >= 1, got {degree}")
     lo = np.array([spec.margin, spec.margin])
@@ -66,8 +67,10 @@ def random_curve(rng: np.random.Generator, degree: int, spec: CurveSpec = CurveS
         block = min(ATTEMPT_BLOCK, spec.attempts - tried)
         before = rng.bit_generator.state
         u = rng.random((block, width))
-        for j in np.flatnonzero(_in_tank(u, lo, hi, degree, spec, slack=1e-9)):
-            P = _walk(u[j].tolist(), lo, hi, degree, spec)
+        pts = _walk(u, lo, hi, degree, spec)
+        near = np.all(pts >= lo - SCREEN_SLACK, axis=(1, 2)) & np.all(pts <= hi + SCREEN_SLACK, axis=(1, 2))
+        for j in np.flatnonzero(near):
+            P = _walk(u[j:j + 1], lo, hi, degree, spec, _MATH_COS, _MATH_SIN)[0]
             if np.all(P >= lo) and np.all(P <= hi) and acceptable(P, spec):
                 rng.bit_generator.state = before
                 rng.random((int(j) + 1) * width)  # rng just past this attempt's draws
@@ -78,40 +81,27 @@ def random_curve(rng: np.random.Generator, degree: int, spec: CurveSpec = CurveS
 
 ATTEMPT_BLOCK = 1024
 """How many attempts `random_curve` draws and screens at once (about one in 900 is accepted)."""
+SCREEN_SLACK = 1e-9
+"""m: how far outside the tank a control point walked on numpy's cos and sin may lie and its
+attempt still be walked again on math's (the two differ by a few 1e-16 m at most)."""
+_MATH_COS, _MATH_SIN = (np.vectorize(f, otypes=[float]) for f in (math.cos, math.sin))
 
 
-def _walk(u: list[float], lo: np.ndarray, hi: np.ndarray, degree: int, spec: CurveSpec) -> np.ndarray:
-    """One attempt's control points [degree+1, 2] from its degree + 4 uniform draws u in [0, 1):
-    the start in the tank (2), the first heading (1), the polygon's length (1), the turns
-    (degree). Each number is the one Generator.uniform makes from its draw (low + (high - low) *
-    u), so this is the attempt that scalar uniform calls would build."""
-    (x_lo, y_lo), (x_hi, y_hi) = lo.tolist(), hi.tolist()
-    x, y = x_lo + (x_hi - x_lo) * u[0], y_lo + (y_hi - y_lo) * u[1]
-    heading = -math.pi + (math.pi - -math.pi) * u[2]
-    a, b = spec.polygon
-    step = (a + (b - a) * u[3]) / degree
-    turn = spec.turn / math.sqrt(degree)
-    pts = [(x, y)]
-    for v in u[4:]:
-        heading += -turn + (turn - -turn) * v
-        x, y = x + step * math.cos(heading), y + step * math.sin(heading)
-        pts.append((x, y))
-    return np.array(pts)
-
-
-def _in_tank(u: np.ndarray, lo: np.ndarray, hi: np.ndarray, degree: int, spec: CurveSpec, slack: float) -> np.ndarray:
-    """Which attempts, from their draws u [n, degree + 4] (`_walk`), keep every control point
-    within [lo - slack, hi + slack] [n] bool. The same walk as `_walk` on whole arrays; numpy's
-    cos and sin may differ from math's in the last bit, which the slack (m) covers."""
+def _walk(u: np.ndarray, lo: np.ndarray, hi: np.ndarray, degree: int, spec: CurveSpec, cos=np.cos,
+          sin=np.sin) -> np.ndarray:
+    """Control points [n, degree+1, 2] of attempts from their degree + 4 uniform draws each, u [n,
+    degree + 4] in [0, 1): the start in the tank (2), the first heading (1), the polygon's length
+    (1), the turns (degree). Each number is the one Generator.uniform makes from its draw (low +
+    (high - low) * u) and the sums run in the walk's order, so on math's cos and sin this is the
+    attempt that scalar uniform calls and a loop would build, bit for bit."""
     start = lo + (hi - lo) * u[:, 0:2]
     a, b = spec.polygon
     step = (a + (b - a) * u[:, 3]) / degree
     turn = spec.turn / math.sqrt(degree)
-    heading = np.cumsum(np.concatenate([(-math.pi + 2 * math.pi * u[:, 2])[:, None], -turn + 2 * turn * u[:, 4:]],
-                                       axis=1), axis=1)[:, 1:]
-    moves = step[:, None, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    pts = np.cumsum(np.concatenate([start[:, None, :], moves], axis=1), axis=1)
-    return np.all(pts >= lo - slack, axis=(1, 2)) & np.all(pts <= hi + slack, axis=(1, 2))
+    heading = np.cumsum(np.concatenate([(-math.pi + (math.pi - -math.pi) * u[:, 2])[:, None],
+                                        -turn + (turn - -turn) * u[:, 4:]], axis=1), axis=1)[:, 1:]
+    moves = step[:, None, None] * np.stack([cos(heading), sin(heading)], axis=-1)
+    return np.cumsum(np.concatenate([start[:, None, :], moves], axis=1), axis=1)
 
 
 def acceptable(P: np.ndarray, spec: CurveSpec) -> bool:
